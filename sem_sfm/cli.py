@@ -1,0 +1,66 @@
+"""The ``sem-sfm`` command: one subcommand per stage, a thin layer over the stage functions.
+
+Each stage module defines ``add_cli(subparsers)``, which registers its subcommand(s) and sets
+``func`` (called with the parsed ``argparse.Namespace``, returns an exit code or None).
+Errors caused by the user's input (:class:`sem_sfm.errors.SemSfmError`) are printed as one
+line ``sem-sfm: error: ...`` with a non-zero exit code and no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from . import __version__
+from .config import ConfigError
+from .errors import SemSfmError
+
+# Modules that contribute subcommands, in the order they appear in ``sem-sfm --help``.
+STAGE_MODULES = [
+    "sem_sfm.pairs",
+    "sem_sfm.database",
+    "sem_sfm.mapping",
+    "sem_sfm.sift",
+    "sem_sfm.evaluate",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sem-sfm",
+        description="Structure-from-Motion for COLMAP with SEM (Structured Epipolar Matcher) matches.",
+    )
+    parser.add_argument("--version", action="version", version=f"sem-sfm {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in STAGE_MODULES:
+        importlib.import_module(name).add_cli(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="[%(asctime)s %(name)s] %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        rc = args.func(args)
+    except (SemSfmError, ConfigError) as e:
+        print(f"sem-sfm: error: {e}", file=sys.stderr)
+        return getattr(e, "exit_code", 2)
+    except KeyboardInterrupt:
+        print("sem-sfm: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
