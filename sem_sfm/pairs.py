@@ -1,0 +1,310 @@
+"""Image pairs to match: exhaustive, sequential (with optional loop closure), or from a file.
+
+A pairs file (``pairs.txt``) holds one pair per line, ``name0 name1``, where the names are
+the relative POSIX image names of :func:`sem_sfm.images.list_images`. Pairs are unordered and
+unique: ``a b`` and ``b a`` are the same pair and only the first occurrence is kept. Blank
+lines and lines starting with ``#`` are ignored. The stage :func:`main` writes the pairs file
+and records its configuration beside it (``<output>.config.json``).
+
+More pairing modes (e.g. retrieval) plug in with :func:`register_pairs_mode`::
+
+    def pairs_retrieval(image_names, conf, image_path, pairs_path):
+        ...  # -> list[tuple[str, str]]
+    register_pairs_mode("retrieval", pairs_retrieval)
+
+Names containing spaces are supported when reading with ``image_names`` given: a line
+with more than two whitespace-separated tokens is split where both halves are known names.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from .config import Presets, atomic_write_text, from_dict, to_dict, write_config_json
+from .errors import SemSfmError
+from .images import list_images
+
+logger = logging.getLogger(__name__)
+
+Pair = tuple[str, str]
+
+
+@dataclass(frozen=True)
+class PairsConfig:
+    mode: str = "exhaustive"  # exhaustive | sequential | file | any mode added by register_pairs_mode
+    overlap: int = 10  # sequential: each image is paired with the next `overlap` images in name order
+    loop_closure_every: int = 0  # sequential: every N-th image is a keyframe, all keyframes are paired (0 = off)
+
+
+PRESETS = Presets(
+    PairsConfig,
+    {
+        "exhaustive": {"mode": "exhaustive"},
+        "sequential": {"mode": "sequential", "overlap": 10},
+        "sequential-loop": {"mode": "sequential", "overlap": 10, "loop_closure_every": 10},
+        "file": {"mode": "file"},
+    },
+)
+
+# mode name -> fn(image_names, conf, image_path, pairs_path) -> list of pairs
+PairsModeFn = Callable[[list[str], PairsConfig, Path, "Path | None"], list[Pair]]
+_MODES: dict[str, PairsModeFn] = {}
+
+
+def register_pairs_mode(name: str, fn: PairsModeFn, replace: bool = False) -> None:
+    """Make ``fn`` available as ``PairsConfig(mode=name)`` and ``sem-sfm pairs --mode name``.
+
+    ``fn(image_names, conf, image_path, pairs_path)`` gets the sorted image names, the config,
+    the image folder and the optional input pairs file, and returns a list of pairs.
+    """
+    if name in _MODES and not replace:
+        raise ValueError(f"pairs mode {name!r} is already registered")
+    _MODES[name] = fn
+
+
+def pairs_modes() -> list[str]:
+    """Names of the registered pairing modes."""
+    return sorted(_MODES)
+
+
+def unique_pairs(pairs: Iterable[Sequence[str]]) -> list[Pair]:
+    """Drop repeated pairs (in either order), keeping the first occurrence and its orientation."""
+    seen: set[frozenset] = set()
+    out: list[Pair] = []
+    for a, b in pairs:
+        key = frozenset((a, b))
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append((a, b))
+    return out
+
+
+def pairs_exhaustive(names: Sequence[str]) -> list[Pair]:
+    """All ``n(n-1)/2`` pairs ``(names[i], names[j])``, ``i < j``, in index order."""
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ValueError("image names are not unique")
+    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, len(names))]
+
+
+def pairs_sequential(names: Sequence[str], overlap: int = 10, loop_closure_every: int = 0) -> list[Pair]:
+    """Pairs of each image with its ``overlap`` successors, plus optional keyframe loop closure.
+
+    ``names`` are taken in the given order (pass them sorted). With ``loop_closure_every = N > 0``
+    the images at indices ``0, N, 2N, ...`` are keyframes and every pair of keyframes is added
+    (after the sequential pairs, without repeating them), so that a sequence that returns to
+    its start gets matched across the loop. There are ``overlap * n - overlap * (overlap + 1) / 2``
+    sequential pairs for ``n > overlap``.
+    """
+    names = list(names)
+    if overlap < 1:
+        raise ValueError(f"overlap must be at least 1, got {overlap}")
+    if loop_closure_every < 0:
+        raise ValueError(f"loop_closure_every must be >= 0, got {loop_closure_every}")
+    if len(set(names)) != len(names):
+        raise ValueError("image names are not unique")
+    n = len(names)
+    pairs = [(names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + overlap + 1))]
+    if loop_closure_every > 0:
+        keys = list(range(0, n, loop_closure_every))
+        pairs += [
+            (names[i], names[j])
+            for a, i in enumerate(keys)
+            for j in keys[a + 1 :]
+            if j - i > overlap
+        ]
+    return pairs
+
+
+def _split_line(tokens: list[str], known: set[str] | None) -> Pair | None:
+    if len(tokens) == 2:
+        return tokens[0], tokens[1]
+    if known is None or len(tokens) < 2:
+        return None
+    candidates = []
+    for k in range(1, len(tokens)):
+        a, b = " ".join(tokens[:k]), " ".join(tokens[k:])
+        if a in known and b in known:
+            candidates.append((a, b))
+    return candidates[0] if len(candidates) == 1 else None
+
+
+def read_pairs(path: str | Path, image_names: Iterable[str] | None = None) -> list[Pair]:
+    """Read a pairs file: unique unordered pairs in file order.
+
+    If ``image_names`` is given every name must be one of them. Raises :class:`SemSfmError`
+    naming the file and line for a line without exactly two names, a pair of an image with
+    itself, or an unknown name; and for a missing or unreadable file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SemSfmError(f"pairs file {path} does not exist")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise SemSfmError(f"cannot read pairs file {path}: {e}") from None
+    known = set(image_names) if image_names is not None else None
+    pairs = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        pair = _split_line(s.split(), known)
+        if pair is None:
+            raise SemSfmError(f"{path}:{lineno}: expected two image names 'name0 name1', got {s!r}")
+        a, b = pair
+        if a == b:
+            raise SemSfmError(f"{path}:{lineno}: pair of image {a!r} with itself")
+        if known is not None:
+            for x in (a, b):
+                if x not in known:
+                    raise SemSfmError(f"{path}:{lineno}: image {x!r} is not among the {len(known)} images")
+        pairs.append((a, b))
+    out = unique_pairs(pairs)
+    if len(out) < len(pairs):
+        logger.debug("%s: dropped %d repeated pairs", path, len(pairs) - len(out))
+    return out
+
+
+def write_pairs(path: str | Path, pairs: Iterable[Sequence[str]]) -> Path:
+    """Write ``name0 name1`` lines (unique, first occurrence kept) atomically; returns the path."""
+    path = Path(path)
+    pairs = unique_pairs(pairs)
+    for a, b in pairs:
+        if a == b:
+            raise ValueError(f"pair of image {a!r} with itself")
+        if any(c in x for x in (a, b) for c in "\n\r"):
+            raise ValueError(f"image name with a line break cannot be written to a pairs file: {a!r} {b!r}")
+    atomic_write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
+    return path
+
+
+def _mode_exhaustive(names, conf, image_path, pairs_path):
+    return pairs_exhaustive(names)
+
+
+def _mode_sequential(names, conf, image_path, pairs_path):
+    return pairs_sequential(names, overlap=conf.overlap, loop_closure_every=conf.loop_closure_every)
+
+
+def _mode_file(names, conf, image_path, pairs_path):
+    if pairs_path is None:
+        raise SemSfmError("pairs mode 'file' needs an input pairs file (--pairs_path)")
+    return read_pairs(pairs_path, names)
+
+
+register_pairs_mode("exhaustive", _mode_exhaustive)
+register_pairs_mode("sequential", _mode_sequential)
+register_pairs_mode("file", _mode_file)
+
+
+def config_path_for(output_path: str | Path) -> Path:
+    """Where :func:`main` records the configuration of a pairs file: ``<output>.config.json``."""
+    output_path = Path(output_path)
+    return output_path.with_name(output_path.name + ".config.json")
+
+
+def _names_digest(names: Sequence[str]) -> str:
+    return hashlib.sha1("\n".join(names).encode()).hexdigest()[:16]
+
+
+def main(
+    conf: PairsConfig | None,
+    image_path: str | Path,
+    output_path: str | Path,
+    pairs_path: str | Path | None = None,
+    overwrite: bool = False,
+    image_list: Sequence[str] | None = None,
+) -> Path:
+    """Write the pairs of the images in ``image_path`` to ``output_path``; returns the path.
+
+    ``image_list`` restricts the images (default: all of :func:`list_images`). If the output
+    exists and was made by the same config from the same images and input pairs file, it is
+    reused; if it differs it is replaced only with ``overwrite=True``, else :class:`SemSfmError`.
+    """
+    conf = conf or PairsConfig()
+    if conf.mode not in _MODES:
+        raise SemSfmError(f"unknown pairs mode {conf.mode!r} (known: {', '.join(pairs_modes())})")
+    if conf.overlap < 1:
+        raise SemSfmError(f"pairs: overlap must be at least 1, got {conf.overlap}")
+    if conf.loop_closure_every < 0:
+        raise SemSfmError(f"pairs: loop_closure_every must be >= 0, got {conf.loop_closure_every}")
+    image_path, output_path = Path(image_path), Path(output_path)
+    names = list_images(image_path)
+    if image_list is not None:
+        missing = sorted(set(image_list) - set(names))
+        if missing:
+            raise SemSfmError(f"image(s) not found in {image_path}: {', '.join(missing[:5])}")
+        names = sorted(set(image_list))
+    pairs_path = Path(pairs_path) if pairs_path is not None else None
+    source = None
+    if pairs_path is not None and pairs_path.is_file():
+        source = hashlib.sha1(pairs_path.read_bytes()).hexdigest()[:16]
+    record = {
+        "image_path": str(image_path),
+        "num_images": len(names),
+        "images_sha1": _names_digest(names),
+        "pairs_path": str(pairs_path) if pairs_path else None,
+        "pairs_sha1": source,
+    }
+    cpath = config_path_for(output_path)
+    if output_path.exists():
+        if not overwrite:
+            try:
+                old = json.loads(cpath.read_text())
+                same = old.get("config") == to_dict(conf) and all(
+                    old.get(k) == record[k] for k in ("images_sha1", "pairs_sha1")
+                )
+            except (OSError, ValueError):
+                same = False
+            if same:
+                logger.info("pairs: %s is up to date (%d pairs)", output_path, old.get("num_pairs", -1))
+                return output_path
+            raise SemSfmError(
+                f"output {output_path} exists and was not made with this configuration; "
+                "pass --overwrite to replace it"
+            )
+    pairs = unique_pairs(_MODES[conf.mode](names, conf, image_path, pairs_path))
+    write_pairs(output_path, pairs)
+    write_config_json(cpath, conf, num_pairs=len(pairs), **record)
+    logger.info("pairs: wrote %d %s pairs of %d images to %s", len(pairs), conf.mode, len(names), output_path)
+    return output_path
+
+
+def _cli(args: argparse.Namespace) -> int:
+    output_path = Path(args.output_path)
+    if output_path.exists() and not args.overwrite:
+        raise SemSfmError(f"output {output_path} exists; pass --overwrite to replace it")
+    base = PRESETS.get_conf(args.preset)
+    overrides = {k: getattr(args, k) for k in ("mode", "overlap", "loop_closure_every") if getattr(args, k) is not None}
+    if args.pairs_path is not None and "mode" not in overrides:
+        overrides["mode"] = "file"
+    conf = from_dict(PairsConfig, {**to_dict(base), **overrides})
+    main(conf, args.image_path, output_path, pairs_path=args.pairs_path, overwrite=args.overwrite)
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "pairs",
+        help="list the image pairs to match (exhaustive, sequential, from a file)",
+        description="Write a pairs file 'name0 name1' per line for the images of a folder.",
+    )
+    p.add_argument("--image_path", required=True, help="image folder")
+    p.add_argument("--output_path", required=True, help="pairs file to write, e.g. pairs.txt")
+    p.add_argument("--preset", default="exhaustive", choices=sorted(PRESETS), help="base configuration")
+    p.add_argument("--mode", default=None, help=f"pairing mode ({' | '.join(pairs_modes())}); default: the preset's")
+    p.add_argument("--overlap", type=int, default=None, help="sequential: neighbours after each image (default 10)")
+    p.add_argument(
+        "--loop_closure_every", type=int, default=None, help="sequential: pair every N-th image with each other (0 = off)"
+    )
+    p.add_argument("--pairs_path", default=None, help="input pairs file (mode 'file')")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    p.set_defaults(func=_cli)
