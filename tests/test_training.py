@@ -122,4 +122,4 @@ def test_homography_supervision_with_padding_mask():
     gt = sv.supervise({"H_0to1": Hm, "image0": img, "image1": img, "mask0": mask, "mask1": mask1}, (8, 12), (8, 12))
     j = gt["j_ids"]
     assert len(j) > 10
-    assert ((j % 12) * 8 + 0.5 <= 48).all()
+    assert ((j % 12) * 8 <= 48).all()

@@ -6,8 +6,8 @@ Conventions
   the image spans [-0.5, W-0.5] x [-0.5, H-0.5]. Intrinsics ``K`` map camera points to these coordinates
   (a COLMAP / MegaDepth ``K`` has the corner origin: subtract 0.5 from cx, cy first; the loaders do).
 * ``T_0to1`` is cam1_from_cam0: ``X1 = R @ X0 + t``.
-* Coarse grid (stride ``scale``, default 8): cell ``i = iy * w_c + ix`` covers pixels
-  ``[8 ix, 8 ix + 7]`` and its location is ``scale * ix + grid_offset`` (``grid_offset`` defaults to
+* Coarse grid (stride ``scale``, default 8): cell ``i = iy * w_c + ix`` is centred on pixel
+  ``(8 ix, 8 iy)``: its location is ``scale * ix + grid_offset`` (``grid_offset`` defaults to
   :data:`GRID_OFFSET`, i.e. the same point where SEM's fine stage centres its 5x5 window; see
   :func:`coarse_grid`).
 
@@ -32,11 +32,11 @@ import torch
 import torch.nn.functional as F
 
 #: Location of coarse cell (ix, iy) inside the image, in pixel-centre coordinates:
-#: ``(scale * ix + GRID_OFFSET, scale * iy + GRID_OFFSET)``. SEM's fine stage unfolds 5x5 windows with stride
-#: 4 from the 1/2 map (LoFTR), so the window of cell ix is centred on 1/2-pixel 4 ix, whose centre in the
-#: full image is 8 ix + 0.5 (a 1/2 pixel u covers full pixels 2u and 2u+1). The coarse cell itself then
-#: lies at the same point, so coarse ground truth and fine targets share one grid.
-GRID_OFFSET = 0.5
+#: ``(scale * ix + GRID_OFFSET, scale * iy + GRID_OFFSET)``. SEM's backbone (``sem_sfm/model/backbone.py``)
+#: downsamples with stride-2 "same"-padded convolutions, so feature (u, v) of the stride-s map is centred on
+#: input pixel (s*u, s*v); the fine stage's 5x5 window of coarse cell j is centred on 1/2-feature 4*j, i.e.
+#: pixel 8*j as well. Coarse ground truth and fine targets therefore share this one grid.
+GRID_OFFSET = 0.0
 
 
 @dataclass(frozen=True)
