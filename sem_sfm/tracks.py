@@ -1,0 +1,607 @@
+"""The merge: per-pair dense matches -> per-image keypoints shared by all pairs (tracks).
+
+A detector-free matcher such as SEM gives, for every pair, its own list of corresponding points
+``keypoints0 (K,2) <-> keypoints1 (K,2)``. Imported as they are, every match would create its own
+keypoint and every track would have length 2: COLMAP could then register only two images
+(the classic failure of naive dense-match import). This module turns them into per-image
+keypoints that are *shared across pairs*, so that a 3D point observed in many images becomes one
+track spanning all of them.
+
+Algorithm (quantise and vote, then clean up), per image:
+
+1. **Quantise.** Every match endpoint that falls in image ``I`` (from every pair that contains
+   ``I``, on either side) is snapped to a square cell of ``cell_size`` pixels. One cell = one
+   keypoint. Cells are aligned to pixel corners: cell ``(cx, cy)`` covers
+   ``[cx*c - 0.5, (cx+1)*c - 0.5) x [cy*c - 0.5, (cy+1)*c - 0.5)`` in pixel-centre coordinates.
+2. **Vote the sub-pixel position.** The keypoint's position is the score-weighted mean of the
+   endpoints in its cell (``position="weighted"``), or the position of the best-scored endpoint
+   (``position="best"``). Positions are never rounded to the cell centre.
+3. **Remove n-to-1 conflicts.** After snapping, a pair may map two matches to the same keypoint
+   on one side. Per pair, matches are made one-to-one greedily by score (best first): exactly the
+   greedy assignment, computed in vectorised rounds of mutual-best selection.
+4. **Cap keypoints.** Each keypoint's accumulated score is the sum of the scores of its kept
+   matches over all pairs. If an image has more than ``max_keypoints``, the best ones by accumulated
+   score are kept, and every match of a dropped keypoint is re-assigned to the nearest kept
+   keypoint within ``max_error`` pixels (or dropped), then step 3 is applied again.
+5. Keypoints left without any match are removed; indices are compacted.
+
+Tracks are then the connected components of the match graph over all (image, keypoint) nodes
+(union-find); :func:`track_statistics` reports the track-length histogram and how many tracks
+hold two keypoints of the same image ("conflicting" tracks, which COLMAP splits).
+
+Coordinates everywhere are original-image pixels with the pixel-CENTRE origin (pixel (0,0)'s
+centre is (0,0)), as in ``matches_raw.h5``, ``features.h5`` and ``matches.h5``; the +0.5 shift to
+COLMAP's corner origin happens when importing into a database (:mod:`sem_sfm.database`).
+
+Command line::
+
+    sem-sfm tracks --matches_path out/matches_raw.h5 --output_path out/
+    # -> out/features.h5, out/matches.h5 (hloc layout), out/tracks.json (config + statistics)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .config import Presets, atomic_write_text, config_hash, from_dict, to_dict
+from .errors import SemSfmError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TracksConfig:
+    """How dense per-pair matches are merged into shared per-image keypoints."""
+
+    cell_size: float = 4.0  # side of the quantisation cell in original-image pixels (one keypoint per cell)
+    position: str = "weighted"  # sub-pixel position of a keypoint: "weighted" (score-weighted mean) | "best"
+    max_keypoints: int = 8192  # cap of keypoints per image, best by accumulated match score (0 = no cap)
+    max_error: float = 4.0  # re-assign matches of dropped keypoints to a kept one within this many pixels
+    min_score: float = 0.0  # ignore raw matches whose confidence is below this
+    max_rounds: int = 64  # safety limit on the vectorised rounds of the greedy one-to-one step
+    consistent: bool = True  # drop matches that would join two keypoints of one image into one track
+    track_priority: str = "degree"  # order of joining: "degree" (score x keypoint support) | "score"
+
+
+PRESETS = Presets(
+    TracksConfig,
+    {
+        "default": {},
+        # finer cells: more precise positions, somewhat shorter tracks
+        "fine": {"cell_size": 2.0, "max_error": 2.0},
+        # coarse cells as for an 8-px coarse grid: longest tracks, up to ~4 px position error
+        "coarse": {"cell_size": 8.0, "max_error": 6.0},
+    },
+)
+
+
+@dataclass
+class MergeResult:
+    """Output of :func:`merge_matches`.
+
+    ``keypoints[name]``: ``(N,2) float32`` positions, pixel-centre origin, original pixels.
+    ``scores[name]``: ``(N,) float32`` accumulated match score of each keypoint.
+    ``matches[(name0, name1)]``: ``(M,2) int64`` keypoint indices ``[idx_in_name0, idx_in_name1]``,
+    one-to-one. ``match_scores[(name0, name1)]``: ``(M,) float32``.
+    """
+
+    keypoints: dict[str, np.ndarray] = field(default_factory=dict)
+    scores: dict[str, np.ndarray] = field(default_factory=dict)
+    matches: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    match_scores: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+
+def _one_to_one(i0: np.ndarray, i1: np.ndarray, s: np.ndarray, max_rounds: int = 64) -> np.ndarray:
+    """Indices of a one-to-one subset of matches ``(i0[k], i1[k])``, chosen greedily by score.
+
+    Equivalent to: sort by score (descending, stable), accept a match if neither of its keypoints
+    was used by an accepted match. Computed in rounds: a remaining match that is the best
+    remaining one for both its ``i0`` and its ``i1`` is always accepted by the greedy order, so
+    each round accepts all such matches and removes the matches they block.
+    """
+    n = len(s)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(-s, kind="stable")
+    a, b = i0[order], i1[order]
+    remaining = np.ones(n, dtype=bool)
+    used0 = np.zeros(int(a.max()) + 1, dtype=bool)
+    used1 = np.zeros(int(b.max()) + 1, dtype=bool)
+    accepted = []
+    for _ in range(max_rounds):
+        r = np.flatnonzero(remaining)
+        if len(r) == 0:
+            break
+        _, f0 = np.unique(a[r], return_index=True)  # first = best remaining per i0
+        _, f1 = np.unique(b[r], return_index=True)
+        best0 = np.zeros(n, dtype=bool)
+        best1 = np.zeros(n, dtype=bool)
+        best0[r[f0]] = True
+        best1[r[f1]] = True
+        sel = np.flatnonzero(best0 & best1)
+        accepted.append(sel)
+        used0[a[sel]] = True
+        used1[b[sel]] = True
+        remaining &= ~(used0[a] | used1[b])
+    else:
+        if remaining.any():
+            logger.debug("one-to-one: %d matches left after %d rounds, dropped", remaining.sum(), max_rounds)
+    keep = np.concatenate(accepted) if accepted else np.zeros(0, dtype=np.int64)
+    return np.sort(order[keep])
+
+
+def _quantise(xy: np.ndarray, s: np.ndarray, conf: TracksConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Snap endpoints ``xy (M,2)`` with scores ``s (M,)`` to cells.
+
+    Returns ``positions (N,2) float64``, ``votes (N,) float64`` (summed scores) and
+    ``inverse (M,) int64`` (keypoint index of every endpoint).
+    """
+    cells = np.floor((xy.astype(np.float64) + 0.5) / conf.cell_size).astype(np.int64)
+    off, mul = 1 << 24, 1 << 25
+    key = (cells[:, 0] + off) * mul + (cells[:, 1] + off)
+    uniq, inv = np.unique(key, return_inverse=True)
+    inv = inv.reshape(-1)
+    n = len(uniq)
+    w = np.maximum(s.astype(np.float64), 1e-6)
+    votes = np.bincount(inv, weights=w, minlength=n)
+    if conf.position == "weighted":
+        pos = np.stack(
+            [np.bincount(inv, weights=w * xy[:, k], minlength=n) for k in range(2)], axis=1
+        ) / votes[:, None]
+    elif conf.position == "best":
+        order = np.lexsort((-w, inv))  # by cell, then best score first
+        first = order[np.r_[0, np.flatnonzero(np.diff(inv[order])) + 1]]
+        pos = xy[first].astype(np.float64)
+    else:
+        raise SemSfmError(f"tracks: unknown position mode {conf.position!r} (weighted | best)")
+    return pos, votes, inv
+
+
+def merge_matches(
+    raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    conf: TracksConfig | None = None,
+) -> MergeResult:
+    """Merge per-pair dense matches into shared per-image keypoints (see the module docstring).
+
+    Args:
+        raw: ``{(name0, name1): (keypoints0 (K,2), keypoints1 (K,2), scores (K,))}``, pixel-centre
+            coordinates in original-image pixels.
+        conf: merge settings.
+
+    Returns:
+        :class:`MergeResult` with per-image keypoints and one-to-one per-pair matches.
+    """
+    conf = conf or TracksConfig()
+    if conf.cell_size <= 0:
+        raise SemSfmError(f"tracks: cell_size must be positive, got {conf.cell_size}")
+    pairs = list(raw.keys())
+    names = sorted({n for p in pairs for n in p})
+    # --- gather the endpoints of every image -------------------------------------------------
+    parts: dict[str, list[tuple[int, int, np.ndarray, np.ndarray]]] = {n: [] for n in names}
+    filtered: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    n_raw = 0
+    for pi, (n0, n1) in enumerate(pairs):
+        kp0, kp1, s = raw[(n0, n1)]
+        kp0 = np.asarray(kp0, dtype=np.float64).reshape(-1, 2)
+        kp1 = np.asarray(kp1, dtype=np.float64).reshape(-1, 2)
+        s = np.asarray(s, dtype=np.float64).reshape(-1)
+        if not (len(kp0) == len(kp1) == len(s)):
+            raise SemSfmError(
+                f"tracks: pair {n0} {n1} has {len(kp0)} / {len(kp1)} keypoints and {len(s)} scores"
+            )
+        n_raw += len(s)
+        ok = np.isfinite(kp0).all(1) & np.isfinite(kp1).all(1) & np.isfinite(s) & (s >= conf.min_score)
+        kp0, kp1, s = kp0[ok], kp1[ok], s[ok]
+        filtered.append((kp0, kp1, s))
+        if n0 == n1:
+            raise SemSfmError(f"tracks: pair {n0} {n1} matches an image with itself")
+        parts[n0].append((pi, 0, kp0, s))
+        parts[n1].append((pi, 1, kp1, s))
+
+    # --- quantise per image --------------------------------------------------------------------
+    positions: dict[str, np.ndarray] = {}
+    endpoint_kp: dict[tuple[int, int], np.ndarray] = {}
+    for n in names:
+        if not parts[n] or sum(len(p[3]) for p in parts[n]) == 0:
+            positions[n] = np.zeros((0, 2))
+            for pi, side, _, _ in parts[n]:
+                endpoint_kp[(pi, side)] = np.zeros(0, dtype=np.int64)
+            continue
+        xy = np.concatenate([p[2] for p in parts[n]])
+        s = np.concatenate([p[3] for p in parts[n]])
+        pos, _, inv = _quantise(xy, s, conf)
+        positions[n] = pos
+        start = 0
+        for pi, side, kp, _ in parts[n]:
+            endpoint_kp[(pi, side)] = inv[start : start + len(kp)]
+            start += len(kp)
+    n_cells = sum(len(p) for p in positions.values())
+
+    # --- one-to-one per pair ---------------------------------------------------------------------
+    pm: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for pi, (n0, n1) in enumerate(pairs):
+        i0, i1, s = endpoint_kp[(pi, 0)], endpoint_kp[(pi, 1)], filtered[pi][2]
+        keep = _one_to_one(i0, i1, s, conf.max_rounds)
+        pm.append((i0[keep], i1[keep], s[keep]))
+    n_one_to_one = sum(len(m[2]) for m in pm)
+
+    # --- cap keypoints per image, re-assign matches of dropped ones -------------------------------
+    def accumulated() -> dict[str, np.ndarray]:
+        acc = {n: np.zeros(len(positions[n])) for n in names}
+        for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+            np.add.at(acc[n0], i0, s)
+            np.add.at(acc[n1], i1, s)
+        return acc
+
+    n_dropped = n_reassigned = 0
+    if conf.max_keypoints > 0 and any(len(positions[n]) > conf.max_keypoints for n in names):
+        from scipy.spatial import cKDTree
+
+        acc = accumulated()
+        remap: dict[str, np.ndarray] = {}
+        for n in names:
+            m = len(positions[n])
+            if m <= conf.max_keypoints:
+                remap[n] = np.arange(m)
+                continue
+            kept = np.sort(np.argsort(-acc[n], kind="stable")[: conf.max_keypoints])
+            r = np.full(m, -1, dtype=np.int64)
+            r[kept] = kept
+            dropped = np.setdiff1d(np.arange(m), kept)
+            if len(dropped) and conf.max_error > 0:
+                d, j = cKDTree(positions[n][kept]).query(positions[n][dropped], distance_upper_bound=conf.max_error)
+                ok = np.isfinite(d)
+                r[dropped[ok]] = kept[j[ok]]
+                n_reassigned += int(ok.sum())
+            n_dropped += len(dropped)
+            remap[n] = r
+        new_pm = []
+        for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+            a, b = remap[n0][i0], remap[n1][i1]
+            ok = (a >= 0) & (b >= 0)
+            a, b, s = a[ok], b[ok], s[ok]
+            keep = _one_to_one(a, b, s, conf.max_rounds)
+            new_pm.append((a[keep], b[keep], s[keep]))
+        pm = new_pm
+
+    # --- consistent tracks: no track may hold two keypoints of the same image ------------------
+    n_inconsistent = 0
+    if conf.consistent:
+        pm, n_inconsistent = _consistent_tracks(
+            pairs, names, {n: len(positions[n]) for n in names}, pm, conf.track_priority
+        )
+
+    # --- compact: keep matched keypoints only ------------------------------------------------------
+    acc = accumulated()
+    used = {n: np.zeros(len(positions[n]), dtype=bool) for n in names}
+    for (n0, n1), (i0, i1, _) in zip(pairs, pm):
+        used[n0][i0] = True
+        used[n1][i1] = True
+    result = MergeResult()
+    newidx = {}
+    for n in names:
+        idx = np.flatnonzero(used[n])
+        ni = np.full(len(positions[n]), -1, dtype=np.int64)
+        ni[idx] = np.arange(len(idx))
+        newidx[n] = ni
+        result.keypoints[n] = positions[n][idx].astype(np.float32).reshape(-1, 2)
+        result.scores[n] = acc[n][idx].astype(np.float32)
+    for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+        result.matches[(n0, n1)] = np.stack([newidx[n0][i0], newidx[n1][i1]], axis=1).astype(np.int64).reshape(-1, 2)
+        result.match_scores[(n0, n1)] = s.astype(np.float32)
+    result.stats = {
+        "images": len(names),
+        "pairs": len(pairs),
+        "raw_matches": int(n_raw),
+        "cells": int(n_cells),
+        "matches_one_to_one": int(n_one_to_one),
+        "keypoints_dropped_by_cap": int(n_dropped),
+        "keypoints_reassigned": int(n_reassigned),
+        "matches_dropped_inconsistent": int(n_inconsistent),
+        "matches": int(sum(len(m) for m in result.matches.values())),
+        "keypoints": int(sum(len(k) for k in result.keypoints.values())),
+    }
+    return result
+
+
+def _consistent_tracks(pairs, names, sizes, pm, priority="degree"):
+    """Greedy track-consistent union-find over all pairs' matches, best score first.
+
+    A match joins the tracks of its two keypoints only if the two tracks observe disjoint sets of
+    images; otherwise it would make a track with two different keypoints in one image (two
+    physical points glued together by quantisation) and is dropped. This keeps tracks at most one
+    observation per image, which stops the chaining of neighbouring cells across many pairs into
+    giant components. Returns the filtered per-pair matches and the number dropped.
+    """
+    offset, total = {}, 0
+    for n in names:
+        offset[n] = total
+        total += sizes[n]
+    image_bit = {n: 1 << k for k, n in enumerate(names)}
+    u_all, v_all, s_all, pid_all = [], [], [], []
+    for pi, ((n0, n1), (i0, i1, s)) in enumerate(zip(pairs, pm)):
+        u_all.append(i0 + offset[n0])
+        v_all.append(i1 + offset[n1])
+        s_all.append(s)
+        pid_all.append(np.full(len(s), pi, dtype=np.int64))
+    if not s_all or sum(len(s) for s in s_all) == 0:
+        return pm, 0
+    u = np.concatenate(u_all)
+    v = np.concatenate(v_all)
+    s = np.concatenate(s_all)
+    if priority == "degree":
+        # keypoints touched by many matches are where several views agree on one point: join
+        # those first, so that a multi-view track forms before chance neighbours block it
+        deg = np.bincount(np.r_[u, v], weights=np.r_[s, s], minlength=total)
+        key = s * (deg[u] + deg[v])
+    else:
+        key = s
+    order = np.argsort(-key, kind="stable")
+    node_image = np.empty(total, dtype=np.int64)
+    for n in names:
+        node_image[offset[n] : offset[n] + sizes[n]] = names.index(n)
+    bits = [1 << int(k) for k in range(len(names))]
+    parent = list(range(total))
+    mask: dict[int, int] = {}
+
+    def find(x: int) -> int:
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    keep = np.zeros(len(s), dtype=bool)
+    uo, vo = u[order].tolist(), v[order].tolist()
+    for k, a, b in zip(order.tolist(), uo, vo):
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            keep[k] = True
+            continue
+        ma = mask.get(ra, bits[node_image[a]])
+        mb = mask.get(rb, bits[node_image[b]])
+        if ma & mb:
+            continue
+        if ra < rb:
+            ra, rb = rb, ra
+        parent[ra] = rb
+        mask[rb] = ma | mb
+        mask.pop(ra, None)
+        keep[k] = True
+    del image_bit
+    out = []
+    start = 0
+    for i0, i1, sc in pm:
+        kk = keep[start : start + len(sc)]
+        out.append((i0[kk], i1[kk], sc[kk]))
+        start += len(sc)
+    return out, int((~keep).sum())
+
+
+def track_statistics(
+    keypoints_per_image: Mapping[str, int],
+    matches: Mapping[tuple[str, str], np.ndarray],
+) -> dict:
+    """Tracks = connected components of the match graph (union-find over (image, keypoint) nodes).
+
+    Args:
+        keypoints_per_image: ``{name: number of keypoints}``.
+        matches: ``{(name0, name1): (M,2) int}`` keypoint index pairs.
+
+    Returns a dict with ``tracks`` (number of components with >= 2 observations), ``mean_length``
+    (observations per track), ``histogram`` (``{length: count}``, the last bin ``">=20"`` style key
+    is not used: exact lengths), ``conflicting`` (tracks holding two keypoints of one image),
+    ``labels`` (per image ``(N,)`` track id or -1 for unmatched keypoints).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    names = sorted(keypoints_per_image)
+    offset = {}
+    total = 0
+    for n in names:
+        offset[n] = total
+        total += int(keypoints_per_image[n])
+    rows, cols = [], []
+    for (n0, n1), m in matches.items():
+        m = np.asarray(m).reshape(-1, 2)
+        rows.append(m[:, 0] + offset[n0])
+        cols.append(m[:, 1] + offset[n1])
+    if total == 0:
+        return {"tracks": 0, "mean_length": 0.0, "histogram": {}, "conflicting": 0, "labels": {}}
+    r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int64)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(total, total))
+    _, labels = connected_components(graph, directed=False)
+    size = np.bincount(labels)
+    image_of = np.repeat(np.arange(len(names)), [int(keypoints_per_image[n]) for n in names])
+    # distinct images per component
+    pairs_ci = np.unique(labels.astype(np.int64) * len(names) + image_of)
+    n_images = np.bincount(pairs_ci // len(names), minlength=len(size))
+    is_track = size >= 2
+    lengths = size[is_track]
+    hist_len, hist_cnt = np.unique(lengths, return_counts=True)
+    track_id = np.full(len(size), -1, dtype=np.int64)
+    track_id[is_track] = np.arange(int(is_track.sum()))
+    lab = track_id[labels]
+    return {
+        "tracks": int(is_track.sum()),
+        "mean_length": float(lengths.mean()) if len(lengths) else 0.0,
+        "histogram": {int(k): int(v) for k, v in zip(hist_len, hist_cnt)},
+        "conflicting": int((is_track & (n_images < size)).sum()),
+        "labels": {n: lab[offset[n] : offset[n] + int(keypoints_per_image[n])] for n in names},
+    }
+
+
+def format_histogram(hist: Mapping[int, int], width: int = 40) -> str:
+    """A small text bar chart of a track-length histogram."""
+    if not hist:
+        return "(no tracks)"
+    top = max(hist.values())
+    lines = []
+    for k in sorted(hist):
+        bar = "#" * max(1, round(width * hist[k] / top))
+        lines.append(f"{k:>4} | {hist[k]:>8} {bar}")
+    return "\n".join(lines)
+
+
+def run_tracks(
+    matches_path: str | Path,
+    output_path: str | Path,
+    conf: TracksConfig | None = None,
+    pairs: Sequence[tuple[str, str]] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Merge ``matches_raw.h5`` into ``output_path/features.h5`` and ``output_path/matches.h5``.
+
+    Cached: if both files exist and were written with the same configuration from the same raw
+    matches (the hash is stored in ``tracks.json``), nothing is recomputed. A different
+    configuration recomputes into fresh files (the old ones are replaced atomically).
+
+    Args:
+        matches_path: ``matches_raw.h5`` written by :mod:`sem_sfm.match`.
+        output_path: folder for ``features.h5``, ``matches.h5`` and ``tracks.json``.
+        conf: merge settings.
+        pairs: restrict to these pairs (default: every pair in the file).
+        overwrite: recompute even if a matching cache exists.
+
+    Returns:
+        ``output_path`` (a folder).
+    """
+    from . import h5io
+
+    conf = conf or TracksConfig()
+    matches_path = Path(matches_path)
+    output_path = Path(output_path)
+    if not matches_path.is_file():
+        raise SemSfmError(f"tracks: raw matches file {matches_path} does not exist")
+    output_path.mkdir(parents=True, exist_ok=True)
+    features_h5 = output_path / "features.h5"
+    matches_h5 = output_path / "matches.h5"
+    info_path = output_path / "tracks.json"
+    all_pairs = [tuple(p) for p in h5io.list_raw_pairs(matches_path)]
+    if pairs is not None:
+        want = {tuple(sorted(p)) for p in pairs}
+        all_pairs = [p for p in all_pairs if tuple(sorted(p)) in want]
+    src = _source_signature(matches_path, all_pairs)
+    key = config_hash({"tracks": to_dict(conf), "source": src})
+    if not overwrite and info_path.is_file() and features_h5.is_file() and matches_h5.is_file():
+        try:
+            info = json.loads(info_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            info = {}
+        if info.get("hash") == key:
+            logger.info("tracks: reusing %s (same configuration and raw matches)", output_path)
+            return output_path
+
+    t0 = time.time()
+    raw = {}
+    for n0, n1 in all_pairs:
+        raw[(n0, n1)] = h5io.read_raw_matches(matches_path, n0, n1)
+    result = merge_matches(raw, conf)
+    stats = track_statistics({n: len(k) for n, k in result.keypoints.items()}, result.matches)
+    attrs = {"tracks_config": json.dumps(to_dict(conf), sort_keys=True), "tracks_hash": key}
+    tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
+    tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
+    for p in (tmp_f, tmp_m):
+        p.unlink(missing_ok=True)
+    for n in sorted(result.keypoints):
+        h5io.write_features(tmp_f, n, result.keypoints[n], result.scores[n], attrs)
+    for (n0, n1), m in result.matches.items():
+        m0 = np.full(len(result.keypoints[n0]), -1, dtype=np.int32)
+        s0 = np.zeros(len(result.keypoints[n0]), dtype=np.float32)
+        m0[m[:, 0]] = m[:, 1]
+        s0[m[:, 0]] = result.match_scores[(n0, n1)]
+        h5io.write_matches(tmp_m, n0, n1, m0, s0)
+    if not tmp_f.exists():  # no image at all: still produce valid (empty) files
+        import h5py
+
+        h5py.File(tmp_f, "w").close()
+    if not tmp_m.exists():
+        import h5py
+
+        h5py.File(tmp_m, "w").close()
+    tmp_f.replace(features_h5)
+    tmp_m.replace(matches_h5)
+    elapsed = time.time() - t0
+    summary = {
+        "hash": key,
+        "config": to_dict(conf),
+        "source": str(matches_path),
+        "stats": result.stats,
+        "tracks": {k: v for k, v in stats.items() if k != "labels"},
+        "seconds": round(elapsed, 3),
+    }
+    atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    logger.info(
+        "tracks: %d images, %d pairs, %d raw matches -> %d keypoints, %d matches, %d tracks "
+        "(mean length %.2f, %d conflicting) in %.1fs",
+        result.stats["images"], result.stats["pairs"], result.stats["raw_matches"],
+        result.stats["keypoints"], result.stats["matches"], stats["tracks"], stats["mean_length"],
+        stats["conflicting"], elapsed,
+    )
+    return output_path
+
+
+def _source_signature(matches_path: Path, pairs: Iterable[tuple[str, str]]) -> dict:
+    """What identifies the raw matches: the file's config attribute (if any), size, and pairs."""
+    import h5py
+
+    attrs = {}
+    try:
+        with h5py.File(matches_path, "r") as f:
+            attrs = {k: (v.decode() if isinstance(v, bytes) else str(v)) for k, v in f.attrs.items()}
+    except OSError as e:
+        raise SemSfmError(f"tracks: cannot read {matches_path}: {e}") from e
+    # Not the modification time: opening the file to check its cache must not invalidate this one.
+    return {"attrs": attrs, "size": matches_path.stat().st_size, "pairs": sorted(map(list, pairs))}
+
+
+def read_track_summary(output_path: str | Path) -> dict:
+    """The ``tracks.json`` written by :func:`run_tracks` (config, merge statistics, histogram)."""
+    p = Path(output_path) / "tracks.json"
+    if not p.is_file():
+        raise SemSfmError(f"tracks: {p} does not exist (run `sem-sfm tracks` first)")
+    return json.loads(p.read_text())
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "tracks",
+        help="merge dense pair matches (matches_raw.h5) into shared keypoints and tracks",
+        description="Quantise-and-vote merge of per-pair dense matches into per-image keypoints shared by "
+        "all pairs; writes hloc-layout features.h5 and matches.h5 and prints the track-length histogram.",
+    )
+    p.add_argument("--matches_path", required=True, type=Path, help="matches_raw.h5 from `sem-sfm match`")
+    p.add_argument("--output_path", required=True, type=Path, help="folder for features.h5 / matches.h5")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="merge preset")
+    p.add_argument("--cell_size", type=float, help="quantisation cell in pixels")
+    p.add_argument("--max_keypoints", type=int, help="cap of keypoints per image (0 = none)")
+    p.add_argument("--max_error", type=float, help="re-assignment radius in pixels")
+    p.add_argument("--position", choices=["weighted", "best"], help="sub-pixel position vote")
+    p.add_argument("--overwrite", action="store_true", help="recompute even if cached")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args) -> int:
+    over = {k: getattr(args, k) for k in ("cell_size", "max_keypoints", "max_error", "position")
+            if getattr(args, k) is not None}
+    conf = PRESETS.get_conf(args.preset, over)
+    out = run_tracks(args.matches_path, args.output_path, conf, overwrite=args.overwrite)
+    info = read_track_summary(out)
+    t = info["tracks"]
+    print(f"{info['stats']['keypoints']} keypoints, {info['stats']['matches']} matches, "
+          f"{t['tracks']} tracks, mean length {t['mean_length']:.2f}, {t['conflicting']} conflicting")
+    print("track length | count")
+    print(format_histogram({int(k): v for k, v in t["histogram"].items()}))
+    print(f"wrote {out / 'features.h5'} and {out / 'matches.h5'}")
+    return 0

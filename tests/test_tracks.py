@@ -1,0 +1,222 @@
+"""The merge (sem_sfm.tracks) on rendered matches: does it recover the true multi-view tracks?
+
+The scene is a plane seen by several cameras (different positions, tilts and in-plane rotations),
+so every pixel of every view has an exact 3D point. Per pair, "dense matches" are made the way a
+detector-free matcher such as SEM makes them: image 0's points on its 8-px coarse grid, image 1's
+points at the true projections plus noise, plus some outliers. The merge must give tracks that
+span many views (not length-2 fragments) while each track stays one physical point.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from sem_sfm.tracks import TracksConfig, _one_to_one, merge_matches, track_statistics
+
+W, H, F = 640, 480, 500.0
+K = np.array([[F, 0, W / 2 - 0.5], [0, F, H / 2 - 0.5], [0, 0, 1.0]])  # pixel-centre principal point
+
+
+def _rot(ax: float, ay: float, az: float) -> np.ndarray:
+    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def make_cameras(n: int, rng: np.random.Generator):
+    """Cameras above the plane Z=0 at height 5 looking down (+z), ~100 px per world unit."""
+    cams = []
+    for _ in range(n):
+        c = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), -5.0])
+        r = _rot(rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-np.pi, np.pi))
+        cams.append((r, c))
+    return cams
+
+
+def backproject(p: np.ndarray, cam) -> np.ndarray:
+    """Pixel-centre points (N,2) -> world points (N,3) on the plane Z=0."""
+    r, c = cam
+    rays = (np.linalg.inv(K) @ np.c_[p, np.ones(len(p))].T).T @ r  # R^T d, row form
+    lam = -c[2] / rays[:, 2]
+    return c + lam[:, None] * rays
+
+
+def project(x: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
+    r, c = cam
+    xc = (x - c) @ r.T
+    uv = (xc @ K.T)[:, :2] / xc[:, 2:3]
+    inside = (xc[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+    return uv, inside
+
+
+def render_matches(cams, rng, noise=0.4, outliers=0.05, grid_noise=0.0):
+    """SEM-like dense matches for every pair: image 0 on its 8-px grid, image 1 refined + noise."""
+    gx, gy = np.meshgrid(np.arange(W // 8) * 8 + 3.5, np.arange(H // 8) * 8 + 3.5)
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    raw = {}
+    for i, j in itertools.combinations(range(len(cams)), 2):
+        p0 = grid + rng.normal(0, grid_noise, grid.shape) if grid_noise else grid.copy()
+        p1, inside = project(backproject(p0, cams[i]), cams[j])
+        p0, p1 = p0[inside], p1[inside] + rng.normal(0, noise, (inside.sum(), 2))
+        s = rng.uniform(0.3, 1.0, len(p0))
+        bad = rng.random(len(p0)) < outliers
+        p1[bad] = rng.uniform([0, 0], [W - 1, H - 1], (bad.sum(), 2))
+        s[bad] = rng.uniform(0.2, 0.5, bad.sum())
+        raw[(f"im{i}.png", f"im{j}.png")] = (p0.astype(np.float32), p1.astype(np.float32), s.astype(np.float32))
+    return raw
+
+
+def evaluate_tracks(result, cams):
+    """Purity: share of tracks whose observations are one physical point (all within 6 px of the
+    track's median point, measured on the plane at ~100 px per unit); plus mean track length."""
+    stats = track_statistics({n: len(k) for n, k in result.keypoints.items()}, result.matches)
+    world = {n: backproject(result.keypoints[n].astype(np.float64), cams[int(n[2:-4])]) for n in result.keypoints}
+    obs_track = np.concatenate([stats["labels"][n] for n in sorted(world)])
+    obs_xyz = np.concatenate([world[n] for n in sorted(world)])
+    m = obs_track >= 0
+    obs_track, obs_xyz = obs_track[m], obs_xyz[m]
+    order = np.argsort(obs_track, kind="stable")
+    obs_track, obs_xyz = obs_track[order], obs_xyz[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(obs_track)) + 1, len(obs_track)]
+    pure = 0
+    for a, b in zip(starts[:-1], starts[1:]):
+        pts = obs_xyz[a:b]
+        spread = np.linalg.norm(pts - np.median(pts, axis=0), axis=1).max() * 100.0  # px
+        pure += spread < 6.0
+    return stats, pure / max(1, len(starts) - 1)
+
+
+def match_accuracy(result, cams, tol):
+    """Share of merged matches whose keypoint in image 1 lies within ``tol`` px of the true
+    projection of its keypoint in image 0 (geometric accuracy after snapping and voting)."""
+    good = total = 0
+    for (n0, n1), m in result.matches.items():
+        c0, c1 = cams[int(n0[2:-4])], cams[int(n1[2:-4])]
+        p0 = result.keypoints[n0][m[:, 0]].astype(np.float64)
+        p1 = result.keypoints[n1][m[:, 1]].astype(np.float64)
+        q, _ = project(backproject(p0, c0), c1)
+        good += int((np.linalg.norm(q - p1, axis=1) < tol).sum())
+        total += len(m)
+    return good / max(1, total)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(0)
+    cams = make_cameras(6, rng)
+    return cams, render_matches(cams, rng)
+
+
+def test_merge_recovers_true_tracks(scene):
+    cams, raw = scene
+    result = merge_matches(raw, TracksConfig(cell_size=4.0))
+    stats, purity = evaluate_tracks(result, cams)
+    # Naive import gives only length-2 tracks. Here a grid point of view i is matched only in the
+    # pairs (i, j > i), so the true star tracks average about 3 views; merging joins stars.
+    assert stats["mean_length"] >= 3.2, stats["histogram"]
+    assert sum(v for k, v in stats["histogram"].items() if k >= 4) >= 0.3 * stats["tracks"]
+    assert max(stats["histogram"]) <= 6  # at most one observation per view
+    assert purity >= 0.93, purity
+    assert stats["conflicting"] == 0
+    # merged positions stay geometrically accurate (outliers are 5% of the raw matches)
+    assert match_accuracy(result, cams, tol=4.0) >= 0.95
+
+
+def test_without_consistency_tracks_chain_into_impure_components(scene):
+    """Plain union-find over quantised matches chains neighbouring cells into giant tracks; the
+    consistency step is what keeps tracks pure."""
+    cams, raw = scene
+    result = merge_matches(raw, TracksConfig(cell_size=4.0, consistent=False))
+    stats, purity = evaluate_tracks(result, cams)
+    assert stats["conflicting"] > 0.2 * stats["tracks"]
+    assert max(stats["histogram"]) > 100
+    assert purity < 0.93
+
+
+def test_merge_is_one_to_one_and_in_range(scene):
+    _, raw = scene
+    result = merge_matches(raw, TracksConfig())
+    for (n0, n1), m in result.matches.items():
+        assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)
+        assert m.min() >= 0
+        assert m[:, 0].max() < len(result.keypoints[n0]) and m[:, 1].max() < len(result.keypoints[n1])
+        assert result.match_scores[(n0, n1)].shape == (len(m),)
+    for n, kp in result.keypoints.items():
+        assert kp.dtype == np.float32 and kp.shape[1] == 2
+        assert result.scores[n].shape == (len(kp),) and (result.scores[n] > 0).all()
+
+
+def test_naive_merge_fragments_tracks():
+    """The same checks fail for a merge that does not share keypoints (here: cells far below the
+    noise, with noise on both sides as for a matcher that refines both points), so the thresholds
+    above measure the merge itself."""
+    rng = np.random.default_rng(1)
+    cams = make_cameras(6, rng)
+    raw = render_matches(cams, rng, grid_noise=0.4)
+    naive = merge_matches(raw, TracksConfig(cell_size=1e-3, max_keypoints=0))
+    stats, _ = evaluate_tracks(naive, cams)
+    assert stats["mean_length"] < 2.2
+    merged = merge_matches(raw, TracksConfig(cell_size=4.0))
+    stats2, purity2 = evaluate_tracks(merged, cams)
+    assert stats2["mean_length"] >= 3.0 and purity2 >= 0.9
+
+
+def test_cap_keeps_best_and_reassigns(scene):
+    cams, raw = scene
+    full = merge_matches(raw, TracksConfig(cell_size=2.0, max_keypoints=0))
+    cap = 6000  # about half of the busiest images' keypoints
+    capped = merge_matches(raw, TracksConfig(cell_size=2.0, max_keypoints=cap, max_error=4.0))
+    assert max(len(k) for k in full.keypoints.values()) > cap
+    assert all(len(k) <= cap for k in capped.keypoints.values())
+    assert capped.stats["keypoints_reassigned"] > 0
+    # re-assignment within 4 px keeps most matches, and they stay accurate
+    assert capped.stats["matches"] >= 0.55 * full.stats["matches"]
+    assert match_accuracy(capped, cams, tol=4.0) >= 0.95
+    assert evaluate_tracks(capped, cams)[0]["mean_length"] >= 3.0
+
+
+def test_best_position_mode(scene):
+    cams, raw = scene
+    result = merge_matches(raw, TracksConfig(position="best"))
+    stats, purity = evaluate_tracks(result, cams)
+    assert stats["mean_length"] >= 3.0 and purity >= 0.85
+
+
+def _greedy_reference(i0, i1, s):
+    used0, used1, keep = set(), set(), []
+    for k in np.argsort(-s, kind="stable"):
+        if i0[k] not in used0 and i1[k] not in used1:
+            keep.append(k)
+            used0.add(i0[k])
+            used1.add(i1[k])
+    return np.sort(np.array(keep, dtype=np.int64))
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_one_to_one_equals_greedy(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 300))
+    i0 = rng.integers(0, max(1, n // 3), n)
+    i1 = rng.integers(0, max(1, n // 2), n)
+    s = rng.random(n).round(2)  # ties too
+    np.testing.assert_array_equal(_one_to_one(i0, i1, s), _greedy_reference(i0, i1, s))
+
+
+def test_track_statistics_union_find():
+    # image a kp0 - b kp1 - c kp0 ; a kp1 - b kp0 ; conflicting: c kp1 - a kp0 via d
+    matches = {
+        ("a", "b"): np.array([[0, 1], [1, 0]]),
+        ("b", "c"): np.array([[1, 0]]),
+        ("c", "d"): np.array([[0, 0]]),
+        ("a", "d"): np.array([[2, 0]]),
+    }
+    st = track_statistics({"a": 3, "b": 2, "c": 1, "d": 1}, matches)
+    assert st["tracks"] == 2
+    assert st["histogram"] == {2: 1, 5: 1}
+    assert st["conflicting"] == 1  # a0 and a2 in one track
+    assert st["labels"]["a"][0] == st["labels"]["d"][0] == st["labels"]["a"][2]
