@@ -509,27 +509,23 @@ def run_tracks(
         raw[(n0, n1)] = h5io.read_raw_matches(matches_path, n0, n1)
     result = merge_matches(raw, conf)
     stats = track_statistics({n: len(k) for n, k in result.keypoints.items()}, result.matches)
-    attrs = {"tracks_config": json.dumps(to_dict(conf), sort_keys=True), "tracks_hash": key}
+    attrs = {"config": conf, "tracks_hash": key, "source": str(matches_path)}
     tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
     tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
     for p in (tmp_f, tmp_m):
         p.unlink(missing_ok=True)
-    for n in sorted(result.keypoints):
-        h5io.write_features(tmp_f, n, result.keypoints[n], result.scores[n], attrs)
-    for (n0, n1), m in result.matches.items():
-        m0 = np.full(len(result.keypoints[n0]), -1, dtype=np.int32)
-        s0 = np.zeros(len(result.keypoints[n0]), dtype=np.float32)
-        m0[m[:, 0]] = m[:, 1]
-        s0[m[:, 0]] = result.match_scores[(n0, n1)]
-        h5io.write_matches(tmp_m, n0, n1, m0, s0)
-    if not tmp_f.exists():  # no image at all: still produce valid (empty) files
-        import h5py
-
-        h5py.File(tmp_f, "w").close()
-    if not tmp_m.exists():
-        import h5py
-
-        h5py.File(tmp_m, "w").close()
+    with h5io.open_h5(tmp_f, "a") as f:
+        f.attrs["config"] = json.dumps(to_dict(conf), sort_keys=True)
+        for n in sorted(result.keypoints):
+            h5io.write_features(f, n, result.keypoints[n], result.scores[n], attrs)
+    with h5io.open_h5(tmp_m, "a") as f:
+        f.attrs["config"] = json.dumps(to_dict(conf), sort_keys=True)
+        for (n0, n1), m in result.matches.items():
+            m0 = np.full(len(result.keypoints[n0]), -1, dtype=np.int32)
+            s0 = np.zeros(len(result.keypoints[n0]), dtype=np.float32)
+            m0[m[:, 0]] = m[:, 1]
+            s0[m[:, 0]] = result.match_scores[(n0, n1)]
+            h5io.write_matches(f, n0, n1, m0, s0, attrs)
     tmp_f.replace(features_h5)
     tmp_m.replace(matches_h5)
     elapsed = time.time() - t0

@@ -220,3 +220,52 @@ def test_track_statistics_union_find():
     assert st["histogram"] == {2: 1, 5: 1}
     assert st["conflicting"] == 1  # a0 and a2 in one track
     assert st["labels"]["a"][0] == st["labels"]["d"][0] == st["labels"]["a"][2]
+
+
+def test_run_tracks_files_cache_and_cli(scene, tmp_path, capsys):
+    """run_tracks writes hloc-layout files equal to the in-memory merge, reuses them when nothing
+    changed, recomputes when the configuration changes, and the CLI prints the histogram."""
+    import argparse
+    import json
+
+    from sem_sfm import h5io, tracks
+
+    cams, raw = scene
+    raw_path = tmp_path / "matches_raw.h5"
+    for (n0, n1), (k0, k1, s) in raw.items():
+        h5io.write_raw_matches(raw_path, n0, n1, k0, k1, s, {"config": {"matcher": "test"}})
+    out = tmp_path / "out"
+    conf = TracksConfig()
+    tracks.run_tracks(raw_path, out, conf)
+    ref = merge_matches({p: h5io.read_raw_matches(raw_path, *p) for p in h5io.list_raw_pairs(raw_path)}, conf)
+    assert sorted(h5io.list_features(out / "features.h5")) == sorted(ref.keypoints)
+    for n, kp in ref.keypoints.items():
+        k, s = h5io.read_features(out / "features.h5", n)
+        np.testing.assert_array_equal(k, kp)
+        np.testing.assert_allclose(s, ref.scores[n])
+    for (n0, n1), m in ref.matches.items():
+        got, _ = h5io.read_match_indices(out / "matches.h5", n0, n1)
+        np.testing.assert_array_equal(got[np.argsort(got[:, 0])], m[np.argsort(m[:, 0])])
+    info = json.loads((out / "tracks.json").read_text())
+    assert info["config"]["cell_size"] == conf.cell_size and info["tracks"]["mean_length"] >= 3.2
+    mtime = (out / "features.h5").stat().st_mtime_ns
+    tracks.run_tracks(raw_path, out, conf)  # cached
+    assert (out / "features.h5").stat().st_mtime_ns == mtime
+    tracks.run_tracks(raw_path, out, TracksConfig(cell_size=8.0))  # changed config -> recomputed
+    assert json.loads((out / "tracks.json").read_text())["config"]["cell_size"] == 8.0
+    assert h5io.read_attrs(out / "features.h5")["config"]["cell_size"] == 8.0
+
+    parser = argparse.ArgumentParser()
+    tracks.add_cli(parser.add_subparsers())
+    args = parser.parse_args(["tracks", "--matches_path", str(raw_path), "--output_path", str(tmp_path / "o2")])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    assert "mean length" in printed and "track length | count" in printed
+
+
+def test_run_tracks_missing_file(tmp_path):
+    from sem_sfm.errors import SemSfmError
+    from sem_sfm.tracks import run_tracks
+
+    with pytest.raises(SemSfmError, match="does not exist"):
+        run_tracks(tmp_path / "nope.h5", tmp_path / "out")
