@@ -11,8 +11,11 @@ Algorithm (quantise and vote, then clean up), per image:
 
 1. **Quantise.** Every match endpoint that falls in image ``I`` (from every pair that contains
    ``I``, on either side) is snapped to a square cell of ``cell_size`` pixels. One cell = one
-   keypoint. Cells are aligned to pixel corners: cell ``(cx, cy)`` covers
-   ``[cx*c - 0.5, (cx+1)*c - 0.5) x [cy*c - 0.5, (cy+1)*c - 0.5)`` in pixel-centre coordinates.
+   keypoint. Cells are centred on multiples of the cell size: cell ``(cx, cy)`` covers
+   ``[(cx-1/2)c, (cx+1/2)c) x [(cy-1/2)c, (cy+1/2)c)`` in pixel-centre coordinates, so that
+   SEM's image-0 points (coarse cell centres at pixel ``8k``, when the image is matched at its
+   own size) sit in the middle of their cells and the refined points near them fall into the same
+   cell.
 2. **Vote the sub-pixel position.** The keypoint's position is the score-weighted mean of the
    endpoints in its cell (``position="weighted"``), or the position of the best-scored endpoint
    (``position="best"``). Positions are never rounded to the cell centre.
@@ -144,7 +147,7 @@ def _quantise(xy: np.ndarray, s: np.ndarray, conf: TracksConfig) -> tuple[np.nda
     Returns ``positions (N,2) float64``, ``votes (N,) float64`` (summed scores) and
     ``inverse (M,) int64`` (keypoint index of every endpoint).
     """
-    cells = np.floor((xy.astype(np.float64) + 0.5) / conf.cell_size).astype(np.int64)
+    cells = np.floor(xy.astype(np.float64) / conf.cell_size + 0.5).astype(np.int64)
     off, mul = 1 << 24, 1 << 25
     key = (cells[:, 0] + off) * mul + (cells[:, 1] + off)
     uniq, inv = np.unique(key, return_inverse=True)

@@ -56,7 +56,7 @@ def project(x: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
 
 def render_matches(cams, rng, noise=0.4, outliers=0.05, grid_noise=0.0):
     """SEM-like dense matches for every pair: image 0 on its 8-px grid, image 1 refined + noise."""
-    gx, gy = np.meshgrid(np.arange(W // 8) * 8 + 3.5, np.arange(H // 8) * 8 + 3.5)
+    gx, gy = np.meshgrid(np.arange(W // 8) * 8.0, np.arange(H // 8) * 8.0)  # SEM: cell centres at 8k
     grid = np.stack([gx.ravel(), gy.ravel()], 1)
     raw = {}
     for i, j in itertools.combinations(range(len(cams)), 2):
