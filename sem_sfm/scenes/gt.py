@@ -1,0 +1,218 @@
+"""Ground truth: occlusion-aware correspondences, and scenes on disk (COLMAP text model + depth maps).
+
+Layout of a written scene (``write_scene``)::
+
+    <scene>/images/<name>.png        renders, 8-bit RGB
+    <scene>/gt/colmap_text/          cameras.txt (PINHOLE), images.txt, points3D.txt (empty);
+                                     read with pycolmap.Reconstruction(path)
+    <scene>/gt/depth/<stem>.png      z-depth, uint16 millimetres (0 = no surface)
+    <scene>/gt/scene.json            how it was made (generator, seed, sizes, depth unit)
+
+COLMAP's pixel origin is the pixel corner, so the written principal points are the renderer's
+(pixel-centre) ones plus 0.5; :func:`read_scene_gt` subtracts it again.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SemSfmError
+
+DEPTH_UNIT_M = 0.001  # one unit of the uint16 depth PNGs, in metres
+
+
+def _sample_inverse_depth(depth: np.ndarray, pts: np.ndarray, rel_tol: float):
+    """Depth at sub-pixel points ``pts (N, 2)`` (pixel-centre coordinates) by bilinear interpolation of
+    inverse depth (exact on planes). Where the contributing neighbours disagree by more than
+    ``rel_tol`` (a depth edge) the nearest pixel's depth is used. Returns ``(N,)`` depth, 0 = none."""
+    H, W = depth.shape
+    x, y = pts[:, 0], pts[:, 1]
+    inside = (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5) & np.isfinite(x) & np.isfinite(y)
+    xc = np.clip(np.where(inside, x, 0), 0, W - 1)
+    yc = np.clip(np.where(inside, y, 0), 0, H - 1)
+    x0 = np.minimum(np.floor(xc).astype(np.int64), W - 2 if W > 1 else 0)
+    y0 = np.minimum(np.floor(yc).astype(np.int64), H - 2 if H > 1 else 0)
+    x1 = np.minimum(x0 + 1, W - 1)
+    y1 = np.minimum(y0 + 1, H - 1)
+    fx = xc - x0
+    fy = yc - y0
+    d = np.stack([depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]], 1).astype(np.float64)
+    wgt = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    used = wgt > 1e-9
+    inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
+    valid_all = np.all((d > 0) | ~used, axis=1)
+    big = np.where(used, inv, -np.inf).max(1)
+    small = np.where(used, np.where(d > 0, inv, 0.0), np.inf).min(1)
+    smooth = valid_all & (big <= small * (1.0 + rel_tol))
+    inv_interp = (wgt * inv).sum(1)
+    nn = depth[np.rint(yc).astype(np.int64), np.rint(xc).astype(np.int64)].astype(np.float64)
+    z = np.where(smooth, 1.0 / np.where(smooth, inv_interp, 1.0), nn)
+    return np.where(inside, z, 0.0)
+
+
+def correspond(points0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+               T_0to1: np.ndarray, rel_tol: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Where points of view 0 appear in view 1, occlusion aware.
+
+    Unproject ``points0`` with ``depth0`` (bilinear in inverse depth, exact on planes), transform with
+    ``T_0to1`` (cam1_from_cam0: ``X1 = R X0 + t``), project with ``K1``; a point is valid when it has
+    depth in view 0, lands inside view 1 in front of the camera, and view 1's depth there agrees
+    with the transformed depth within ``rel_tol`` (relative). Otherwise it is occluded or out of view.
+
+    Args:
+        points0: ``(N, 2)`` pixel-centre coordinates in view 0.
+        depth0, depth1: ``(H0, W0)``, ``(H1, W1)`` z-depth, 0 = no surface.
+        K0, K1: ``(3, 3)`` intrinsics (pixel-centre convention). T_0to1: ``(4, 4)`` or ``(3, 4)``.
+    Returns:
+        ``points1 (N, 2)`` float64 (NaN where invalid) and ``valid (N,)`` bool.
+    """
+    pts = np.asarray(points0, np.float64).reshape(-1, 2)
+    T = np.asarray(T_0to1, np.float64)
+    z0 = _sample_inverse_depth(np.asarray(depth0), pts, rel_tol)
+    has = z0 > 0
+    ray = np.linalg.solve(np.asarray(K0, np.float64), np.concatenate([pts, np.ones((len(pts), 1))], 1).T).T
+    X0 = ray * z0[:, None]
+    X1 = X0 @ T[:3, :3].T + T[:3, 3]
+    z1 = X1[:, 2]
+    front = has & (z1 > 1e-6)
+    proj = X1 @ np.asarray(K1, np.float64).T
+    p1 = proj[:, :2] / np.where(front, proj[:, 2], 1.0)[:, None]
+    d1 = _sample_inverse_depth(np.asarray(depth1), np.where(front[:, None], p1, -1e9), rel_tol)
+    valid = front & (d1 > 0) & (np.abs(d1 - z1) <= rel_tol * d1)
+    p1 = np.where(valid[:, None], p1, np.nan)
+    return p1, valid
+
+
+def dense_correspondence(depth0, depth1, K0, K1, T_0to1, step: int = 1, rel_tol: float = 0.01):
+    """:func:`correspond` for every ``step``-th pixel of view 0: ``(points0 (N,2), points1 (N,2), valid (N,))``."""
+    H, W = depth0.shape
+    ys, xs = np.mgrid[0:H:step, 0:W:step]
+    p0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    p1, valid = correspond(p0, depth0, depth1, K0, K1, T_0to1, rel_tol)
+    return p0, p1, valid
+
+
+def relative_pose(cam_from_world0: np.ndarray, cam_from_world1: np.ndarray) -> np.ndarray:
+    """``T_0to1 = cam1_from_world @ world_from_cam0`` (4, 4)."""
+    A = np.eye(4)
+    B = np.eye(4)
+    A[:3] = np.asarray(cam_from_world0)[:3]
+    B[:3] = np.asarray(cam_from_world1)[:3]
+    return B @ np.linalg.inv(A)
+
+
+# ----------------------------------------------------------------------------- on disk
+
+
+def _rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, np.float64)
+    tr = np.trace(R)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif R[1, 1] > R[2, 2]:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def write_colmap_text(output_path: str | Path, views: list[dict], shared_camera: bool = True) -> Path:
+    """Write a COLMAP text model (no points) of ``views`` (each ``name``, ``K`` (pixel-centre), ``size`` (W, H),
+    ``cam_from_world``). Cameras are PINHOLE; identical intrinsics share one camera if ``shared_camera``."""
+    out = Path(output_path)
+    out.mkdir(parents=True, exist_ok=True)
+    cams: list[tuple] = []
+    cam_ids = []
+    for v in views:
+        K = np.asarray(v["K"], np.float64)
+        W, H = v["size"]
+        key = (int(W), int(H), K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)
+        if shared_camera and key in cams:
+            cam_ids.append(cams.index(key) + 1)
+        else:
+            cams.append(key)
+            cam_ids.append(len(cams))
+    lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+             f"# Number of cameras: {len(cams)}"]
+    for i, (W, H, fx, fy, cx, cy) in enumerate(cams, 1):
+        lines.append(f"{i} PINHOLE {W} {H} {fx:.12g} {fy:.12g} {cx:.12g} {cy:.12g}")
+    (out / "cameras.txt").write_text("\n".join(lines) + "\n")
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+             "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(views)}, mean observations per image: 0"]
+    for i, (v, c) in enumerate(zip(views, cam_ids), 1):
+        T = np.asarray(v["cam_from_world"], np.float64)
+        q = _rot_to_quat(T[:3, :3])
+        t = T[:3, 3]
+        vals = " ".join(f"{x:.15g}" for x in (*q, *t))
+        lines.append(f"{i} {vals} {c} {v['name']}")
+        lines.append("")
+    (out / "images.txt").write_text("\n".join(lines) + "\n")
+    (out / "points3D.txt").write_text("# 3D point list with one line of data per point:\n"
+                                      "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+                                      "# Number of points: 0, mean track length: 0\n")
+    return out
+
+
+def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
+    """z-depth (metres, 0 = none) -> uint16 PNG in units of :data:`DEPTH_UNIT_M` (clipped at 65.535 m)."""
+    import cv2
+
+    q = np.clip(np.rint(np.asarray(depth, np.float64) / DEPTH_UNIT_M), 0, 65535).astype(np.uint16)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), q, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise SemSfmError(f"cannot write depth map {path}")
+
+
+def read_depth_png(path: str | Path) -> np.ndarray:
+    """uint16 depth PNG -> ``(H, W)`` float32 metres (0 = no surface)."""
+    import cv2
+
+    q = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+    if q is None or q.dtype != np.uint16:
+        raise SemSfmError(f"cannot read depth map {path}: missing or not a 16-bit PNG")
+    return q.astype(np.float32) * np.float32(DEPTH_UNIT_M)
+
+
+def write_image_png(path: str | Path, image: np.ndarray) -> None:
+    import cv2
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise SemSfmError(f"cannot write image {path}")
+
+
+def read_scene_gt(scene_path: str | Path, load_depth: bool = True) -> dict[str, dict]:
+    """Ground truth of a written scene: ``{name: {"K" (3,3) pixel-centre, "cam_from_world" (4,4),
+    "size" (W, H), "depth" (H, W) float32 or None}}``, read through pycolmap."""
+    import pycolmap
+
+    root = Path(scene_path)
+    model_path = root / "gt" / "colmap_text"
+    if not (model_path / "images.txt").is_file():
+        raise SemSfmError(f"{root} is not a rendered scene: {model_path}/images.txt is missing")
+    rec = pycolmap.Reconstruction(str(model_path))
+    out = {}
+    for img in rec.images.values():
+        cam = rec.cameras[img.camera_id]
+        K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        T = np.eye(4)
+        T[:3] = np.asarray(img.cam_from_world().matrix())
+        depth = None
+        if load_depth:
+            depth = read_depth_png(root / "gt" / "depth" / (Path(img.name).stem + ".png"))
+        out[img.name] = {"K": K, "cam_from_world": T, "size": (cam.width, cam.height), "depth": depth}
+    return dict(sorted(out.items()))
