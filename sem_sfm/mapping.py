@@ -1,0 +1,529 @@
+"""Geometric verification and mapping of a COLMAP database (pycolmap 4.2).
+
+Two stages, each a function over paths with a thin CLI:
+
+- :func:`verify` runs COLMAP's two-view geometric verification (RANSAC on E / F / H) on the
+  matched pairs of a database, all of them or those of a pairs file, and writes the inlier
+  matches (``two_view_geometries``) into the database. Pairs already verified are kept (so an
+  interrupted run resumes); a different configuration than the one recorded re-verifies all.
+  The configuration is recorded in ``<database>.verify.json`` beside the database.
+- :func:`run_mapping` reconstructs with pycolmap's incremental mapper (``mapper="incremental"``)
+  or GLOMAP's global mapper (``mapper="global"``). Every model is kept under
+  ``output_path/models/<i>`` (binary); the largest (most registered images, then most points)
+  is copied to ``output_path/sparse/0`` in binary AND text. ``config.json`` (configuration,
+  inputs, a summary of the models) and ``timings.json`` (seconds per stage) are written in
+  ``output_path``. A finished output with the same configuration and unchanged database is
+  returned as is; any other non-empty output is refused unless ``overwrite``.
+
+CLI: ``sem-sfm verify --database_path DB [--pairs_path P]`` and
+``sem-sfm map --database_path DB --image_path DIR --output_path OUT [--mapper global]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+from .config import Presets, config_hash, from_dict, to_dict, write_config_json
+from .errors import NothingReconstructed, SemSfmError
+
+logger = logging.getLogger(__name__)
+
+MAPPERS = ("incremental", "global")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Two-view geometric verification (COLMAP's ``TwoViewGeometryOptions``, 4.2 defaults)."""
+
+    min_num_inliers: int = 15  # a pair with fewer RANSAC inliers is not verified
+    max_error: float = 4.0  # RANSAC inlier threshold, pixels (epipolar / homography error)
+    confidence: float = 0.999  # RANSAC confidence that stops the sampling
+    min_inlier_ratio: float = 0.25  # RANSAC: the lowest inlier ratio sampling is sized for
+    max_num_trials: int = 10000  # RANSAC: at most this many samples per model
+    min_num_trials: int = 100  # RANSAC: at least this many samples per model
+    min_E_F_inlier_ratio: float = 0.95  # E inliers / F inliers above this: calibrated pair
+    max_H_inlier_ratio: float = 0.8  # H inliers / E (or F) inliers above this: planar/panoramic
+    detect_watermark: bool = True  # reject pairs whose inliers form a translation near the border
+    multiple_models: bool = False  # estimate several geometries per pair (e.g. moving objects)
+    random_seed: int = -1  # RANSAC seed; -1 = random (non-deterministic)
+    num_threads: int = -1  # worker threads; -1 = all cores
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Sparse mapping with pycolmap: incremental (COLMAP) or global (GLOMAP)."""
+
+    mapper: str = "incremental"  # incremental | global
+    min_num_matches: int = 15  # pairs with fewer verified inliers are ignored by the mapper
+    multiple_models: bool = True  # start a new model when registration stops (keeps them all)
+    min_model_size: int = 10  # incremental: once one model exists, smaller further models are dropped
+    global_min_model_size: int = 3  # global: every model with fewer images is dropped (GLOMAP's 3)
+    num_threads: int = -1  # worker threads; -1 = all cores
+    random_seed: int = -1  # mapper seed; -1 = random (non-deterministic)
+    extract_colors: bool = True  # incremental: colour 3D points from the images in image_path
+    init_min_num_inliers: int = 100  # incremental: inliers the initial pair needs
+    init_min_tri_angle: float = 16.0  # incremental: triangulation angle of the initial pair (deg)
+    abs_pose_min_num_inliers: int = 30  # incremental: 2D-3D inliers to register a new image
+    abs_pose_max_error: float = 12.0  # incremental: absolute pose RANSAC threshold (pixels)
+    filter_max_reproj_error: float = 4.0  # incremental: drop observations above this (pixels)
+    ba_refine_focal_length: bool = True  # bundle adjustment refines focal lengths
+    ba_refine_principal_point: bool = False  # bundle adjustment refines principal points
+    ba_refine_extra_params: bool = True  # bundle adjustment refines distortion parameters
+    max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
+
+
+MAP_PRESETS = Presets(
+    MapConfig,
+    {
+        "default": {},  # COLMAP's incremental mapper with its defaults
+        "global": {"mapper": "global"},  # GLOMAP global SfM
+        "small": {"min_model_size": 3, "init_min_num_inliers": 50},  # scenes of a few images
+    },
+)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+@contextmanager
+def open_database(database_path: str | Path) -> Iterator[Any]:
+    """Open an EXISTING COLMAP database (pycolmap would silently create a missing one)."""
+    import pycolmap
+
+    path = Path(database_path)
+    if not path.exists():
+        raise SemSfmError(f"database {path} does not exist")
+    if not path.is_file():
+        raise SemSfmError(f"database path {path} is not a file")
+    try:
+        db = pycolmap.Database.open(str(path))
+        db.num_images()  # fails here on a file that is not a COLMAP database
+    except Exception as e:
+        msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise SemSfmError(f"cannot open COLMAP database {path}: {msg}") from None
+    try:
+        yield db
+    finally:
+        db.close()
+
+
+def database_fingerprint(path: str | Path) -> str:
+    """Hash of what mapping reads from a COLMAP database: images, cameras, keypoint counts and
+    the verified inlier matches. (The file's mtime is useless: opening it with pycolmap writes.)
+    """
+    import hashlib
+    import sqlite3
+
+    path = Path(path)
+    h = hashlib.sha1()
+    try:
+        con = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+        try:
+            for sql in (
+                "SELECT image_id, name, camera_id FROM images ORDER BY image_id",
+                "SELECT * FROM cameras ORDER BY camera_id",
+                "SELECT image_id, rows FROM keypoints ORDER BY image_id",
+                "SELECT pair_id, rows, config, data FROM two_view_geometries ORDER BY pair_id",
+            ):
+                for row in con.execute(sql):
+                    for v in row:
+                        h.update(v if isinstance(v, bytes) else repr(v).encode())
+                h.update(b"|")
+        finally:
+            con.close()
+    except sqlite3.Error as e:
+        raise SemSfmError(f"cannot read COLMAP database {path}: {e}") from None
+    return h.hexdigest()[:16]
+
+
+def two_view_geometry_options(conf: VerifyConfig):
+    """``pycolmap.TwoViewGeometryOptions`` of a :class:`VerifyConfig`."""
+    import pycolmap
+
+    o = pycolmap.TwoViewGeometryOptions()
+    o.min_num_inliers = conf.min_num_inliers
+    o.min_E_F_inlier_ratio = conf.min_E_F_inlier_ratio
+    o.max_H_inlier_ratio = conf.max_H_inlier_ratio
+    o.detect_watermark = conf.detect_watermark
+    o.multiple_models = conf.multiple_models
+    o.ransac.max_error = conf.max_error
+    o.ransac.confidence = conf.confidence
+    o.ransac.min_inlier_ratio = conf.min_inlier_ratio
+    o.ransac.max_num_trials = conf.max_num_trials
+    o.ransac.min_num_trials = conf.min_num_trials
+    o.ransac.random_seed = conf.random_seed
+    return o
+
+
+def verify_record_path(database_path: str | Path) -> Path:
+    """Where :func:`verify` records its configuration: ``<database>.verify.json``."""
+    p = Path(database_path)
+    return p.with_name(p.name + ".verify.json")
+
+
+def _write_pycolmap_pairs(pairs: list[tuple[str, str]], path: Path) -> None:
+    lines = []
+    for a, b in pairs:
+        for n in (a, b):
+            if any(c.isspace() for c in n):
+                raise SemSfmError(f"image name {n!r} contains white space, which COLMAP's pairs "
+                                  f"files cannot hold")
+        lines.append(f"{a} {b}\n")
+    path.write_text("".join(lines), encoding="utf-8")
+
+
+# ----------------------------------------------------------------------------- verify
+
+
+def verify(database_path: str | Path, pairs_path: str | Path | None = None,
+           conf: VerifyConfig | None = None, overwrite: bool = False) -> Path:
+    """Geometrically verify the matches of ``database_path``; returns the database path.
+
+    Without ``pairs_path`` every matched pair is verified; with it only the pairs listed there
+    (``name0 name1`` per line; names must be images of the database). Pairs that already have
+    a two-view geometry are kept unless ``overwrite`` or the configuration differs from the
+    one recorded by a previous run (then every pair is re-verified).
+    """
+    import pycolmap
+
+    from .pairs import read_pairs
+
+    conf = conf or VerifyConfig()
+    database_path = Path(database_path)
+    record = verify_record_path(database_path)
+    with open_database(database_path) as db:
+        names = {im.name for im in db.read_all_images()}
+        if not names:
+            raise SemSfmError(f"database {database_path} holds no images")
+        num_matched = db.num_matched_image_pairs()
+        num_verified = db.num_verified_image_pairs()
+        if num_matched == 0:
+            raise SemSfmError(f"database {database_path} holds no matches to verify "
+                              f"(import or match features first)")
+        previous = None
+        if record.is_file():
+            try:
+                previous = json.loads(record.read_text()).get("config")
+            except (OSError, ValueError):
+                previous = None
+        if num_verified and (overwrite or (previous is not None and previous != to_dict(conf))):
+            logger.info("re-verifying: clearing %d two-view geometries of %s", num_verified,
+                        database_path)
+            db.clear_two_view_geometries()
+        elif num_verified:
+            logger.info("%d pairs already verified in %s: kept", num_verified, database_path)
+    pairs = None
+    if pairs_path is not None:
+        pairs = read_pairs(pairs_path, names)
+        if not pairs:
+            raise SemSfmError(f"pairs file {pairs_path} lists no pairs")
+    t0 = time.perf_counter()
+    logger.info("verifying %s pairs of %s", len(pairs) if pairs is not None else num_matched,
+                database_path)
+    opts = two_view_geometry_options(conf)
+    if pairs is None:
+        vopts = pycolmap.GeometricVerifierOptions()
+        vopts.num_threads = conf.num_threads
+        pycolmap.geometric_verification(str(database_path), verifier_options=vopts,
+                                        two_view_geometry_options=opts)
+    else:
+        with tempfile.TemporaryDirectory(prefix="sem_sfm_verify_") as tmp:
+            plist = Path(tmp) / "pairs.txt"
+            _write_pycolmap_pairs(pairs, plist)
+            pycolmap.verify_matches(str(database_path), str(plist), opts)
+    seconds = time.perf_counter() - t0
+    with open_database(database_path) as db:
+        n_ok = sum(1 for g in db.read_two_view_geometries()[1]
+                   if g.inlier_matches.shape[0] >= conf.min_num_inliers)
+        n_total = db.num_verified_image_pairs()
+    logger.info("verification: %d of %d pairs with >= %d inliers (%.1f s)", n_ok, n_total,
+                conf.min_num_inliers, seconds)
+    write_config_json(record, conf, stage="verify", database_path=str(database_path),
+                      pairs_path=str(pairs_path) if pairs_path else None,
+                      num_pairs_verified=n_ok, num_pairs_checked=n_total,
+                      seconds=round(seconds, 3))
+    return database_path
+
+
+# ----------------------------------------------------------------------------- mapping
+
+
+def _incremental_options(conf: MapConfig, image_path: Path):
+    import pycolmap
+
+    o = pycolmap.IncrementalPipelineOptions()
+    o.min_num_matches = conf.min_num_matches
+    o.multiple_models = conf.multiple_models
+    o.min_model_size = conf.min_model_size
+    o.num_threads = conf.num_threads
+    o.random_seed = conf.random_seed
+    o.extract_colors = conf.extract_colors
+    o.ba_refine_focal_length = conf.ba_refine_focal_length
+    o.ba_refine_principal_point = conf.ba_refine_principal_point
+    o.ba_refine_extra_params = conf.ba_refine_extra_params
+    o.max_runtime_seconds = conf.max_runtime_seconds
+    o.image_path = str(image_path)
+    o.mapper.init_min_num_inliers = conf.init_min_num_inliers
+    o.mapper.init_min_tri_angle = conf.init_min_tri_angle
+    o.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_num_inliers
+    o.mapper.abs_pose_max_error = conf.abs_pose_max_error
+    o.mapper.filter_max_reproj_error = conf.filter_max_reproj_error
+    return o
+
+
+def _global_options(conf: MapConfig, image_path: Path):
+    import pycolmap
+
+    o = pycolmap.GlobalPipelineOptions()
+    o.min_num_matches = conf.min_num_matches
+    o.multiple_models = conf.multiple_models
+    o.min_model_size = conf.global_min_model_size
+    o.num_threads = conf.num_threads
+    o.random_seed = conf.random_seed
+    o.image_path = str(image_path)
+    ba = o.mapper.bundle_adjustment
+    ba.refine_focal_length = conf.ba_refine_focal_length
+    ba.refine_principal_point = conf.ba_refine_principal_point
+    ba.refine_extra_params = conf.ba_refine_extra_params
+    return o
+
+
+def _check_map_config(conf: MapConfig) -> None:
+    if conf.mapper not in MAPPERS:
+        raise SemSfmError(f"unknown mapper {conf.mapper!r} (known: {', '.join(MAPPERS)})")
+    if conf.min_model_size < 1 or conf.global_min_model_size < 1:
+        raise SemSfmError(f"min_model_size must be at least 1, got {conf.min_model_size}, "
+                          f"{conf.global_min_model_size}")
+
+
+def _map(database_path: Path, image_path: Path, output_path: Path,
+         conf: MapConfig) -> tuple[Path, dict[str, Any], dict[str, float]]:
+    """Map into ``output_path/models`` and copy the largest to ``sparse/0`` (no checks, no record).
+
+    Returns ``(sparse/0 path, summary, timings)``.
+    """
+    import pycolmap
+    from tqdm import tqdm
+
+    with open_database(database_path) as db:
+        num_images = db.num_images()
+        num_verified = db.num_verified_image_pairs()
+    if num_images == 0:
+        raise SemSfmError(f"database {database_path} holds no images")
+    if num_verified == 0:
+        raise SemSfmError(f"database {database_path} has no verified pairs: run "
+                          f"'sem-sfm verify --database_path {database_path}' first")
+    models_dir = output_path / "models"
+    sparse_dir = output_path / "sparse"
+    for d in (models_dir, sparse_dir):
+        if d.exists():
+            shutil.rmtree(d)
+    models_dir.mkdir(parents=True)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    logger.info("%s mapping of %d images from %s", conf.mapper, num_images, database_path)
+    if conf.mapper == "incremental":
+        with tqdm(total=num_images, desc="mapping (registration steps)", unit="img") as bar:
+            recs = pycolmap.incremental_mapping(
+                str(database_path), str(image_path), str(models_dir),
+                _incremental_options(conf, image_path),
+                next_image_callback=lambda: bar.update(1),
+            )
+    else:
+        recs = pycolmap.global_mapping(str(database_path), str(image_path), str(models_dir),
+                                       _global_options(conf, image_path))
+    timings["mapping"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    models = []
+    for idx, rec in sorted(recs.items()):
+        d = models_dir / str(idx)
+        if not (d / "images.bin").is_file():  # pycolmap wrote it; write again if it did not
+            d.mkdir(parents=True, exist_ok=True)
+            rec.write_binary(str(d))
+        models.append({"index": int(idx), "num_reg_images": int(rec.num_reg_images()),
+                       "num_points3D": int(rec.num_points3D())})
+    if not models:
+        raise NothingReconstructed(
+            f"no model could be reconstructed from {database_path} ({num_images} images, "
+            f"{num_verified} verified pairs)")
+    best = max(models, key=lambda m: (m["num_reg_images"], m["num_points3D"]))
+    rec = recs[best["index"]]
+    out = sparse_dir / "0"
+    out.mkdir(parents=True)
+    rec.write_binary(str(out))
+    rec.write_text(str(out))
+    timings["export"] = time.perf_counter() - t1
+    logger.info("%d model(s); largest: %d/%d images, %d points -> %s", len(models),
+                best["num_reg_images"], num_images, best["num_points3D"], out)
+    summary = {"num_images": int(num_images), "models": models, "largest": best["index"]}
+    return out, summary, timings
+
+
+# Files a mapping output may hold besides the database: what run_mapping owns and replaces.
+_MAP_OWNED = ("models", "sparse", "config.json", "timings.json", "metrics.json")
+
+
+def _read_record(output_path: Path) -> dict | None:
+    f = output_path / "config.json"
+    if not f.is_file():
+        return None
+    try:
+        return json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _foreign_entries(output_path: Path, keep: set[str]) -> list[str]:
+    if not output_path.exists():
+        return []
+    return sorted(p.name for p in output_path.iterdir() if p.name not in keep)
+
+
+def prepare_output(output_path: Path, key: str, stage: str, overwrite: bool,
+                   owned: tuple[str, ...], keep: set[str]) -> str:
+    """Decide what to do with ``output_path``: ``"cached"``, ``"resume"`` or ``"fresh"``.
+
+    ``cached``: a finished output of the same ``stage`` and ``key``. ``resume``: an unfinished
+    one with the same key (its own files are redone). Otherwise a non-empty folder is refused
+    unless ``overwrite``, which removes only the ``owned`` entries (never other files).
+    Entries named in ``keep`` (inputs living in the folder) do not make it non-empty.
+    """
+    if output_path.exists() and not output_path.is_dir():
+        raise SemSfmError(f"output path {output_path} exists and is not a folder")
+    rec = _read_record(output_path)
+    if not overwrite and rec and rec.get("stage") == stage and rec.get("key") == key:
+        if rec.get("complete") and _is_model(output_path / "sparse" / "0"):
+            return "cached"
+        return "resume"
+    foreign = _foreign_entries(output_path, keep)
+    if foreign and not overwrite:
+        raise SemSfmError(
+            f"output folder {output_path} is not empty ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}); pass --overwrite to replace sem-sfm's outputs there")
+    if overwrite:
+        for name in owned:
+            p = output_path / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    return "fresh"
+
+
+def _is_model(p: Path) -> bool:
+    return all((p / f"{n}.bin").is_file() for n in ("cameras", "images", "points3D"))
+
+
+def write_timings(output_path: Path, timings: dict[str, float]) -> Path:
+    from .config import atomic_write_text
+
+    path = output_path / "timings.json"
+    atomic_write_text(path, json.dumps({k: round(float(v), 3) for k, v in timings.items()},
+                                       indent=2) + "\n")
+    return path
+
+
+def run_mapping(database_path: str | Path, image_path: str | Path, output_path: str | Path,
+                conf: MapConfig | None = None, overwrite: bool = False) -> Path:
+    """Reconstruct the verified database; returns ``output_path/sparse/0`` (the largest model).
+
+    ``database_path`` must hold verified pairs (:func:`verify`); ``image_path`` is the image
+    folder (used for point colours). All models are kept in ``output_path/models/<i>``.
+    Raises :class:`NothingReconstructed` when no model is built, :class:`SemSfmError` for a
+    missing input or a non-empty ``output_path`` that is not this stage's finished output with
+    the same settings (unless ``overwrite``).
+    """
+    conf = conf or MapConfig()
+    _check_map_config(conf)
+    database_path, image_path, output_path = Path(database_path), Path(image_path), Path(output_path)
+    if not database_path.is_file():
+        raise SemSfmError(f"database {database_path} does not exist")
+    if not image_path.is_dir():
+        raise SemSfmError(f"image folder {image_path} does not exist")
+    fp = database_fingerprint(database_path)
+    key = config_hash({"config": to_dict(conf), "database": fp,
+                       "image_path": str(image_path.resolve())})
+    keep = set()
+    if database_path.resolve().parent == output_path.resolve():
+        keep = {database_path.name, verify_record_path(database_path).name,
+                database_path.name + "-journal", database_path.name + "-wal",
+                database_path.name + "-shm"}
+    state = prepare_output(output_path, key, "map", overwrite, _MAP_OWNED, keep)
+    if state == "cached":
+        logger.info("%s is up to date (same configuration and database)", output_path)
+        return output_path / "sparse" / "0"
+    output_path.mkdir(parents=True, exist_ok=True)
+    record = dict(stage="map", key=key, database_path=str(database_path),
+                  image_path=str(image_path), database_fingerprint=fp)
+    write_config_json(output_path / "config.json", conf, complete=False, **record)
+    t0 = time.perf_counter()
+    sparse, summary, timings = _map(database_path, image_path, output_path, conf)
+    timings["total"] = time.perf_counter() - t0
+    write_timings(output_path, timings)
+    write_config_json(output_path / "config.json", conf, complete=True, **record, **summary)
+    return sparse
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_cli(subparsers) -> None:
+    v = subparsers.add_parser(
+        "verify", help="geometric verification of the matches in a COLMAP database",
+        description="Run COLMAP's two-view geometric verification (RANSAC on E/F/H) on the "
+        "matched pairs of a database (all, or those of --pairs_path) and store the inliers.")
+    v.add_argument("--database_path", required=True, help="COLMAP database with matches")
+    v.add_argument("--pairs_path", default=None, help="verify only these pairs ('name0 name1' lines)")
+    v.add_argument("--min_num_inliers", type=int, default=VerifyConfig.min_num_inliers,
+                   help="inliers a verified pair needs (default %(default)s)")
+    v.add_argument("--max_error", type=float, default=VerifyConfig.max_error,
+                   help="RANSAC threshold in pixels (default %(default)s)")
+    v.add_argument("--overwrite", action="store_true", help="re-verify pairs verified before")
+    v.set_defaults(func=_cli_verify)
+
+    m = subparsers.add_parser(
+        "map", help="sparse reconstruction (incremental or global) of a verified database",
+        description="Reconstruct a verified COLMAP database with pycolmap. All models are kept "
+        "in OUT/models/<i>; the largest is copied to OUT/sparse/0 (binary and text).")
+    m.add_argument("--database_path", required=True, help="COLMAP database with verified pairs")
+    m.add_argument("--image_path", required=True, help="the image folder")
+    m.add_argument("--output_path", required=True, help="output folder")
+    m.add_argument("--mapper", choices=MAPPERS, default=None,
+                   help="incremental (COLMAP, default) or global (GLOMAP)")
+    m.add_argument("--preset", default="default", choices=sorted(MAP_PRESETS),
+                   help="named MapConfig (default %(default)s)")
+    m.add_argument("--min_model_size", type=int, default=None, help="smallest model kept (MapConfig.min_model_size, or "
+                   "global_min_model_size with --mapper global)")
+    m.add_argument("--num_threads", type=int, default=None, help="override MapConfig.num_threads")
+    m.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
+    m.set_defaults(func=_cli_map)
+
+
+def _cli_verify(args) -> int:
+    conf = from_dict(VerifyConfig, {"min_num_inliers": args.min_num_inliers,
+                                    "max_error": args.max_error})
+    verify(args.database_path, args.pairs_path, conf, overwrite=args.overwrite)
+    return 0
+
+
+def _cli_map(args) -> int:
+    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads") if getattr(args, k) is not None}
+    mapper = args.mapper or MAP_PRESETS[args.preset].get("mapper", "incremental")
+    if args.min_model_size is not None:
+        key = "global_min_model_size" if mapper == "global" else "min_model_size"
+        overrides[key] = args.min_model_size
+    conf = MAP_PRESETS.get_conf(args.preset, overrides)
+    out = run_mapping(args.database_path, args.image_path, args.output_path, conf,
+                      overwrite=args.overwrite)
+    print(out)
+    return 0

@@ -1,0 +1,293 @@
+"""The COLMAP SIFT baseline on the same images and pairs: extraction, matching, verification, mapping.
+
+:func:`run_sift` builds ``output_path/database.db`` with pycolmap's SIFT (images imported with
+the configured camera mode and model), matches exhaustively or the pairs of a pairs file,
+verifies the matches (:func:`sem_sfm.mapping.verify`) and maps them
+(:func:`sem_sfm.mapping.run_mapping`'s mapper): models in ``output_path/models/<i>``, the
+largest in ``output_path/sparse/0`` (binary and text), ``config.json`` and ``timings.json``
+(seconds per stage: extraction, matching, verification, mapping, export, total).
+
+The defaults are those of the reference rows of ``design/evaluation.md``: pycolmap 4.2.1's
+SIFT at max 1600 px, exhaustive matching, one shared SIMPLE_RADIAL camera, incremental mapping.
+Verification runs as its own stage (``skip_geometric_verification`` during matching) so that
+its time is measured apart; with ``guided_matching`` it must run inside matching instead.
+
+Progress of extraction and matching is COLMAP's own log (``Processed file [i/n]``,
+``Matching block [i/n]``).
+
+CLI: ``sem-sfm sift --image_path DIR --output_path OUT [--pairs_path P] [--overwrite]``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .config import Presets, config_hash, replace, to_dict, write_config_json
+from .errors import SemSfmError
+from .images import list_images
+from .mapping import (
+    MapConfig,
+    VerifyConfig,
+    _check_map_config,
+    _map,
+    open_database,
+    prepare_output,
+    two_view_geometry_options,
+    verify,
+    write_timings,
+)
+
+logger = logging.getLogger(__name__)
+
+CAMERA_MODES = ("AUTO", "SINGLE", "PER_FOLDER", "PER_IMAGE")
+MATCHING_MODES = ("exhaustive", "pairs")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class SiftConfig:
+    """COLMAP's SIFT pipeline (pycolmap 4.2.1 defaults unless stated)."""
+
+    # --- extraction
+    max_image_size: int = 1600  # images are downscaled so that their longer side is at most this
+    max_num_features: int = 8192  # SIFT features kept per image (strongest first)
+    first_octave: int = -1  # -1 upsamples the image once (finer features)
+    peak_threshold: float = 0.02 / 3  # DoG peak threshold (COLMAP: 0.02 / octave_resolution)
+    upright: bool = False  # skip orientation estimation (only for upright cameras)
+    estimate_affine_shape: bool = False  # affine-covariant SIFT (slower)
+    domain_size_pooling: bool = False  # DSP-SIFT descriptors (slower)
+    # --- images and cameras
+    camera_mode: str = "SINGLE"  # AUTO | SINGLE (one shared camera) | PER_FOLDER | PER_IMAGE
+    camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model of the new camera(s)
+    camera_params: str = ""  # "p1,p2,..." of camera_model; "" = EXIF focal or 1.2 * max(W, H)
+    # --- matching
+    matching: str = "exhaustive"  # exhaustive | pairs (the pairs file given to run_sift)
+    max_ratio: float = 0.8  # Lowe's ratio test
+    max_distance: float = 0.7  # largest descriptor distance of a match
+    cross_check: bool = True  # keep mutual nearest neighbours only
+    max_num_matches: int = 32768  # matches per pair at most
+    guided_matching: bool = False  # re-match guided by the two-view geometry (verifies in matching)
+    exhaustive_block_size: int = 50  # exhaustive: images per matching block
+    device: str = "auto"  # auto | cpu | cuda, for extraction and matching
+    num_threads: int = -1  # extraction and matching threads; -1 = all cores
+    # --- later stages
+    verify: VerifyConfig = field(default_factory=VerifyConfig)  # geometric verification
+    map: MapConfig = field(default_factory=MapConfig)  # mapping
+
+
+SIFT_PRESETS = Presets(
+    SiftConfig,
+    {
+        "default": {},  # the reference setting of design/evaluation.md
+        "fast": {"max_image_size": 1024, "max_num_features": 4096},  # quicker, coarser
+        "global": {"map": {"mapper": "global"}},  # GLOMAP instead of incremental mapping
+    },
+)
+
+# What run_sift writes in its output folder (and replaces with overwrite).
+_SIFT_OWNED = ("database.db", "database.db-journal", "database.db.verify.json", "pairs.txt",
+               "models", "sparse", "config.json", "timings.json", "metrics.json")
+
+
+def _check(conf: SiftConfig) -> None:
+    if conf.camera_mode not in CAMERA_MODES:
+        raise SemSfmError(f"unknown camera_mode {conf.camera_mode!r} (known: {', '.join(CAMERA_MODES)})")
+    if conf.matching not in MATCHING_MODES:
+        raise SemSfmError(f"unknown matching {conf.matching!r} (known: {', '.join(MATCHING_MODES)})")
+    if conf.device not in DEVICES:
+        raise SemSfmError(f"unknown device {conf.device!r} (known: {', '.join(DEVICES)})")
+    if conf.max_image_size < 16 and conf.max_image_size != -1:
+        raise SemSfmError(f"max_image_size must be >= 16 (or -1 for none), got {conf.max_image_size}")
+    if conf.max_num_features < 1:
+        raise SemSfmError(f"max_num_features must be positive, got {conf.max_num_features}")
+    import pycolmap
+
+    if conf.camera_model not in pycolmap.CameraModelId.__members__ or conf.camera_model == "INVALID":
+        known = ", ".join(m for m in pycolmap.CameraModelId.__members__ if m != "INVALID")
+        raise SemSfmError(f"unknown camera_model {conf.camera_model!r} (known: {known})")
+    _check_map_config(conf.map)
+
+
+def _extraction_options(conf: SiftConfig):
+    import pycolmap
+
+    o = pycolmap.FeatureExtractionOptions()
+    o.max_image_size = conf.max_image_size
+    o.num_threads = conf.num_threads
+    s = o.sift
+    s.max_num_features = conf.max_num_features
+    s.first_octave = conf.first_octave
+    s.peak_threshold = conf.peak_threshold
+    s.upright = conf.upright
+    s.estimate_affine_shape = conf.estimate_affine_shape
+    s.domain_size_pooling = conf.domain_size_pooling
+    return o
+
+
+def _reader_options(conf: SiftConfig):
+    import pycolmap
+
+    o = pycolmap.ImageReaderOptions()
+    o.camera_model = conf.camera_model
+    o.camera_params = conf.camera_params
+    return o
+
+
+def _matching_options(conf: SiftConfig):
+    import pycolmap
+
+    o = pycolmap.FeatureMatchingOptions()
+    o.num_threads = conf.num_threads
+    o.max_num_matches = conf.max_num_matches
+    o.guided_matching = conf.guided_matching
+    # Verification is its own timed stage unless guided matching needs it inside matching.
+    o.skip_geometric_verification = not conf.guided_matching
+    o.sift.max_ratio = conf.max_ratio
+    o.sift.max_distance = conf.max_distance
+    o.sift.cross_check = conf.cross_check
+    return o
+
+
+def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | Path | None = None,
+             conf: SiftConfig | None = None, overwrite: bool = False) -> Path:
+    """COLMAP's SIFT SfM of ``image_path`` into ``output_path``; returns ``output_path/sparse/0``.
+
+    With ``pairs_path`` only those pairs are matched (``matching`` becomes ``"pairs"``; every
+    name must be an image of ``image_path``). A finished output with the same configuration,
+    images and pairs is returned as is; an unfinished one (same settings) is resumed; any
+    other non-empty ``output_path`` is refused unless ``overwrite``, which replaces only
+    what this function writes there.
+    """
+    import pycolmap
+
+    from .pairs import read_pairs
+
+    conf = conf or SiftConfig()
+    image_path, output_path = Path(image_path), Path(output_path)
+    names = list_images(image_path)
+    pairs = None
+    if pairs_path is not None:
+        pairs = read_pairs(pairs_path, names)
+        if not pairs:
+            raise SemSfmError(f"pairs file {pairs_path} lists no pairs")
+        if conf.matching != "pairs":
+            conf = replace(conf, matching="pairs")
+    elif conf.matching == "pairs":
+        raise SemSfmError("SIFT matching 'pairs' needs a pairs file (--pairs_path)")
+    _check(conf)
+    key = config_hash({"config": to_dict(conf), "images": names, "pairs": pairs,
+                       "image_path": str(image_path.resolve())})
+    state = prepare_output(output_path, key, "sift", overwrite, _SIFT_OWNED, keep=set())
+    sparse = output_path / "sparse" / "0"
+    if state == "cached":
+        logger.info("%s is up to date (same configuration, images and pairs)", output_path)
+        return sparse
+    output_path.mkdir(parents=True, exist_ok=True)
+    database_path = output_path / "database.db"
+    record = dict(stage="sift", key=key, image_path=str(image_path),
+                  pairs_path=str(pairs_path) if pairs_path else None, num_images=len(names),
+                  pycolmap_version=pycolmap.__version__)
+    write_config_json(output_path / "config.json", conf, complete=False, **record)
+    if state == "resume":
+        logger.info("resuming the unfinished SIFT run in %s", output_path)
+    device = pycolmap.Device.__members__[conf.device]
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+
+    t0 = time.perf_counter()
+    logger.info("SIFT extraction of %d images (max %d px, %d features)", len(names),
+                conf.max_image_size, conf.max_num_features)
+    pycolmap.extract_features(
+        str(database_path), str(image_path), image_names=names,
+        camera_mode=pycolmap.CameraMode.__members__[conf.camera_mode],
+        reader_options=_reader_options(conf), extraction_options=_extraction_options(conf),
+        device=device,
+    )
+    timings["extraction"] = time.perf_counter() - t0
+    with open_database(database_path) as db:
+        in_db = {im.name for im in db.read_all_images()}
+        with_kp = {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
+    missing = [n for n in names if n not in with_kp]
+    if missing:
+        raise SemSfmError(
+            f"SIFT could not read {len(missing)} image(s) of {image_path}: "
+            f"{', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''} "
+            f"({'not imported' if missing[0] not in in_db else 'no features'}; see COLMAP's log)")
+
+    t0 = time.perf_counter()
+    mopts = _matching_options(conf)
+    vopts = two_view_geometry_options(conf.verify)
+    if pairs is None:
+        popts = pycolmap.ExhaustivePairingOptions()
+        popts.block_size = conf.exhaustive_block_size
+        pycolmap.match_exhaustive(str(database_path), matching_options=mopts, pairing_options=popts,
+                                  verification_options=vopts, device=device)
+    else:
+        plist = output_path / "pairs.txt"
+        plist.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+        popts = pycolmap.ImportedPairingOptions()
+        popts.match_list_path = str(plist)
+        pycolmap.match_image_pairs(str(database_path), matching_options=mopts,
+                                   pairing_options=popts, verification_options=vopts,
+                                   device=device)
+    timings["matching"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if not conf.guided_matching:
+        verify(database_path, None, conf.verify)
+    timings["verification"] = time.perf_counter() - t0
+
+    sparse, summary, map_timings = _map(database_path, image_path, output_path, conf.map)
+    timings.update(map_timings)
+    timings["total"] = time.perf_counter() - t_start
+    write_timings(output_path, timings)
+    record["num_images"] = summary.pop("num_images")
+    write_config_json(output_path / "config.json", conf, complete=True, **record, **summary)
+    logger.info("SIFT pipeline done in %.1f s: %s", timings["total"],
+                ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "total"))
+    return sparse
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sift", help="COLMAP's SIFT pipeline (extraction, matching, verification, mapping)",
+        description="The COLMAP SIFT baseline on an image folder: OUT/database.db, all models in "
+        "OUT/models/<i>, the largest in OUT/sparse/0, timings.json with seconds per stage.")
+    p.add_argument("--image_path", required=True, help="image folder")
+    p.add_argument("--output_path", required=True, help="output folder")
+    p.add_argument("--pairs_path", default=None, help="match only these pairs ('name0 name1' lines)")
+    p.add_argument("--preset", default="default", choices=sorted(SIFT_PRESETS),
+                   help="named SiftConfig (default %(default)s)")
+    p.add_argument("--max_image_size", type=int, default=None, help="override (default 1600)")
+    p.add_argument("--max_num_features", type=int, default=None, help="override (default 8192)")
+    p.add_argument("--camera_mode", choices=CAMERA_MODES, default=None, help="override (default SINGLE)")
+    p.add_argument("--camera_model", default=None, help="override (default SIMPLE_RADIAL)")
+    p.add_argument("--mapper", choices=("incremental", "global"), default=None,
+                   help="override the mapper (default incremental)")
+    p.add_argument("--device", choices=DEVICES, default=None, help="override (default auto)")
+    p.add_argument("--num_threads", type=int, default=None,
+                   help="threads of every stage (default: all cores)")
+    p.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args) -> int:
+    over: dict = {k: getattr(args, k) for k in
+                  ("max_image_size", "max_num_features", "camera_mode", "camera_model", "device")
+                  if getattr(args, k) is not None}
+    if args.num_threads is not None:
+        over["num_threads"] = args.num_threads
+        over["verify"] = {"num_threads": args.num_threads}
+        over["map"] = {"num_threads": args.num_threads}
+    if args.mapper is not None:
+        over.setdefault("map", {})["mapper"] = args.mapper
+    conf = SIFT_PRESETS.get_conf(args.preset, over)
+    out = run_sift(args.image_path, args.output_path, args.pairs_path, conf, overwrite=args.overwrite)
+    print(out)
+    return 0
