@@ -1,0 +1,84 @@
+"""Fine refinement, as in LoFTR: windows at 1/2, one self+cross linear layer, soft-argmax with std.
+
+For each coarse match (b, i, j) a ``w x w`` window (w = ``fine_window``, 5 by default) is cut from
+the 1/2 feature map of each image, centred on the half-resolution pixel ``4 * cell`` (= input pixel
+``8 * cell``, the coarse keypoint, see backbone.py for the geometry). The projected coarse features of
+the match are merged into every window entry, one self+cross linear layer runs on the two windows,
+and the centre feature of window 0 is correlated with window 1. The softmax heatmap's expectation
+(in normalised window coordinates, [-1, 1]) and standard deviation refine image 1's point:
+``keypoint1 = 8 * cell_j + offset * (w // 2) * 2`` input pixels. Image 0's point stays at the cell.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .transformer import SelfCrossBlock
+
+
+def unfold_windows(feat: torch.Tensor, window: int, stride: int = 4) -> torch.Tensor:
+    """``(B, C, H2, W2)`` -> ``(B, L, window*window, C)`` windows centred on pixels ``stride * cell``."""
+    b, c = feat.shape[:2]
+    win = F.unfold(feat, kernel_size=(window, window), stride=stride, padding=window // 2)
+    return win.view(b, c, window * window, -1).permute(0, 3, 2, 1)
+
+
+def spatial_expectation(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Heatmap ``(K, w, w)`` summing to 1 -> expectation ``(K, 2)`` (x, y in [-1, 1]) and std ``(K,)``.
+
+    The std is LoFTR's: sum over x and y of sqrt(variance), variance clamped at 1e-10.
+    """
+    k, h, w = heatmap.shape
+    ys = torch.linspace(-1, 1, h, device=heatmap.device, dtype=heatmap.dtype)
+    xs = torch.linspace(-1, 1, w, device=heatmap.device, dtype=heatmap.dtype)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    grid = torch.stack([gx, gy], dim=-1).reshape(1, h * w, 2)  # (1, w*w, 2)
+    p = heatmap.reshape(k, h * w, 1)
+    mean = (p * grid).sum(dim=1)  # (K, 2)
+    var = (p * grid**2).sum(dim=1) - mean**2
+    std = torch.sqrt(torch.clamp(var, min=1e-10)).sum(dim=-1)
+    return mean, std
+
+
+class FineRefinement(nn.Module):
+    """LoFTR's FinePreprocess + fine LocalFeatureTransformer + FineMatching."""
+
+    def __init__(self, d_model: int, d_fine: int, nhead: int, window: int, concat_coarse: bool = True):
+        super().__init__()
+        self.window = window
+        self.concat_coarse = concat_coarse
+        if concat_coarse:
+            self.down_proj = nn.Linear(d_model, d_fine, bias=True)
+            self.merge_feat = nn.Linear(2 * d_fine, d_fine, bias=True)
+        self.block = SelfCrossBlock(d_fine, nhead, attention="linear")
+
+    def forward(self, f2_0: torch.Tensor, f2_1: torch.Tensor, c0: torch.Tensor, c1: torch.Tensor,
+                b_ids: torch.Tensor, i_ids: torch.Tensor, j_ids: torch.Tensor):
+        """Refine K coarse matches.
+
+        Args:
+            f2_0, f2_1: 1/2 feature maps ``(B, Cf, H2, W2)`` of image 0 / 1.
+            c0, c1: coarse (1/8) features after the coarse stage, ``(B, L, C)`` / ``(B, S, C)``.
+            b_ids, i_ids, j_ids: ``(K,)`` long, pair index and flattened cell indexes.
+        Returns:
+            offsets ``(K, 2)`` in [-1, 1] window units (x, y) and std ``(K,)``.
+        """
+        w = self.window
+        k = b_ids.numel()
+        if k == 0:
+            z = f2_0.new_zeros((0,))
+            return f2_0.new_zeros((0, 2)), z
+        win0 = unfold_windows(f2_0, w)[b_ids, i_ids]  # (K, w*w, Cf)
+        win1 = unfold_windows(f2_1, w)[b_ids, j_ids]
+        if self.concat_coarse:
+            cc = self.down_proj(torch.cat([c0[b_ids, i_ids], c1[b_ids, j_ids]], dim=0))  # (2K, Cf)
+            cc0, cc1 = cc.split(k, dim=0)
+            win0 = self.merge_feat(torch.cat([win0, cc0[:, None].expand_as(win0)], dim=-1))
+            win1 = self.merge_feat(torch.cat([win1, cc1[:, None].expand_as(win1)], dim=-1))
+        win0, win1 = self.block(win0, win1)
+        centre = win0[:, (w * w) // 2]  # (K, Cf)
+        sim = torch.einsum("kc,knc->kn", centre, win1) / centre.shape[-1] ** 0.5
+        heat = torch.softmax(sim, dim=1).view(k, w, w)
+        return spatial_expectation(heat)

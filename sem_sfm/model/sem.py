@@ -1,0 +1,473 @@
+"""SEM, the Structured Epipolar Matcher (Chang, Yu, Zhang, CVPR 2023), as one ``nn.Module``.
+
+Architecture (paper Fig. 3; choices not fixed by the paper are tagged [R1]..[R6] as numbered in
+``shared/design/sem_model.md`` and documented in :class:`~sem_sfm.model.config.SEMConfig`)::
+
+    backbone (deepened ResNet-18 FPN)  -> f32 (1/32), f8 (1/8, d_model), f2 (1/2, d_fine)
+    sine positional encoding on f32 and f8
+    f32 <- vanilla self+cross layer;  f8 <- linear self+cross layer
+    f32 += Conv1x1(Down(f8)),  f8 += Conv1x1(Up(f32))                        (paper Eq. 1)
+    M_0 = dual_softmax(f8_0, f8_1)
+    for t = 1..T:                                                            (own weights per t [R6])
+        confident = mutual-NN(M_{t-1}) & conf > sigma_h                      (no gradient)
+        anchors   = N_A confident pairs (deterministic at inference)         [R4]
+        f8       += MLP_t(concat(f8, r))      r = L1-normalised (dx, dy, dist) to the anchors
+        F_t       = robust fundamental matrix of the confident pairs         (no gradient) [R2]
+        f32       = vanilla self+cross layer_t (global context)
+        f8_0, f8_1 = cross attention restricted to each token's epipolar band (half-width s0) [R1]
+        f32, f8   = cross-scale fusion_t (Eq. 1 again, see ``fuse_scales_each_iteration``)
+        M_t       = dual softmax of similarities restricted to the band
+        (a pair without a usable F falls back to global attention / matching; counted) [R3]
+    coarse matches of M_T (conf > 0.2, mutual NN, border) -> LoFTR fine refinement at 1/2
+
+Coordinates: pixel-centre origin (the centre of pixel (0, 0) is (0, 0)), in input-image pixels.
+Coarse cell ``i = iy * w_c + ix`` of an image's 1/8 grid is centred on pixel ``(8 ix, 8 iy)``
+(same convention as ``sem_sfm/training/supervision.py``). Images are padded at the bottom/right
+to multiples of 32 inside the model; the grids ``hw0_c``, ``hw1_c`` are those of the padded images
+and cells of the padding never match.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .backbone import ResNetFPN_32_8_2
+from .config import SEMConfig, get_config
+from .epipolar import EpipolarAttention, EpipolarBand, band_log_dual_softmax, band_match
+from .fundamental import estimate_fundamental
+from .structured import StructuredFusion, select_anchors, structured_features
+from .fine import FineRefinement
+from .position import PositionEncodingSine
+from .transformer import EncoderLayer, SelfCrossBlock
+
+#: log-probabilities gathered at ground-truth matches are clamped here (LoFTR clamps M at 1e-6)
+LOG_PROB_FLOOR = math.log(1e-6)
+#: names of the fallback counters in ``out["fallbacks"]`` (codes of fundamental.FallbackReason)
+FALLBACK_NAMES = ("ok", "too_few_confident", "too_few_inliers", "low_inlier_ratio", "degenerate")
+
+
+class ScaleFusion(nn.Module):
+    """Paper Eq. 1: ``f32 += Conv1x1(Down(f8))``, ``f8 += Conv1x1(Up(f32))`` (both from the inputs).
+
+    Down = 4x4 average pooling (1/8 -> 1/32), Up = bilinear upsampling (align_corners=True).
+    """
+
+    def __init__(self, d_model: int, d_global: int):
+        super().__init__()
+        self.down = nn.Conv2d(d_model, d_global, kernel_size=1, bias=True)
+        self.up = nn.Conv2d(d_global, d_model, kernel_size=1, bias=True)
+
+    def forward(self, f32: torch.Tensor, f8: torch.Tensor):
+        """f32 ``(B, Cg, h, w)``, f8 ``(B, C, 4h, 4w)`` -> fused (f32, f8), same shapes."""
+        d = self.down(F.avg_pool2d(f8, kernel_size=4, stride=4))
+        u = self.up(F.interpolate(f32, size=f8.shape[-2:], mode="bilinear", align_corners=True))
+        return f32 + d, f8 + u
+
+
+class IterationBlock(nn.Module):
+    """The layers of one epipolar iteration t."""
+
+    def __init__(self, conf: SEMConfig):
+        super().__init__()
+        d_model, d_global = conf.block_dims[2], conf.block_dims[4]
+        self.structured = StructuredFusion(d_model, conf.num_anchors)
+        self.global_layer = SelfCrossBlock(d_global, conf.nhead, attention="full")
+        self.epipolar = EpipolarAttention(d_model, conf.nhead)
+        self.fallback_cross = (
+            EncoderLayer(d_model, conf.nhead, attention="linear") if conf.fallback_attention == "linear" else None
+        )
+        self.scale_fusion = ScaleFusion(d_model, d_global) if conf.fuse_scales_each_iteration else None
+
+
+def _to_map(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(B, h*w, C) -> (B, C, h, w)."""
+    return x.transpose(1, 2).reshape(x.shape[0], -1, h, w)
+
+
+def _to_tokens(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, h, w) -> (B, h*w, C)."""
+    return x.flatten(2).transpose(1, 2)
+
+
+def _grid(h: int, w: int, stride: int, device) -> torch.Tensor:
+    """Pixel-centre locations ``(h*w, 2)`` (x, y) of the cells of a stride-``stride`` grid."""
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    return torch.stack([xs, ys], dim=-1).reshape(-1, 2).float() * stride
+
+
+def _valid_cells(hw_in: tuple[int, int], hw_c: tuple[int, int], stride: int, device) -> torch.Tensor:
+    """``(h_c*w_c,)`` bool: cells whose centre ``stride * cell`` lies inside the unpadded image."""
+    hv, wv = math.ceil(hw_in[0] / stride), math.ceil(hw_in[1] / stride)
+    ys, xs = torch.meshgrid(torch.arange(hw_c[0], device=device), torch.arange(hw_c[1], device=device), indexing="ij")
+    return ((ys < hv) & (xs < wv)).reshape(-1)
+
+
+def _inner_cells(hw_in: tuple[int, int], hw_c: tuple[int, int], border: int, device) -> torch.Tensor:
+    """``(h_c*w_c,)`` bool: valid 1/8 cells at least ``border`` cells away from the image edges."""
+    hv, wv = math.ceil(hw_in[0] / 8), math.ceil(hw_in[1] / 8)
+    ys, xs = torch.meshgrid(torch.arange(hw_c[0], device=device), torch.arange(hw_c[1], device=device), indexing="ij")
+    ok = (ys >= border) & (ys < hv - border) & (xs >= border) & (xs < wv - border)
+    return ok.reshape(-1)
+
+
+class SEM(nn.Module):
+    """The Structured Epipolar Matcher. ``SEM(conf)``, ``SEM.from_preset(name)``, ``SEM.from_checkpoint(path)``.
+
+    Example::
+
+        model = SEM.from_preset("cpu").eval()
+        with torch.inference_mode():
+            out = model({"image0": img0, "image1": img1})   # (1, 1, H, W) floats in [0, 1]
+        out["keypoints0"], out["keypoints1"], out["confidence"]
+    """
+
+    def __init__(self, conf: SEMConfig | Mapping[str, Any] | None = None):
+        super().__init__()
+        if conf is None:
+            conf = get_config("paper")
+        elif not isinstance(conf, SEMConfig):
+            conf = get_config("paper", dict(conf))
+        self.conf = conf
+        d_fine, d_model, d_global = conf.block_dims[0], conf.block_dims[2], conf.block_dims[4]
+        self.backbone = ResNetFPN_32_8_2(conf.initial_dim, conf.block_dims)
+        self.pos8 = PositionEncodingSine(d_model)
+        self.pos32 = PositionEncodingSine(d_global)
+        self.init_global = SelfCrossBlock(d_global, conf.nhead, attention="full")
+        self.init_local = SelfCrossBlock(d_model, conf.nhead, attention="linear")
+        self.init_fusion = ScaleFusion(d_model, d_global)
+        n_blocks = 0 if conf.num_iterations == 0 else (1 if conf.share_iteration_weights else conf.num_iterations)
+        self.iterations = nn.ModuleList([IterationBlock(conf) for _ in range(n_blocks)])
+        self.fine = FineRefinement(d_model, d_fine, conf.nhead, conf.fine_window, conf.fine_concat_coarse)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_preset(cls, name: str = "paper", overrides: Mapping[str, Any] | None = None) -> "SEM":
+        """A randomly initialised model of preset ``name`` ("paper" or "cpu"), strict ``overrides``."""
+        return cls(get_config(name, dict(overrides or {})))
+
+    @classmethod
+    def from_checkpoint(cls, path, map_location="cpu") -> "SEM":
+        """Load a checkpoint written by :func:`sem_sfm.model.checkpoint.save_checkpoint` (strict)."""
+        from .checkpoint import load_checkpoint
+
+        return load_checkpoint(path, map_location=map_location)
+
+    def _block(self, t: int) -> IterationBlock:
+        return self.iterations[0 if self.conf.share_iteration_weights else t]
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, data: Mapping[str, Any]) -> dict[str, Any]:
+        """Match image pairs.
+
+        Input ``data``:
+            ``image0`` ``(B, 1, H0, W0)``, ``image1`` ``(B, 1, H1, W1)``: gray floats in [0, 1], any size
+                (padded to multiples of 32 inside; the two images may differ in size).
+            ``gt_matches`` (optional, training/diagnostics): ground-truth coarse matches, either a
+                ``(G, 3)`` long tensor of rows ``(b, i, j)`` or a dict with ``b_ids, i_ids, j_ids`` (G,)
+                (what ``sem_sfm.training.supervision`` returns); ``i``/``j`` index the padded 1/8 grids
+                ``hw0_c`` / ``hw1_c`` (raster order, cell ``i = iy*w_c + ix`` centred on pixel (8ix, 8iy)).
+            ``F`` (optional) ``(B, 3, 3)``: a known fundamental matrix (``x1^T F x0 = 0``, input pixels,
+                pixel-centre origin) used at every iteration instead of the estimate (oracle band, for
+                tests, ablations and benchmarks).
+            ``return_log_matrices`` (optional bool): also return every ``log M_t`` (memory: (T+1) B L S).
+        Output dict (K = number of matches of the whole batch, T = ``num_iterations``):
+            ``keypoints0 (K, 2)``, ``keypoints1 (K, 2)`` float32: matched points in input pixels
+                (pixel-centre origin); image 0's point is its coarse cell centre, image 1's is refined.
+            ``confidence (K,)``: ``M_T`` at the coarse match; ``batch_indexes (K,)`` long: pair index.
+            ``matches_coarse (K, 3)`` long: ``(b, i, j)`` cells of each match; ``fine_std (K,)``: std of
+                the fine heatmap (window units); ``fine_offsets (K, 2)``: fine offset in [-1, 1].
+            ``hw0_c``, ``hw1_c``: ``(h, w)`` of the padded 1/8 grids (L = h0*w0, S = h1*w1).
+            ``fallbacks``: dict name -> int counts over pairs and iterations, names
+                :data:`FALLBACK_NAMES` ("ok" = the band was used) plus ``"oracle"`` (``data["F"]`` used).
+            ``fallback (T, B)`` bool: pair fell back to global attention/matching at iteration t.
+            ``fallback_reason (T, B)`` long: ``fundamental.FallbackReason`` codes (0 = band used).
+            ``num_confident (T, B)`` long: confident pairs (mutual NN & conf > sigma_h) of ``M_{t-1}``.
+            ``num_inliers (T, B)`` long: inliers of the estimated F.
+            ``fundamental (T, B, 3, 3)``: F used at iteration t (zeros where it fell back).
+            ``band_share (T,)`` float: mean share of each token's keys inside its band (band pairs only;
+                NaN where no pair of the batch used a band).
+            With ``gt_matches``:
+            ``gt_log_probs (T+1, G)``: ``log M_t`` at every GT match, clamped below at
+                :data:`LOG_PROB_FLOOR`; the coarse loss of the paper (Eq. 11) is
+                ``-gt_log_probs.mean(dim=1).sum()``. Entries outside the band get the floor.
+            ``band_recall (T,)``: share of GT matches inside the band of their pair, over pairs that
+                used a band at iteration t (NaN where none did).
+            ``fine_gt_matches (Gf, 3)`` long: the GT matches (b, i, j) refined for the fine loss (at most
+                ``max_train_fine_matches``, a random subset in training mode, the first ones otherwise);
+                ``fine_gt_offsets (Gf, 2)`` in [-1, 1] window units and ``fine_gt_std (Gf,)``: predicted
+                offset / std at them. Fine target (LoFTR): ``(p1_true - 8*cell_j) / ((w//2) * 2)`` with
+                ``p1_true`` the true position in image 1 of pixel ``8*cell_i`` of image 0.
+            With ``return_log_matrices``: ``log_matrices``: list of T+1 tensors ``(B, L, S)``.
+        Gradients flow to ``keypoints1``, ``fine_*``, ``gt_log_probs`` and ``log_matrices``.
+        In eval mode the output is deterministic (anchor sampling and RANSAC use a fixed seed).
+        """
+        conf = self.conf
+        img0, img1 = data["image0"], data["image1"]
+        for name, img in (("image0", img0), ("image1", img1)):
+            if not torch.is_tensor(img) or img.dim() != 4 or img.shape[1] != 1:
+                raise ValueError(f"SEM: {name} must be a (B, 1, H, W) tensor, got {getattr(img, 'shape', type(img))}")
+        if img0.shape[0] != img1.shape[0]:
+            raise ValueError(f"SEM: image0 and image1 batch sizes differ ({img0.shape[0]} vs {img1.shape[0]})")
+        B = img0.shape[0]
+        dev = img0.device
+        hw0, hw1 = tuple(img0.shape[-2:]), tuple(img1.shape[-2:])
+        x0, x1 = self._pad(img0), self._pad(img1)
+        hw0_c = (x0.shape[-2] // 8, x0.shape[-1] // 8)
+        hw1_c = (x1.shape[-2] // 8, x1.shape[-1] // 8)
+        hw0_g = (x0.shape[-2] // 32, x0.shape[-1] // 32)
+        hw1_g = (x1.shape[-2] // 32, x1.shape[-1] // 32)
+        gen = None
+        if not self.training:
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(0)
+
+        # ---- backbone (one pass if both images have the same size) ----
+        if x0.shape == x1.shape:
+            g, c, f = self.backbone(torch.cat([x0, x1], dim=0))
+            (g0, g1), (c0, c1), (f2_0, f2_1) = g.split(B), c.split(B), f.split(B)
+        else:
+            g0, c0, f2_0 = self.backbone(x0)
+            g1, c1, f2_1 = self.backbone(x1)
+        g0, g1 = _to_tokens(self.pos32(g0)), _to_tokens(self.pos32(g1))  # (B, Lg, Cg)
+        c0, c1 = _to_tokens(self.pos8(c0)), _to_tokens(self.pos8(c1))  # (B, L, C), (B, S, C)
+
+        # ---- validity masks of the padded grids and cell locations ----
+        v0 = _valid_cells(hw0, hw0_c, 8, dev)[None].expand(B, -1)  # (B, L)
+        v1 = _valid_cells(hw1, hw1_c, 8, dev)[None].expand(B, -1)  # (B, S)
+        vg0 = _valid_cells(hw0, hw0_g, 32, dev)[None].expand(B, -1)
+        vg1 = _valid_cells(hw1, hw1_g, 32, dev)[None].expand(B, -1)
+        m0 = None if bool(v0.all()) else v0
+        m1 = None if bool(v1.all()) else v1
+        mg0 = None if bool(vg0.all()) else vg0
+        mg1 = None if bool(vg1.all()) else vg1
+        pad_mask = None if (m0 is None and m1 is None) else (v0[:, :, None] & v1[:, None, :])
+        xy0 = _grid(*hw0_c, 8, dev)[None].expand(B, -1, -1)  # (B, L, 2) pixels
+        xy1 = _grid(*hw1_c, 8, dev)[None].expand(B, -1, -1)  # (B, S, 2)
+
+        # ---- multi-level interaction ----
+        g0, g1 = self.init_global(g0, g1, mg0, mg1)
+        c0, c1 = self.init_local(c0, c1, m0, m1)
+        g0, g1, c0, c1 = self._fuse(self.init_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
+
+        gt = self._gt_tensor(data.get("gt_matches"), dev)
+        gt_idx = tuple(gt.unbind(1)) if gt is not None else None
+        want_mats = bool(data.get("return_log_matrices"))
+        # M_0: dense dual softmax (padding masked when present); band_match never forms L x S
+        mres = band_match(c0, c1, pad_mask, conf.temperature, gt=gt_idx)
+        log_mats = [band_log_dual_softmax(c0, c1, pad_mask, conf.temperature)] if want_mats else None
+        gt_lp = [mres.gt_log_m.clamp_min(LOG_PROB_FLOOR)] if gt is not None else None
+
+        T = conf.num_iterations
+        fb = torch.zeros(T, B, dtype=torch.bool, device=dev)
+        reason = torch.zeros(T, B, dtype=torch.long, device=dev)
+        n_conf = torch.zeros(T, B, dtype=torch.long, device=dev)
+        n_inl = torch.zeros(T, B, dtype=torch.long, device=dev)
+        Fs = torch.zeros(T, B, 3, 3, device=dev)
+        band_share = torch.full((T,), float("nan"), device=dev)
+        band_recall = torch.full((T,), float("nan"), device=dev)
+        oracle = data.get("F")
+        counts = {k: 0 for k in FALLBACK_NAMES}
+        counts["oracle"] = 0
+        half_width = conf.band_half_width * 8.0  # [R1] s0 cells -> pixels (coordinates are pixels)
+
+        for t in range(T):
+            blk = self._block(t)
+            # -- confident pairs of M_{t-1}, anchors, structured features, F (no gradient) --
+            with torch.no_grad():
+                p0, p1, pc, pv = self._confident(mres, xy0, xy1, v0, v1)
+                n_conf[t] = pv.sum(1)
+                a0, a1, av = select_anchors(p0, p1, pc, pv, conf.num_anchors, training=self.training, generator=gen)
+                r0 = structured_features(xy0, a0, av)  # (B, L, 3 NA)
+                r1 = structured_features(xy1, a1, av)  # (B, S, 3 NA)
+                if oracle is not None:
+                    Ft = torch.as_tensor(oracle, device=dev, dtype=torch.float32).reshape(B, 3, 3)
+                    ok = torch.ones(B, dtype=torch.bool, device=dev)
+                    counts["oracle"] += B
+                else:
+                    res = estimate_fundamental(
+                        p0, p1, pc, pv, threshold=conf.fundamental_threshold,
+                        num_hypotheses=conf.fundamental_hypotheses, generator=gen,
+                        min_points=conf.min_confident, min_inliers=conf.min_inliers,
+                        min_inlier_ratio=conf.min_inlier_ratio,
+                    )
+                    Ft, ok = res.F.float(), res.ok
+                    reason[t] = res.reason
+                    n_inl[t] = res.num_inliers
+                    for code, name in enumerate(FALLBACK_NAMES):
+                        counts[name] += int((res.reason == code).sum())
+                fb[t] = ~ok
+                Fs[t] = torch.where(ok[:, None, None], Ft, torch.zeros_like(Ft))
+                any_ok = bool(ok.any())
+                band01 = band10 = None
+                if any_ok:
+                    # lazy bands (lines + keys); fallback pairs (ok False) see every key
+                    band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok)
+                    band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok)
+                    band_share[t] = band01.key_share()[ok].mean()
+                    if gt is not None:
+                        gb, gi, gj = gt_idx
+                        sel = ok[gb]
+                        if bool(sel.any()):
+                            band_recall[t] = band01.contains(gi[sel], gj[sel], gb[sel]).float().mean()
+                    if pad_mask is not None:  # padding present: dense masks that also exclude it
+                        band01 = band01.dense() & pad_mask
+                        band10 = band10.dense() & pad_mask.transpose(1, 2)
+
+            # -- structured feature fusion, global layers at 1/32 --
+            c0 = blk.structured(c0, r0)
+            c1 = blk.structured(c1, r1)
+            g0, g1 = blk.global_layer(g0, g1, mg0, mg1)
+            # -- epipolar attention at 1/8 (fallback pairs: global) --
+            c0, c1 = self._cross(blk, c0, c1, band01, band10, ok, m0, m1, pad_mask)
+            if blk.scale_fusion is not None:
+                g0, g1, c0, c1 = self._fuse(blk.scale_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
+            # -- epipolar matching: dual softmax inside the band (global for fallback pairs) --
+            match_mask = band01 if band01 is not None else pad_mask
+            mres = band_match(c0, c1, match_mask, conf.temperature, gt=gt_idx)
+            if want_mats:
+                log_mats.append(band_log_dual_softmax(c0, c1, match_mask, conf.temperature))
+            if gt_lp is not None:
+                gt_lp.append(mres.gt_log_m.clamp_min(LOG_PROB_FLOOR))
+
+        # ---- coarse matches of M_T ----
+        with torch.no_grad():
+            b_ids, i_ids, j_ids, mconf = self._extract(mres, hw0, hw0_c, hw1, hw1_c)
+        k = b_ids.numel()
+        fine_b, fine_i, fine_j = b_ids, i_ids, j_ids
+        gt_f = None
+        if gt is not None and gt.shape[0] > 0:
+            gt_f = gt
+            if gt_f.shape[0] > conf.max_train_fine_matches:
+                if self.training:
+                    perm = torch.randperm(gt_f.shape[0], device=dev)[: conf.max_train_fine_matches]
+                    gt_f = gt_f[perm]
+                else:
+                    gt_f = gt_f[: conf.max_train_fine_matches]
+            fine_b = torch.cat([b_ids, gt_f[:, 0]])
+            fine_i = torch.cat([i_ids, gt_f[:, 1]])
+            fine_j = torch.cat([j_ids, gt_f[:, 2]])
+        offsets, std = self.fine(f2_0, f2_1, c0, c1, fine_b, fine_i, fine_j)
+
+        w0c, w1c = hw0_c[1], hw1_c[1]
+        kp0 = torch.stack([i_ids % w0c, i_ids // w0c], dim=-1).float() * 8.0
+        kp1_c = torch.stack([j_ids % w1c, j_ids // w1c], dim=-1).float() * 8.0
+        radius = float((conf.fine_window // 2) * 2)
+        kp1 = kp1_c + offsets[:k] * radius
+        out: dict[str, Any] = {
+            "keypoints0": kp0,
+            "keypoints1": kp1,
+            "confidence": mconf,
+            "batch_indexes": b_ids,
+            "matches_coarse": torch.stack([b_ids, i_ids, j_ids], dim=-1),
+            "fine_offsets": offsets[:k],
+            "fine_std": std[:k],
+            "hw0_c": hw0_c,
+            "hw1_c": hw1_c,
+            "fallbacks": counts,
+            "fallback": fb,
+            "fallback_reason": reason,
+            "num_confident": n_conf,
+            "num_inliers": n_inl,
+            "fundamental": Fs,
+            "band_share": band_share,
+        }
+        if gt is not None:
+            out["gt_log_probs"] = torch.stack(gt_lp, dim=0)
+            out["band_recall"] = band_recall
+            if gt_f is None:
+                gt_f = gt.new_zeros((0, 3))
+            out["fine_gt_matches"] = gt_f
+            out["fine_gt_offsets"] = offsets[k:]
+            out["fine_gt_std"] = std[k:]
+        if log_mats is not None:
+            out["log_matrices"] = log_mats
+        return out
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _pad(img: torch.Tensor) -> torch.Tensor:
+        h, w = img.shape[-2:]
+        ph, pw = (-h) % 32, (-w) % 32
+        if ph or pw:
+            img = F.pad(img, (0, pw, 0, ph), value=0.0)
+        return img
+
+    @staticmethod
+    def _fuse(mod: ScaleFusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g):
+        G0, C0 = mod(_to_map(g0, *hw0_g), _to_map(c0, *hw0_c))
+        G1, C1 = mod(_to_map(g1, *hw1_g), _to_map(c1, *hw1_c))
+        return _to_tokens(G0), _to_tokens(G1), _to_tokens(C0), _to_tokens(C1)
+
+    def _cross(self, blk: IterationBlock, c0, c1, band01, band10, ok, m0, m1, pad_mask):
+        """Cross attention at 1/8 of one iteration: inside the band for pairs with an F.
+
+        Fallback pairs (``ok`` False) attend globally: with the iteration's linear layer
+        (``fallback_attention="linear"``) or with the epipolar layer over every key ("vanilla").
+        Image 0 is updated first; image 1 then attends to the updated image 0 (LoFTR order).
+        """
+        lin = blk.fallback_cross
+        if band01 is None:  # no pair has an F
+            if lin is not None:
+                c0 = lin(c0, c1, m0, m1)
+                return c0, lin(c1, c0, m1, m0)
+            c0 = blk.epipolar(c0, c1, pad_mask)
+            return c0, blk.epipolar(c1, c0, None if pad_mask is None else pad_mask.transpose(1, 2))
+        mixed = lin is not None and not bool(ok.all())
+        n0 = blk.epipolar(c0, c1, band01)
+        if mixed:
+            n0 = torch.where(ok[:, None, None], n0, lin(c0, c1, m0, m1))
+        n1 = blk.epipolar(c1, n0, band10)
+        if mixed:
+            n1 = torch.where(ok[:, None, None], n1, lin(c1, n0, m1, m0))
+        return n0, n1
+
+    def _confident(self, mres, xy0, xy1, v0, v1):
+        """Mutual-NN matches of ``M`` with conf > sigma_h, the most confident ``max_fundamental_points``.
+
+        Returns pts0, pts1 ``(B, N, 2)`` pixels, conf ``(B, N)``, valid ``(B, N)`` bool.
+        """
+        conf = self.conf
+        row_max, row_arg = mres.row_max, mres.row_argmax  # (B, L)
+        L = row_max.shape[1]
+        mutual = torch.gather(mres.col_argmax, 1, row_arg) == torch.arange(L, device=row_max.device)[None]
+        good = mutual & (row_max > math.log(conf.sigma_h)) & v0 & torch.gather(v1, 1, row_arg)
+        score = torch.where(good, row_max, torch.full_like(row_max, -float("inf")))
+        top, idx = score.topk(min(L, conf.max_fundamental_points), dim=1)  # (B, N)
+        valid = torch.isfinite(top)
+        p0 = torch.gather(xy0, 1, idx[..., None].expand(-1, -1, 2))
+        p1 = torch.gather(xy1, 1, torch.gather(row_arg, 1, idx)[..., None].expand(-1, -1, 2))
+        c = torch.where(valid, top.exp(), torch.zeros_like(top))
+        return p0, p1, c, valid
+
+    def _extract(self, mres, hw0, hw0_c, hw1, hw1_c):
+        """LoFTR's coarse matches: conf > coarse_threshold, mutual nearest neighbour, border removed.
+
+        Returns b_ids, i_ids, j_ids ``(K,)`` long and confidence ``(K,)``, ordered by (b, i).
+        """
+        conf = self.conf
+        dev = mres.row_max.device
+        in0 = _inner_cells(hw0, hw0_c, conf.border_rm, dev)  # (L,)
+        in1 = _inner_cells(hw1, hw1_c, conf.border_rm, dev)  # (S,)
+        row_max, row_arg = mres.row_max, mres.row_argmax
+        L = row_max.shape[1]
+        mutual = torch.gather(mres.col_argmax, 1, row_arg) == torch.arange(L, device=dev)[None]
+        good = mutual & (row_max > math.log(conf.coarse_threshold)) & in0[None] & in1[row_arg]
+        b_ids, i_ids = torch.nonzero(good, as_tuple=True)
+        j_ids = row_arg[b_ids, i_ids]
+        return b_ids, i_ids, j_ids, row_max[b_ids, i_ids].exp()
+
+    @staticmethod
+    def _gt_tensor(gt, dev) -> torch.Tensor | None:
+        if gt is None:
+            return None
+        if isinstance(gt, Mapping):
+            gt = torch.stack([gt["b_ids"], gt["i_ids"], gt["j_ids"]], dim=-1)
+        gt = torch.as_tensor(gt, device=dev).long()
+        if gt.dim() != 2 or gt.shape[1] != 3:
+            raise ValueError(f"SEM: gt_matches must be (G, 3) rows (b, i, j), got {tuple(gt.shape)}")
+        return gt
