@@ -209,7 +209,7 @@ def _check_imported(image_path: Path, names: list[str], images: dict, conf: Data
         return
     for n in missing:
         read_image(image_path / n)  # raises SemSfmError naming the file if it is not an image
-    if conf.camera_mode in ("SINGLE", "PER_FOLDER") and conf.camera_params is None:
+    if conf.camera_mode in ("SINGLE", "PER_FOLDER"):
         from .images import image_size
 
         sizes = {}
@@ -311,9 +311,9 @@ def import_features(
 
         # Read everything first so that a bad h5 entry leaves the database untouched.
         keypoints = {}
-        for n in tqdm(feat_names, desc="import keypoints", disable=len(feat_names) < 50):
-            kp, _ = h5io.read_features(features_path, n)
-            keypoints[n] = kp
+        with h5io.open_h5(features_path, "r") as ff:
+            for n in tqdm(feat_names, desc="import keypoints", disable=len(feat_names) < 50):
+                keypoints[n] = h5io.read_features(ff, n)[0]
         matches = {}
         with h5io.open_h5(matches_path, "r") as mf:
             for a, b in tqdm(pairs, desc="import matches", disable=len(pairs) < 50):

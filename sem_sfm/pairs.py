@@ -182,6 +182,12 @@ def write_pairs(path: str | Path, pairs: Iterable[Sequence[str]]) -> Path:
             raise ValueError(f"pair of image {a!r} with itself")
         if any(c in x for x in (a, b) for c in "\n\r"):
             raise ValueError(f"image name with a line break cannot be written to a pairs file: {a!r} {b!r}")
+    spaced = next((x for p in pairs for x in p if any(c.isspace() for c in x)), None)
+    if spaced is not None:
+        logger.warning(
+            "pairs file %s: image name %r contains whitespace; sem-sfm reads it back, "
+            "but COLMAP's own pairs-file reader splits names at spaces", path, spaced,
+        )
     atomic_write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
     return path
 

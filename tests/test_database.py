@@ -105,6 +105,8 @@ def test_single_camera_with_different_sizes_is_refused(tmp_path):
     with pytest.raises(SemSfmError, match="differ in size.*PER_IMAGE"):
         D.create_database(img, tmp_path / "db.db")
     assert not (tmp_path / "db.db").exists()
+    with pytest.raises(SemSfmError, match="differ in size"):  # also with given intrinsics
+        D.create_database(img, tmp_path / "db.db", D.DatabaseConfig(camera_params="50,32,24,0"))
     D.create_database(img, tmp_path / "db.db", D.DatabaseConfig(camera_mode="PER_IMAGE"))
     assert len(D.image_ids(tmp_path / "db.db")) == 2
 
