@@ -24,6 +24,7 @@ STAGE_MODULES = [
     "sem_sfm.mapping",
     "sem_sfm.sift",
     "sem_sfm.evaluate",
+    "sem_sfm.match",
     "sem_sfm.tracks",
 ]
 

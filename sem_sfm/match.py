@@ -1,0 +1,386 @@
+"""SEM over a list of image pairs -> ``matches_raw.h5`` (batched, cached, resumable).
+
+For every pair ``name0 name1`` of a pairs file, both images are read in gray, resized so that
+their longest side is ``resize_max`` (aspect ratio kept; never upsampled), matched by SEM, and
+the matched points are mapped back to ORIGINAL-image pixels with the pixel-CENTRE convention
+(the centre of pixel (0, 0) is (0, 0)):
+
+    x_orig = (x_resized + 0.5) * (W_orig / W_resized) - 0.5      (same for y with heights)
+
+The result of each pair (``keypoints0 (K,2)``, ``keypoints1 (K,2)``, ``scores (K,)`` = SEM's
+confidence) is written to ``matches_raw.h5`` as soon as its batch is done, through
+:mod:`sem_sfm.h5io` (each group staged and moved atomically), so an interrupted run loses at most
+the batch in flight and a re-run continues with the missing pairs.
+
+The file records what produced it in ``attrs["config"]``: the :class:`MatchConfig` plus the
+identity of the model (the SHA-1 of the checkpoint file, or "random" and the preset). A run
+with a different configuration never reuses, or adds to, a file made by another one: the stale
+file is replaced by a fresh one (with a warning). A file that was not made by this stage is
+never touched without ``overwrite``.
+
+Command line::
+
+    sem-sfm match --image_path images/ --pairs_path pairs.txt --output_path out/matches_raw.h5 \
+        [--device cpu|cuda|auto] [--resize_max 640] [--checkpoint PATH] [--batch_size N]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .config import Presets, atomic_write_text, to_dict
+from .errors import SemSfmError
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+MATCHER_FORMAT = "sem_sfm.match/1"  # recorded in the file; bump when the stored results change meaning
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """How SEM is run over the pairs."""
+
+    resize_max: int = 640  # longest image side fed to SEM, pixels (0 = original size; never upsampled)
+    batch_size: int = 1  # pairs per forward pass (pairs of equal resized sizes are batched together)
+    device: str = "auto"  # "auto" (CUDA if available) | "cpu" | "cuda" | "cuda:N"
+    checkpoint: str = ""  # SEM checkpoint path; "" = the shipped weights in sem_sfm/weights/ if any
+    preset: str = "cpu"  # SEM preset used only when no checkpoint exists (random weights, with a warning)
+    max_matches: int = 0  # keep at most this many matches per pair, best confidence first (0 = all)
+    min_confidence: float = 0.0  # drop matches below this confidence (SEM already applies its own 0.2)
+    mixed_precision: bool = False  # CUDA only: run the network under fp16 autocast
+    num_threads: int = 0  # CPU threads for torch (0 = torch's default)
+
+
+PRESETS = Presets(
+    MatchConfig,
+    {
+        "default": {},
+        "fast": {"resize_max": 480},
+        "fine": {"resize_max": 832},
+        "gpu": {"resize_max": 832, "batch_size": 4, "device": "cuda", "mixed_precision": True},
+    },
+)
+
+
+def find_default_checkpoint() -> Path | None:
+    """The shipped checkpoint: ``sem_sfm/weights/*.pt``; ``default*.pt`` preferred, else the first by name."""
+    if not WEIGHTS_DIR.is_dir():
+        return None
+    cands = sorted(WEIGHTS_DIR.glob("*.pt"))
+    if not cands:
+        return None
+    preferred = [p for p in cands if p.stem.startswith("default")]
+    return (preferred or cands)[0]
+
+
+def _file_sha1(path: Path) -> str:
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def model_identity(conf: MatchConfig) -> dict:
+    """What identifies the weights: checkpoint path and SHA-1, or the random preset."""
+    if conf.checkpoint:
+        p = Path(conf.checkpoint)
+        if not p.is_file():
+            raise SemSfmError(f"match: checkpoint {p} does not exist")
+        return {"weights": "checkpoint", "checkpoint": str(p), "sha1": _file_sha1(p)}
+    p = find_default_checkpoint()
+    if p is not None:
+        return {"weights": "shipped", "checkpoint": str(p), "sha1": _file_sha1(p)}
+    return {"weights": "random", "preset": conf.preset, "seed": 0}
+
+
+def stage_record(conf: MatchConfig) -> dict:
+    """The configuration recorded in ``matches_raw.h5`` (what must agree for a cache to be reused).
+
+    ``device``, ``batch_size`` and ``num_threads`` do not change the matches and are left out, so
+    a run started on a GPU can be finished on the CPU.
+    """
+    d = to_dict(conf)
+    for k in ("device", "batch_size", "num_threads"):
+        d.pop(k)
+    d.pop("checkpoint")
+    return {"format": MATCHER_FORMAT, "match": d, "model": model_identity(conf)}
+
+
+def load_model(conf: MatchConfig, device: str):
+    """The SEM of ``conf`` on ``device`` in eval mode (warns loudly if the weights are random)."""
+    from .model import SEM
+
+    ident = model_identity(conf)
+    if ident["weights"] == "random":
+        msg = (
+            f"no SEM checkpoint given and none shipped in {WEIGHTS_DIR}: using RANDOMLY INITIALISED "
+            f"weights of preset {conf.preset!r}; matches will be meaningless (pass --checkpoint PATH)"
+        )
+        logger.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        import torch
+
+        with torch.random.fork_rng(devices=[]):  # reproducible: a resumed run gets the same weights
+            torch.manual_seed(0)
+            model = SEM.from_preset(conf.preset)
+    else:
+        logger.info("match: SEM weights %s", ident["checkpoint"])
+        model = SEM.from_checkpoint(ident["checkpoint"])
+    return model.eval().to(device)
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise SemSfmError(f"match: device {name!r} requested but CUDA is not available (use --device cpu)")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise SemSfmError(f"match: unknown device {name!r} (auto | cpu | cuda | cuda:N)")
+    return name
+
+
+def resized_size(width: int, height: int, resize_max: int) -> tuple[int, int]:
+    """``(w, h)`` with the longest side ``resize_max`` (aspect kept, never upsampled, at least 1)."""
+    if resize_max <= 0 or max(width, height) <= resize_max:
+        return width, height
+    s = resize_max / max(width, height)
+    return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def to_original(points: np.ndarray, size_resized: tuple[int, int], size_orig: tuple[int, int]) -> np.ndarray:
+    """Map ``points (K,2)`` from resized to original pixels, pixel-centre origin in both."""
+    sx = size_orig[0] / size_resized[0]
+    sy = size_orig[1] / size_resized[1]
+    out = np.empty_like(points, dtype=np.float32)
+    out[:, 0] = (points[:, 0] + 0.5) * sx - 0.5
+    out[:, 1] = (points[:, 1] + 0.5) * sy - 0.5
+    return out
+
+
+class _ImageCache:
+    """Gray images resized for SEM, ``(1, h, w)`` float32 tensors in [0, 1], least recently used kept."""
+
+    def __init__(self, image_path: Path, resize_max: int, capacity: int = 64):
+        self.image_path = image_path
+        self.resize_max = resize_max
+        self.capacity = capacity
+        self.items: OrderedDict[str, tuple] = OrderedDict()
+
+    def get(self, name: str):
+        import cv2
+        import torch
+
+        from .images import read_image
+
+        if name in self.items:
+            self.items.move_to_end(name)
+            return self.items[name]
+        img = read_image(self.image_path / name, grayscale=True)
+        h, w = img.shape
+        rw, rh = resized_size(w, h, self.resize_max)
+        if (rw, rh) != (w, h):
+            img = cv2.resize(img, (rw, rh), interpolation=cv2.INTER_AREA)
+        t = torch.from_numpy(img.astype(np.float32) / 255.0)[None]
+        item = (t, (w, h), (rw, rh))
+        self.items[name] = item
+        if len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+        return item
+
+
+def _record_json(record: dict) -> str:
+    return json.dumps(record, sort_keys=True)
+
+
+def _prepare_output(output_path: Path, record: dict, overwrite: bool) -> None:
+    """Keep ``output_path`` if it was made with ``record``; else replace it (see the module doc)."""
+    from . import h5io
+
+    if not output_path.exists():
+        return
+    if overwrite:
+        logger.info("match: --overwrite: removing %s", output_path)
+        output_path.unlink()
+        return
+    try:
+        attrs = h5io.read_attrs(output_path)
+    except SemSfmError:
+        raise SemSfmError(
+            f"match: output {output_path} exists but is not a readable h5 file; pass --overwrite to replace it"
+        ) from None
+    old = attrs.get("config")
+    if not isinstance(old, dict) or old.get("format", "").split("/")[0] != MATCHER_FORMAT.split("/")[0]:
+        raise SemSfmError(
+            f"match: output {output_path} exists and was not written by `sem-sfm match`; "
+            "pass --overwrite to replace it"
+        )
+    if _record_json(old) != _record_json(record):
+        logger.warning(
+            "match: %s was made with a different configuration or different weights; "
+            "recomputing every pair into a fresh file", output_path
+        )
+        output_path.unlink()
+
+
+def run_match(
+    image_path: str | Path,
+    pairs_path: str | Path,
+    output_path: str | Path,
+    conf: MatchConfig | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Match every pair of ``pairs_path`` with SEM into ``output_path`` (``matches_raw.h5``).
+
+    Resumable and cached (see the module docstring). Returns ``output_path``. Also writes
+    ``<output_path stem>.json`` beside it: the configuration, per-run timing (pairs/s) and SEM's
+    fallback counts.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from . import h5io
+    from .images import list_images
+    from .pairs import read_pairs
+
+    conf = conf or MatchConfig()
+    image_path, pairs_path, output_path = Path(image_path), Path(pairs_path), Path(output_path)
+    names = list_images(image_path)
+    pairs = read_pairs(pairs_path, names)
+    if conf.batch_size < 1:
+        raise SemSfmError(f"match: batch_size must be >= 1, got {conf.batch_size}")
+    if conf.resize_max < 0:
+        raise SemSfmError(f"match: resize_max must be >= 0, got {conf.resize_max}")
+    record = stage_record(conf)
+    _prepare_output(output_path, record, overwrite)
+    output_path.parent.mkdir(parents=True, exist_ok=True)
+
+    done = set()
+    if output_path.exists():
+        with h5io.open_h5(output_path, "r") as f:
+            done = {p for p in pairs if h5io.find_pair(f, *p) is not None}
+    todo = [p for p in pairs if p not in done]
+    info_path = output_path.with_suffix(".json")
+    if not todo:
+        logger.info("match: all %d pairs already in %s", len(pairs), output_path)
+        if not output_path.exists():  # no pairs at all: still a valid (empty) file
+            with h5io.open_h5(output_path, "a") as f:
+                f.attrs["config"] = _record_json(record)
+        return output_path
+    if done:
+        logger.info("match: resuming, %d of %d pairs already done", len(done), len(pairs))
+
+    device = resolve_device(conf.device)
+    if conf.num_threads > 0:
+        torch.set_num_threads(conf.num_threads)
+    model = load_model(conf, device)
+    cache = _ImageCache(image_path, conf.resize_max)
+
+    # group pairs of equal resized sizes so that they can share a batch (order kept otherwise)
+    def size_of(name):
+        return cache.get(name)[2]
+
+    groups: OrderedDict[tuple, list] = OrderedDict()
+    for p in todo:
+        groups.setdefault((size_of(p[0]), size_of(p[1])), []).append(p)
+    batches = [g[i : i + conf.batch_size] for g in groups.values() for i in range(0, len(g), conf.batch_size)]
+
+    fallbacks: dict[str, int] = {}
+    n_matches = 0
+    t0 = time.time()
+    attrs = {"config": _record_json(record)}
+    use_amp = conf.mixed_precision and device.startswith("cuda")
+    bar = tqdm(total=len(pairs), initial=len(done), unit="pair", desc="match", disable=not progress,
+               dynamic_ncols=True)
+    try:
+        for batch in batches:
+            im0 = torch.stack([cache.get(a)[0] for a, _ in batch]).to(device)  # (B, 1, h0, w0)
+            im1 = torch.stack([cache.get(b)[0] for _, b in batch]).to(device)  # (B, 1, h1, w1)
+            with torch.inference_mode(), torch.autocast(device.split(":")[0], enabled=use_amp):
+                out = model({"image0": im0, "image1": im1})
+            for k, v in out.get("fallbacks", {}).items():
+                fallbacks[k] = fallbacks.get(k, 0) + int(v)
+            kp0 = out["keypoints0"].float().cpu().numpy()
+            kp1 = out["keypoints1"].float().cpu().numpy()
+            conf_ = out["confidence"].float().cpu().numpy()
+            bidx = out["batch_indexes"].cpu().numpy()
+            with h5io.open_h5(output_path, "a") as f:
+                for b, (n0, n1) in enumerate(batch):
+                    sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence))
+                    if conf.max_matches > 0 and len(sel) > conf.max_matches:
+                        sel = sel[np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]]
+                    _, o0, r0 = cache.get(n0)
+                    _, o1, r1 = cache.get(n1)
+                    k0 = to_original(kp0[sel], r0, o0)
+                    k1 = to_original(kp1[sel], r1, o1)
+                    h5io.write_raw_matches(f, n0, n1, k0, k1, conf_[sel].astype(np.float32), attrs)
+                    n_matches += len(sel)
+            bar.update(len(batch))
+    finally:
+        bar.close()
+    elapsed = time.time() - t0
+    summary = {
+        "config": to_dict(conf),
+        "record": record,
+        "device": device,
+        "pairs": len(pairs),
+        "pairs_matched_this_run": len(todo),
+        "pairs_reused": len(done),
+        "mean_matches_this_run": n_matches / max(1, len(todo)),
+        "seconds_this_run": round(elapsed, 3),
+        "pairs_per_second": round(len(todo) / elapsed, 4) if elapsed > 0 else None,
+        "fallbacks_this_run": fallbacks,
+    }
+    atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    logger.info(
+        "match: %d pairs in %.1fs (%.2f pairs/s, %.0f matches/pair) on %s -> %s",
+        len(todo), elapsed, len(todo) / max(elapsed, 1e-9), n_matches / max(1, len(todo)), device, output_path,
+    )
+    return output_path
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "match",
+        help="run SEM over image pairs into matches_raw.h5 (cached, resumable)",
+        description="Match every pair of a pairs file with SEM; the dense matches are written to an h5 file "
+        "in original-image pixels (pixel-centre origin). An interrupted run continues where it stopped.",
+    )
+    p.add_argument("--image_path", required=True, type=Path, help="image folder")
+    p.add_argument("--pairs_path", required=True, type=Path, help="pairs file (name0 name1 per line)")
+    p.add_argument("--output_path", required=True, type=Path, help="matches_raw.h5 to write")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--resize_max", type=int, help="longest image side fed to SEM (0 = original)")
+    p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
+    p.add_argument("--batch_size", type=int, help="pairs per forward pass")
+    p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    p.set_defaults(func=_cli)
+
+
+def _overrides(args, keys: Sequence[str]) -> dict:
+    return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+
+
+def _cli(args) -> int:
+    conf = PRESETS.get_conf(
+        args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches"))
+    )
+    out = run_match(args.image_path, args.pairs_path, args.output_path, conf, overwrite=args.overwrite)
+    print(f"wrote {out}")
+    return 0

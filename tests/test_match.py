@@ -1,0 +1,163 @@
+"""sem_sfm.match: coordinates back in original pixels, resumable cache, never a stale cache.
+
+These tests run SEM's small ``cpu`` preset on tiny images. With random weights (when no trained
+checkpoint is shipped) the matches carry no meaning, but everything checked here does not
+depend on the weights: where image 0's points lie (coarse-cell centres mapped back to the
+original image), what is cached, reused and recomputed.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from sem_sfm import h5io  # noqa: E402
+from sem_sfm.errors import SemSfmError  # noqa: E402
+from sem_sfm.match import MatchConfig, resized_size, run_match, to_original  # noqa: E402
+from sem_sfm.pairs import write_pairs  # noqa: E402
+
+W, H = 256, 192
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    """Four views of a random texture shifted by a few pixels."""
+    root = tmp_path_factory.mktemp("images")
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur((rng.random((H + 40, W + 40)) * 255).astype(np.uint8), (0, 0), 2.0)
+    names = []
+    for k in range(4):
+        img = tex[4 * k : 4 * k + H, 6 * k : 6 * k + W]
+        name = f"v{k}.png"
+        cv2.imwrite(str(root / name), img)
+        names.append(name)
+    return root, names
+
+
+def _conf(**kw):
+    base = dict(resize_max=128, device="cpu", num_threads=1, preset="cpu")
+    base.update(kw)
+    return MatchConfig(**base)
+
+
+def _run(images, tmp, pairs, **kw):
+    root, _ = images
+    pp = tmp / "pairs.txt"
+    write_pairs(pp, pairs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # random weights warning
+        return run_match(root, pp, tmp / "matches_raw.h5", _conf(**kw), progress=False)
+
+
+def test_resize_and_mapping_roundtrip():
+    assert resized_size(640, 480, 320) == (320, 240)
+    assert resized_size(100, 50, 320) == (100, 50)  # never upsampled
+    assert resized_size(640, 480, 0) == (640, 480)
+    # pixel centres: the centre of resized pixel 0 covers original pixels 0..1 -> 0.5
+    pts = np.array([[0.0, 0.0], [319.0, 239.0]], np.float32)
+    np.testing.assert_allclose(to_original(pts, (320, 240), (640, 480)), [[0.5, 0.5], [638.5, 478.5]])
+
+
+def test_match_writes_original_pixel_coordinates(images, tmp_path):
+    root, names = images
+    out = _run(images, tmp_path, [(names[0], names[1]), (names[0], names[2])])
+    pairs = h5io.list_raw_pairs(out)
+    assert sorted(pairs) == [(names[0], names[1]), (names[0], names[2])]
+    scale = W / 128  # 256x192 matched at 128x96
+    for n0, n1 in pairs:
+        k0, k1, s = h5io.read_raw_matches(out, n0, n1)
+        assert k0.dtype == np.float32 and k0.shape == k1.shape and s.shape == (len(k0),)
+        if len(k0) == 0:
+            continue
+        # image 0's points are coarse-cell centres 8*i of the resized image, mapped back
+        grid = (k0 + 0.5) / scale - 0.5
+        np.testing.assert_allclose(grid / 8.0, np.round(grid / 8.0), atol=1e-4)
+        assert (k0 >= -0.5).all() and (k0[:, 0] < W).all() and (k0[:, 1] < H).all()
+        assert np.isfinite(k1).all() and (s >= 0).all() and (s <= 1).all()
+    cfg = h5io.read_attrs(out)["config"]
+    assert cfg["match"]["resize_max"] == 128 and "model" in cfg
+
+
+def test_resume_reuses_done_pairs_and_results_are_deterministic(images, tmp_path):
+    root, names = images
+    first = [(names[0], names[1]), (names[1], names[2])]
+    out = _run(images, tmp_path, first)
+    before = {p: h5io.read_raw_matches(out, *p) for p in first}
+    # an interrupted run = a file holding only some pairs: a re-run computes only the missing ones
+    all_pairs = first + [(names[2], names[3]), (names[0], names[3])]
+    _run(images, tmp_path, all_pairs)
+    info = json.loads(out.with_suffix(".json").read_text())
+    assert info["pairs_reused"] == 2 and info["pairs_matched_this_run"] == 2
+    for p in first:
+        for a, b in zip(before[p], h5io.read_raw_matches(out, *p)):
+            np.testing.assert_array_equal(a, b)
+    # recompute one reused pair from scratch in a fresh file: identical (deterministic inference)
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    out2 = _run(images, fresh, [first[1]])
+    for a, b in zip(h5io.read_raw_matches(out2, *first[1]), before[first[1]]):
+        np.testing.assert_array_equal(a, b)
+    # nothing left to do: the file is untouched
+    mtime = out.stat().st_mtime_ns
+    _run(images, tmp_path, all_pairs)
+    assert out.stat().st_mtime_ns == mtime
+
+
+def test_changed_config_is_never_served_stale(images, tmp_path):
+    root, names = images
+    pairs = [(names[0], names[1]), (names[2], names[3])]
+    out = _run(images, tmp_path, pairs)
+    k_old = h5io.read_raw_matches(out, *pairs[0])[0]
+    _run(images, tmp_path, pairs, resize_max=96)
+    info = json.loads(out.with_suffix(".json").read_text())
+    assert info["pairs_reused"] == 0 and info["pairs_matched_this_run"] == 2
+    assert h5io.read_attrs(out)["config"]["match"]["resize_max"] == 96
+    k_new = h5io.read_raw_matches(out, *pairs[0])[0]
+    if len(k_old) and len(k_new):
+        # the coarse grid is now 8 px of a 96-px-wide image: a different set of positions
+        assert not (len(k_old) == len(k_new) and np.allclose(k_old, k_new))
+    # device / batch size do not change results: the cache is reused
+    mtime = out.stat().st_mtime_ns
+    _run(images, tmp_path, pairs, resize_max=96, batch_size=2)
+    assert out.stat().st_mtime_ns == mtime
+    assert h5io.read_attrs(out)["config"]["match"]["resize_max"] == 96
+
+
+def test_batched_equals_unbatched(images, tmp_path):
+    root, names = images
+    pairs = [(names[0], names[1]), (names[1], names[2]), (names[2], names[3])]
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    oa = _run(images, a, pairs, batch_size=1)
+    ob = _run(images, b, pairs, batch_size=3)
+    for p in pairs:
+        ka, kb = h5io.read_raw_matches(oa, *p), h5io.read_raw_matches(ob, *p)
+        assert len(ka[0]) == len(kb[0])
+        for x, y in zip(ka, kb):
+            np.testing.assert_allclose(x, y, atol=1e-3)
+
+
+def test_foreign_output_is_not_overwritten(images, tmp_path):
+    root, names = images
+    out = tmp_path / "matches_raw.h5"
+    with h5py.File(out, "w") as f:
+        f["something"] = np.arange(3)
+    before = out.read_bytes()
+    with pytest.raises(SemSfmError, match="not written by `sem-sfm match`"):
+        _run(images, tmp_path, [(names[0], names[1])])
+    assert out.read_bytes() == before
+
+
+def test_missing_checkpoint_is_an_error(images, tmp_path):
+    root, names = images
+    with pytest.raises(SemSfmError, match="does not exist"):
+        _run(images, tmp_path, [(names[0], names[1])], checkpoint=str(tmp_path / "nope.pt"))
