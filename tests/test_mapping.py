@@ -1,0 +1,210 @@
+"""Verification and mapping on a synthetic COLMAP database with known ground truth.
+
+``pycolmap.synthesize_dataset`` builds a scene (cameras, 3D points, noisy 2D observations,
+outlier matches) and its database; ``sem-sfm verify`` + ``sem-sfm map`` must recover the
+poses, checked by the evaluator against the synthetic ground truth.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+from sem_sfm.cli import main
+from sem_sfm.evaluate import evaluate_model
+from sem_sfm.mapping import MapConfig, VerifyConfig, run_mapping, verify, verify_record_path
+from sem_sfm.errors import NothingReconstructed, SemSfmError
+
+NUM_IMAGES = 8
+
+
+def make_synthetic(root: Path, num_images: int = NUM_IMAGES, seed: int = 1) -> dict[str, Path]:
+    """Database (matches with 20 % outliers, NO two-view geometries) + GT model + image folder."""
+    pycolmap.set_random_seed(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs = 1
+    opts.num_cameras_per_rig = 1
+    opts.num_frames_per_rig = num_images
+    opts.num_points3D = 300
+    opts.inlier_match_ratio = 0.8
+    db_path = root / "database.db"
+    db = pycolmap.Database.open(str(db_path))
+    rec = pycolmap.synthesize_dataset(opts, db)
+    gt = root / "gt"
+    gt.mkdir()
+    rec.write_text(str(gt))  # the exact poses, written before noise is added
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 0.5  # pixels
+    pycolmap.synthesize_noise(noise, rec, db)
+    db.clear_two_view_geometries()  # verification is the job under test
+    db.close()
+    images = root / "images"
+    images.mkdir()  # no pixels: the mapper only warns that it cannot colour the points
+    return {"database": db_path, "gt": gt, "images": images, "root": root}
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    return make_synthetic(tmp_path_factory.mktemp("synth"))
+
+
+def _copy_db(synth, tmp_path) -> Path:
+    import shutil
+
+    dst = tmp_path / "database.db"
+    shutil.copy(synth["database"], dst)
+    return dst
+
+
+def _num_verified(db_path: Path, min_inliers: int = 15) -> int:
+    con = sqlite3.connect(str(db_path))
+    try:
+        return con.execute("SELECT COUNT(*) FROM two_view_geometries WHERE rows >= ?",
+                           (min_inliers,)).fetchone()[0]
+    finally:
+        con.close()
+
+
+def _err_lines(capsys) -> list[str]:
+    return [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("sem-sfm")]
+
+
+def test_verify_map_recovers_synthetic_poses(synth, tmp_path, capsys):
+    db = _copy_db(synth, tmp_path)
+    assert _num_verified(db) == 0
+    assert main(["verify", "--database_path", str(db)]) == 0
+    n_pairs = NUM_IMAGES * (NUM_IMAGES - 1) // 2
+    assert _num_verified(db) >= n_pairs - 3  # the synthetic scene: nearly every pair overlaps
+    rec = json.loads(verify_record_path(db).read_text())
+    assert rec["config"]["min_num_inliers"] == 15 and rec["config"]["max_error"] == 4.0
+
+    out = tmp_path / "out"
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out)]) == 0
+    sparse = out / "sparse" / "0"
+    for n in ("cameras", "images", "points3D"):
+        assert (sparse / f"{n}.bin").is_file() and (sparse / f"{n}.txt").is_file()
+    assert (out / "models" / "0" / "images.bin").is_file()
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["complete"] and conf["config"]["mapper"] == "incremental"
+    assert conf["num_images"] == NUM_IMAGES
+    timings = json.loads((out / "timings.json").read_text())
+    assert set(timings) >= {"mapping", "export", "total"} and timings["total"] > 0
+
+    m = evaluate_model(out, synth["gt"])
+    assert m["num_registered"] == NUM_IMAGES and m["num_images"] == NUM_IMAGES
+    assert m["num_pairs"] == n_pairs
+    assert m["auc"]["5"] > 95.0, m["auc"]
+    assert m["auc"]["1"] > 85.0, m["auc"]  # 0.5 px noise: poses within a small fraction of a degree
+    assert m["median_error"] < 0.2
+    assert 0.0 < m["mean_reprojection_error"] < 2.0
+    assert m["num_points3D"] > 200 and m["mean_track_length"] > 3
+    assert m["timings"]["mapping"] == timings["mapping"]
+
+    # Same inputs and settings: served from the finished output, nothing rewritten.
+    mtime = (sparse / "images.bin").stat().st_mtime_ns
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out)]) == 0
+    assert (sparse / "images.bin").stat().st_mtime_ns == mtime
+
+    # Other settings on the same output: refused, output untouched.
+    capsys.readouterr()
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out), "--mapper", "global"]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and "--overwrite" in err[0] and str(out) in err[0]
+    assert (sparse / "images.bin").stat().st_mtime_ns == mtime
+
+
+def test_global_mapper(synth, tmp_path):
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    out = tmp_path / "glomap"
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out), "--mapper", "global"]) == 0
+    conf = json.loads((out / "config.json").read_text())
+    assert conf["config"]["mapper"] == "global"
+    m = evaluate_model(out, synth["gt"])
+    assert m["num_registered"] == NUM_IMAGES
+    assert m["auc"]["5"] > 95.0, m["auc"]
+
+
+def test_verify_pairs_file_only_those_pairs(synth, tmp_path, capsys):
+    db = _copy_db(synth, tmp_path)
+    d = pycolmap.Database.open(str(db))
+    names = sorted(im.name for im in d.read_all_images())
+    d.close()
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text(f"{names[0]} {names[1]}\n{names[1]} {names[2]}\n# comment\n{names[2]} {names[3]}\n")
+    assert main(["verify", "--database_path", str(db), "--pairs_path", str(pairs)]) == 0
+    assert _num_verified(db) == 3
+
+    bad = tmp_path / "bad_pairs.txt"
+    bad.write_text(f"{names[0]} nosuch.png\n")
+    capsys.readouterr()
+    assert main(["verify", "--database_path", str(db), "--pairs_path", str(bad)]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and "nosuch.png" in err[0]
+
+
+def test_changed_verify_config_reverifies(synth, tmp_path):
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    n_default = _num_verified(db)
+    # Every pair has at most 300 * 0.8 + noise inliers: 100000 rejects them all.
+    verify(db, conf=VerifyConfig(min_num_inliers=100000))
+    assert n_default > 0 and _num_verified(db, min_inliers=1) == 0
+    # Nothing verified now: the mapper builds nothing -> NothingReconstructed (exit code 3).
+    with pytest.raises(NothingReconstructed):
+        run_mapping(db, synth["images"], tmp_path / "none")
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(tmp_path / "none"), "--overwrite"]) == 3
+
+
+def test_bad_inputs_one_line_errors(synth, tmp_path, capsys):
+    missing = tmp_path / "missing.db"
+    capsys.readouterr()
+    assert main(["verify", "--database_path", str(missing)]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and str(missing) in err[0] and "does not exist" in err[0]
+    assert not missing.exists()  # pycolmap would have created an empty database
+
+    assert main(["map", "--database_path", str(missing), "--image_path", str(synth["images"]),
+                 "--output_path", str(tmp_path / "o")]) == 2
+    assert len(_err_lines(capsys)) == 1 and not missing.exists()
+
+    not_db = tmp_path / "notes.db"
+    not_db.write_text("this is not sqlite\n")
+    assert main(["verify", "--database_path", str(not_db)]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and str(not_db) in err[0]
+
+    # A database without verification: mapping says to verify first.
+    db = _copy_db(synth, tmp_path)
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(tmp_path / "o2")]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and "sem-sfm verify" in err[0]
+
+    # An existing non-empty output folder is refused and left untouched; --overwrite replaces
+    # only sem-sfm's own outputs.
+    verify(db)
+    out = tmp_path / "user_out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out)]) == 2
+    err = _err_lines(capsys)
+    assert len(err) == 1 and "not empty" in err[0]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                 "--output_path", str(out), "--overwrite"]) == 0
+    assert (out / "notes.txt").read_text() == "mine" and (out / "sparse" / "0").is_dir()
+
+    with pytest.raises(SemSfmError, match="unknown mapper"):
+        run_mapping(db, synth["images"], tmp_path / "o3", MapConfig(mapper="hierarchical"))
