@@ -1,0 +1,410 @@
+"""Epipolar bands, Epipolar Attention and Epipolar Matching (SEM paper, Sec. 3.4).
+
+Given a fundamental matrix ``F`` (``x1^T F x0 = 0``) each image-0 token ``x`` has the
+epipolar line ``l = F [x, y, 1]^T`` in image 1, normalised so that ``l1^2 + l2^2 = 1``; the
+distance of every image-1 token ``y`` to it is ``|l . [y, 1]|``, one batched matmul for all
+(query, key) pairs. The token's *band* is the set of keys with distance ``<= half_width``
+(the paper's tolerance ``s0``). Image-1 queries use ``F^T`` and swap the roles.
+
+Units: ``coords``, ``F`` and ``half_width`` must share one coordinate system. SEM uses the
+1/8 grid (token ``(i, j)`` at ``(j, i)``, ``half_width = s0 = 10`` cells = 80 px, design
+rule 1); use :func:`sem_sfm.model.fundamental.scale_fundamental` to move ``F`` between
+pixels and grid cells.
+
+Memory: a dense (B, L, S) mask at 832x832 (10,816 tokens) is 117 MB of bools per pair and
+a dense fp32 matrix 468 MB. :class:`EpipolarBand` therefore stores only the lines and the
+key coordinates and builds the mask one chunk of queries at a time; :class:`EpipolarAttention`
+and :func:`band_match` consume either a dense boolean mask or an :class:`EpipolarBand`.
+
+Fallbacks (design rule 3): a query whose band is empty (its line misses the image) attends to
+and is matched against all keys, never NaN; a pair whose ``F`` is not usable (``ok`` False)
+uses dense (global) attention and matching for all its queries.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Optional, Union
+
+import torch
+import torch.nn.functional as Fnn
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+__all__ = [
+    "NEG",
+    "EpipolarBand",
+    "EpipolarAttention",
+    "BandMatchResult",
+    "band_mask",
+    "epipolar_lines",
+    "fill_empty_rows",
+    "band_log_dual_softmax",
+    "band_match",
+    "mutual_nearest",
+]
+
+#: Value given to masked similarities and masked log M entries (finite: no NaN, fp16-safe).
+NEG = -1.0e4
+
+
+def _hom(p: torch.Tensor) -> torch.Tensor:
+    return torch.cat([p, torch.ones_like(p[..., :1])], dim=-1)
+
+
+def epipolar_lines(F: torch.Tensor, coords0: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Normalised epipolar lines in image 1 of image-0 points.
+
+    Args:
+        F: (B, 3, 3), ``x1^T F x0 = 0``.
+        coords0: (B, L, 2) points in image 0.
+    Returns:
+        (B, L, 3) lines ``(a, b, c)`` with ``a^2 + b^2 = 1``, so ``a x + b y + c`` is the signed
+        distance of image-1 point ``(x, y)``. Undefined lines (the point is the epipole, or
+        ``F`` is zero) are all-zero: every key is at distance 0, i.e. inside the band.
+    """
+    F = F.to(coords0.dtype)
+    lines = _hom(coords0) @ F.transpose(-1, -2)  # (B, L, 3): rows F x
+    n = lines[..., :2].norm(dim=-1, keepdim=True)
+    scale = n.max(dim=1, keepdim=True).values.clamp_min(torch.finfo(n.dtype).tiny)
+    defined = n > eps * scale
+    return torch.where(defined, lines / n.clamp_min(torch.finfo(n.dtype).tiny), torch.zeros_like(lines))
+
+
+def band_mask(F: torch.Tensor, coords0: torch.Tensor, coords1: torch.Tensor, half_width: float) -> torch.Tensor:
+    """Epipolar band of every image-0 query among the image-1 keys.
+
+    Args:
+        F: (B, 3, 3) with ``x1^T F x0 = 0``.
+        coords0: (B, L, 2) query coordinates in image 0.
+        coords1: (B, S, 2) key coordinates in image 1 (same units as ``coords0`` and ``F``).
+        half_width: band half-width ``s0`` in those units.
+    Returns:
+        (B, L, S) bool, ``True`` where key ``j`` lies within ``half_width`` of query ``i``'s line.
+        Raw: empty rows stay empty (see :func:`fill_empty_rows`). For image-1 queries call
+        ``band_mask(F.transpose(-1, -2), coords1, coords0, half_width)``.
+    """
+    lines = epipolar_lines(F, coords0)
+    dist = (lines @ _hom(coords1.to(lines.dtype)).transpose(-1, -2)).abs()  # (B, L, S)
+    return dist <= half_width
+
+
+def fill_empty_rows(mask: torch.Tensor) -> torch.Tensor:
+    """Rows of a (..., L, S) bool mask with no True entry become all True (global fallback)."""
+    return mask | ~mask.any(dim=-1, keepdim=True)
+
+
+@dataclass
+class EpipolarBand:
+    """An epipolar band mask held as lines + key coordinates, expanded chunk by chunk.
+
+    lines: (B, L, 3) normalised lines of the queries (:func:`epipolar_lines`).
+    keys: (B, S, 3) homogeneous key coordinates.
+    half_width: band half-width, units of ``keys``.
+    dense_pairs: (B,) bool or None; True = this pair falls back to global (all keys).
+    """
+
+    lines: torch.Tensor
+    keys: torch.Tensor
+    half_width: float
+    dense_pairs: Optional[torch.Tensor] = None
+
+    @classmethod
+    def from_fundamental(
+        cls,
+        F: torch.Tensor,
+        coords0: torch.Tensor,
+        coords1: torch.Tensor,
+        half_width: float,
+        ok: Optional[torch.Tensor] = None,
+    ) -> "EpipolarBand":
+        """Band of image-0 queries ``coords0`` (B, L, 2) among image-1 keys ``coords1`` (B, S, 2).
+
+        ``ok`` (B,) bool: pairs with False use global attention/matching. For image-1 queries
+        pass ``F.transpose(-1, -2)`` and swap the coordinates.
+        """
+        F = torch.nan_to_num(F.to(coords0.dtype))
+        dense = None if ok is None else ~ok.to(torch.bool)
+        return cls(epipolar_lines(F, coords0), _hom(coords1.to(coords0.dtype)), float(half_width), dense)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.lines.shape[0], self.lines.shape[1], self.keys.shape[1])
+
+    def chunk(self, start: int, end: int) -> torch.Tensor:
+        """(B, end - start, S) bool mask of queries ``start:end``, empty rows and fallback pairs filled."""
+        with torch.no_grad():
+            dist = (self.lines[:, start:end] @ self.keys.transpose(-1, -2)).abs()
+            m = dist <= self.half_width
+            if self.dense_pairs is not None:
+                m = m | self.dense_pairs[:, None, None]
+            return fill_empty_rows(m)
+
+    def dense(self) -> torch.Tensor:
+        """The whole (B, L, S) mask (filled); for tests and small inputs."""
+        return self.chunk(0, self.lines.shape[1])
+
+    @torch.no_grad()
+    def key_share(self, chunk_size: int = 1024) -> torch.Tensor:
+        """(B,) mean share of keys inside each query's (filled) band."""
+        B, L, S = self.shape
+        tot = torch.zeros(B, device=self.lines.device)
+        for s in range(0, L, chunk_size):
+            tot += self.chunk(s, min(L, s + chunk_size)).float().sum((1, 2))
+        return tot / max(1, L * S)
+
+    @torch.no_grad()
+    def contains(self, query_index: torch.Tensor, key_index: torch.Tensor, batch_index: torch.Tensor) -> torch.Tensor:
+        """(G,) bool: whether key ``key_index[g]`` is in the (filled) band of query ``query_index[g]``.
+
+        Used for "band recall" (share of ground-truth matches inside the band).
+        """
+        ln = self.lines[batch_index, query_index]  # (G, 3)
+        kp = self.keys[batch_index, key_index]  # (G, 3)
+        inside = (ln * kp).sum(-1).abs() <= self.half_width
+        # A query whose band is empty uses all keys: recompute emptiness for the GT rows only.
+        empty = torch.zeros_like(inside)
+        if inside.numel():
+            uniq, inv = torch.unique(batch_index * self.lines.shape[1] + query_index, return_inverse=True)
+            bq = torch.div(uniq, self.lines.shape[1], rounding_mode="floor")
+            qq = uniq % self.lines.shape[1]
+            d = (self.lines[bq, qq][:, None, :] * self.keys[bq]).sum(-1).abs()  # (U, S)
+            empty = ~(d <= self.half_width).any(-1)[inv]
+        if self.dense_pairs is not None:
+            empty = empty | self.dense_pairs[batch_index]
+        return inside | empty
+
+
+MaskLike = Union[torch.Tensor, EpipolarBand, None]
+
+
+def _mask_chunk(mask: MaskLike, start: int, end: int) -> Optional[torch.Tensor]:
+    if mask is None:
+        return None
+    if isinstance(mask, EpipolarBand):
+        return mask.chunk(start, end)
+    return fill_empty_rows(mask[:, start:end].to(torch.bool))
+
+
+def _auto_chunk(B: int, S: int, heads: int = 1, budget_bytes: int = 64 << 20) -> int:
+    """Queries per chunk so that a (B, heads, chunk, S) fp32 block fits ``budget_bytes``."""
+    return max(16, budget_bytes // max(1, 4 * B * heads * S))
+
+
+class EpipolarAttention(nn.Module):
+    """LoFTR-style cross-attention layer whose softmax attention is restricted to a band mask.
+
+    ``q, k, v`` linear without bias, ``nhead`` heads, merge linear, LayerNorm, MLP on
+    ``concat[x, message]`` (2C -> 2C, ReLU, 2C -> C), LayerNorm, residual: ``x + message``.
+    Attention is vanilla scaled dot-product softmax over the keys allowed by ``mask``
+    (``torch.nn.functional.scaled_dot_product_attention`` with a boolean mask, so no
+    probability matrix is stored on backends that fuse it), computed over chunks of queries.
+
+    Args:
+        d_model: feature width C.
+        nhead: heads (C must be divisible by it).
+        chunk_size: queries per chunk; ``None`` picks it from a 64 MB budget per chunk.
+        checkpoint_chunks: under autograd, recompute each chunk in backward (bounds memory on
+            backends that would store attention probabilities, e.g. CPU/math).
+    """
+
+    def __init__(self, d_model: int, nhead: int = 8, chunk_size: Optional[int] = None, checkpoint_chunks: bool = True):
+        super().__init__()
+        if d_model % nhead:
+            raise ValueError(f"d_model {d_model} not divisible by nhead {nhead}")
+        self.d_model, self.nhead, self.dim = d_model, nhead, d_model // nhead
+        self.chunk_size = chunk_size
+        self.checkpoint_chunks = checkpoint_chunks
+        self.q_proj = nn.Linear(d_model, d_model, bias=False)
+        self.k_proj = nn.Linear(d_model, d_model, bias=False)
+        self.v_proj = nn.Linear(d_model, d_model, bias=False)
+        self.merge = nn.Linear(d_model, d_model, bias=False)
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * d_model, 2 * d_model, bias=False),
+            nn.ReLU(inplace=True),
+            nn.Linear(2 * d_model, d_model, bias=False),
+        )
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: MaskLike) -> torch.Tensor:
+        """Masked multi-head attention. q (B, H, L, D), k/v (B, H, S, D) -> (B, H, L, D)."""
+        if mask is None:
+            return Fnn.scaled_dot_product_attention(q, k, v)
+        B, H, L, _ = q.shape
+        S = k.shape[2]
+        cs = self.chunk_size or _auto_chunk(B, S, H)
+
+        def one(qc: torch.Tensor, kk: torch.Tensor, vv: torch.Tensor, s: int, e: int) -> torch.Tensor:
+            m = _mask_chunk(mask, s, e)[:, None]  # (B, 1, c, S)
+            return Fnn.scaled_dot_product_attention(qc, kk, vv, attn_mask=m)
+
+        outs = []
+        use_ckpt = self.checkpoint_chunks and torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)
+        for s in range(0, L, cs):
+            e = min(L, s + cs)
+            if use_ckpt and L > cs:
+                outs.append(checkpoint(one, q[:, :, s:e], k, v, s, e, use_reentrant=False))
+            else:
+                outs.append(one(q[:, :, s:e], k, v, s, e))
+        return torch.cat(outs, dim=2)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor, mask: MaskLike = None) -> torch.Tensor:
+        """Update ``x`` (B, L, C) by attending to ``source`` (B, S, C) within ``mask``.
+
+        ``mask``: (B, L, S) bool (True = may attend), an :class:`EpipolarBand` of ``x``'s
+        tokens among ``source``'s, or ``None`` for global attention. Empty rows attend to all
+        keys. Returns (B, L, C).
+        """
+        B, L, C = x.shape
+        S = source.shape[1]
+        q = self.q_proj(x).view(B, L, self.nhead, self.dim).transpose(1, 2)  # (B, H, L, D)
+        k = self.k_proj(source).view(B, S, self.nhead, self.dim).transpose(1, 2)  # (B, H, S, D)
+        v = self.v_proj(source).view(B, S, self.nhead, self.dim).transpose(1, 2)
+        msg = self.attend(q, k, v, mask).transpose(1, 2).reshape(B, L, C)
+        msg = self.norm1(self.merge(msg))
+        msg = self.norm2(self.mlp(torch.cat([x, msg], dim=-1)))
+        return x + msg
+
+
+def _similarity(f0: torch.Tensor, f1: torch.Tensor, temperature: float) -> torch.Tensor:
+    """LoFTR's scaled similarity (B, L, S): (f0 / sqrt(C)) . (f1 / sqrt(C)) / temperature."""
+    C = f0.shape[-1]
+    return (f0 @ f1.transpose(-1, -2)) / (C * temperature)
+
+
+def band_log_dual_softmax(
+    f0: torch.Tensor, f1: torch.Tensor, mask: MaskLike = None, temperature: float = 0.1
+) -> torch.Tensor:
+    """Dense log dual-softmax matching matrix restricted to a band.
+
+    ``log M = 2 s - lse_row(s) - lse_col(s)`` with ``s`` the similarity (see
+    :func:`_similarity`) and masked entries of ``s`` set to :data:`NEG` before the
+    log-sum-exps; masked entries of ``log M`` are :data:`NEG` (finite, never -inf).
+    Empty rows of the mask are filled (global matching for that query).
+
+    Args:
+        f0: (B, L, C) image-0 features; f1: (B, S, C) image-1 features.
+        mask: (B, L, S) bool, :class:`EpipolarBand` or None (dense dual softmax).
+    Returns:
+        (B, L, S) log M. Allocates the dense matrix: use :func:`band_match` for large inputs.
+    """
+    s = _similarity(f0, f1, temperature)
+    m = _mask_chunk(mask, 0, f0.shape[1])
+    if m is not None:
+        s = s.masked_fill(~m, NEG)
+    logm = 2 * s - s.logsumexp(2, keepdim=True) - s.logsumexp(1, keepdim=True)
+    if m is not None:
+        logm = logm.masked_fill(~m, NEG)
+    return logm
+
+
+class BandMatchResult(NamedTuple):
+    """Output of :func:`band_match` (all from the banded log dual-softmax matrix log M).
+
+    row_max: (B, L) max_j log M(i, j) (confidence = exp); row_argmax: (B, L) int64.
+    col_max: (B, S) max_i log M(i, j); col_argmax: (B, S) int64.
+    lse_row: (B, L), lse_col: (B, S) log-sum-exps of the masked similarity (with gradient).
+    gt_log_m: (G,) log M at the requested ground-truth entries (with gradient), or None.
+    """
+
+    row_max: torch.Tensor
+    row_argmax: torch.Tensor
+    col_max: torch.Tensor
+    col_argmax: torch.Tensor
+    lse_row: torch.Tensor
+    lse_col: torch.Tensor
+    gt_log_m: Optional[torch.Tensor]
+
+
+def _lse_chunk(f0c: torch.Tensor, f1: torch.Tensor, m: Optional[torch.Tensor], temperature: float):
+    s = _similarity(f0c, f1, temperature)
+    if m is not None:
+        s = s.masked_fill(~m, NEG)
+    return s.logsumexp(2), s.logsumexp(1)  # (B, c), (B, S)
+
+
+def band_match(
+    f0: torch.Tensor,
+    f1: torch.Tensor,
+    mask: MaskLike = None,
+    temperature: float = 0.1,
+    *,
+    chunk_size: Optional[int] = None,
+    gt: Optional[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = None,
+) -> BandMatchResult:
+    """Memory-lean banded dual-softmax matching: what the model needs, without a dense L x S.
+
+    Two passes over chunks of ``chunk_size`` queries: (1) the row and column log-sum-exps
+    (checkpointed per chunk under autograd, so backward recomputes instead of storing), and
+    (2, no gradient) row/column maxima and arg-maxima of log M for mutual nearest neighbours.
+    Ground-truth entries are gathered directly: ``log M(i, j) = 2 s(i, j) - lse_row(i) -
+    lse_col(j)`` (or :data:`NEG` outside the band), with gradient. Peak extra memory is one
+    (B, chunk, S) block. Results equal :func:`band_log_dual_softmax` on the same mask.
+
+    Args:
+        f0: (B, L, C); f1: (B, S, C); mask: as in :func:`band_log_dual_softmax`.
+        chunk_size: queries per chunk (None: a 64 MB fp32 block).
+        gt: optional ``(batch_index, i, j)`` int64 tensors (G,) of entries to gather.
+    """
+    B, L, C = f0.shape
+    S = f1.shape[1]
+    cs = chunk_size or _auto_chunk(B, S)
+    grad = torch.is_grad_enabled() and (f0.requires_grad or f1.requires_grad)
+    rows, cols = [], []
+    for s in range(0, L, cs):
+        e = min(L, s + cs)
+        m = _mask_chunk(mask, s, e)
+        if grad and L > cs:
+            r, c = checkpoint(_lse_chunk, f0[:, s:e], f1, m, temperature, use_reentrant=False)
+        else:
+            r, c = _lse_chunk(f0[:, s:e], f1, m, temperature)
+        rows.append(r)
+        cols.append(c)
+    lse_row = torch.cat(rows, 1)  # (B, L)
+    lse_col = torch.stack(cols, 0).logsumexp(0)  # (B, S)
+
+    with torch.no_grad():
+        row_max = torch.empty(B, L, device=f0.device, dtype=lse_row.dtype)
+        row_arg = torch.empty(B, L, device=f0.device, dtype=torch.long)
+        col_max = torch.full((B, S), -math.inf, device=f0.device, dtype=lse_row.dtype)
+        col_arg = torch.zeros(B, S, device=f0.device, dtype=torch.long)
+        lr, lc = lse_row.detach(), lse_col.detach()
+        for s in range(0, L, cs):
+            e = min(L, s + cs)
+            sim = _similarity(f0[:, s:e].detach(), f1.detach(), temperature)
+            logm = 2 * sim - lr[:, s:e, None] - lc[:, None, :]
+            m = _mask_chunk(mask, s, e)
+            if m is not None:
+                logm = logm.masked_fill(~m, NEG)
+            row_max[:, s:e], row_arg[:, s:e] = logm.max(2)
+            cm, ca = logm.max(1)  # (B, S)
+            better = cm > col_max
+            col_max = torch.where(better, cm, col_max)
+            col_arg = torch.where(better, ca + s, col_arg)
+
+    gt_log_m = None
+    if gt is not None:
+        b, i, j = gt
+        sij = (f0[b, i] * f1[b, j]).sum(-1) / (C * temperature)
+        gt_log_m = 2 * sij - lse_row[b, i] - lse_col[b, j]
+        if mask is not None:
+            if isinstance(mask, EpipolarBand):
+                inside = mask.contains(i, j, b)
+            else:
+                inside = fill_empty_rows(mask.to(torch.bool))[b, i, j]
+            gt_log_m = torch.where(inside, gt_log_m, torch.full_like(gt_log_m, NEG))
+    return BandMatchResult(row_max, row_arg, col_max, col_arg, lse_row, lse_col, gt_log_m)
+
+
+def mutual_nearest(result: BandMatchResult, threshold: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mutual nearest neighbours of log M with confidence above ``threshold``.
+
+    Returns ``(matched (B, L) bool, confidence (B, L) = exp(row_max))``; query ``i`` is matched
+    to key ``result.row_argmax[b, i]``.
+    """
+    back = result.col_argmax.gather(1, result.row_argmax)  # (B, L)
+    idx = torch.arange(result.row_argmax.shape[1], device=back.device)[None]
+    conf = result.row_max.exp()
+    return (back == idx) & (conf > threshold), conf
