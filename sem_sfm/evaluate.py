@@ -129,9 +129,14 @@ def pose_auc(errors: Iterable[float], thresholds: Sequence[float] = AUC_THRESHOL
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle (degrees) of a rotation matrix ``R (3,3)``, robust near 0 and 180 degrees."""
+    """Angle (degrees, 0..180) of a rotation matrix ``R (3,3)``.
+
+    ``atan2(sin, cos)`` with ``sin`` from the skew part and ``cos`` from the trace: accurate
+    near 0 degrees (where ``arccos`` of the trace loses half the digits) and near 180.
+    """
     c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    return float(np.degrees(math.atan2(float(np.linalg.norm(w)), float(c))))
 
 
 def vector_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
