@@ -266,6 +266,22 @@ def test_band_fallbacks_fill_rows_and_pairs():
     assert not raw.any()
     band = EpipolarBand.from_fundamental(F, cells, cells, 3.0, ok=torch.tensor([True, False]))
     assert band.dense().all()  # empty rows filled, and pair 1 falls back to global
+    # Padding: keys marked invalid are excluded from bands, fallback pairs and filled rows.
+    kv = torch.ones(2, cells.shape[1], dtype=torch.bool)
+    kv[:, -40:] = False
+    band = EpipolarBand.from_fundamental(F, cells, cells, 3.0, ok=torch.tensor([True, False]), key_valid=kv)
+    assert torch.equal(band.dense(), kv[:, None, :].expand(2, cells.shape[1], -1))
+    rng = np.random.default_rng(11)
+    Fr, _ = _random_band(rng, 2, 20, 15, 2.0)
+    band = EpipolarBand.from_fundamental(Fr, cells, cells, 2.0, ok=torch.tensor([True, False]), key_valid=kv)
+    dense = band.dense()
+    raw = band_mask(Fr, cells, cells, 2.0) & kv[:, None, :]
+    assert torch.equal(dense[0][raw[0].any(-1)], raw[0][raw[0].any(-1)])
+    assert not dense[:, :, -40:].any() and dense[1, :, :-40].all()
+    gb = torch.randint(0, 2, (500,))
+    gi = torch.randint(0, cells.shape[1], (500,))
+    gj = torch.randint(0, cells.shape[1], (500,))
+    assert torch.equal(band.contains(gi, gj, gb, chunk_size=7), dense[gb, gi, gj])
     Fz = torch.zeros(1, 3, 3)  # undefined lines: every key counts as inside
     assert band_mask(Fz, cells[:1], cells[:1], 1.0).all()
 

@@ -103,12 +103,15 @@ class EpipolarBand:
     keys: (B, S, 3) homogeneous key coordinates.
     half_width: band half-width, units of ``keys``.
     dense_pairs: (B,) bool or None; True = this pair falls back to global (all keys).
+    key_valid: (B, S) bool or None; False = padding, never attended to or matched (also not
+        by fallback pairs or filled empty rows).
     """
 
     lines: torch.Tensor
     keys: torch.Tensor
     half_width: float
     dense_pairs: Optional[torch.Tensor] = None
+    key_valid: Optional[torch.Tensor] = None
 
     @classmethod
     def from_fundamental(
@@ -118,62 +121,87 @@ class EpipolarBand:
         coords1: torch.Tensor,
         half_width: float,
         ok: Optional[torch.Tensor] = None,
+        key_valid: Optional[torch.Tensor] = None,
     ) -> "EpipolarBand":
         """Band of image-0 queries ``coords0`` (B, L, 2) among image-1 keys ``coords1`` (B, S, 2).
 
-        ``ok`` (B,) bool: pairs with False use global attention/matching. For image-1 queries
-        pass ``F.transpose(-1, -2)`` and swap the coordinates.
+        ``ok`` (B,) bool: pairs with False use global attention/matching. ``key_valid`` (B, S)
+        bool: padded keys (False) are excluded everywhere. For image-1 queries pass
+        ``F.transpose(-1, -2)`` and swap the coordinates.
         """
         F = torch.nan_to_num(F.to(coords0.dtype))
         dense = None if ok is None else ~ok.to(torch.bool)
-        return cls(epipolar_lines(F, coords0), _hom(coords1.to(coords0.dtype)), float(half_width), dense)
+        kv = None if key_valid is None else key_valid.to(torch.bool)
+        return cls(epipolar_lines(F, coords0), _hom(coords1.to(coords0.dtype)), float(half_width), dense, kv)
 
     @property
     def shape(self) -> tuple[int, int, int]:
         return (self.lines.shape[0], self.lines.shape[1], self.keys.shape[1])
 
+    def _finish(self, m: torch.Tensor, batch: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Apply fallback pairs, padding and empty-row filling to a raw (B', c, S) band."""
+        dp = self.dense_pairs if batch is None or self.dense_pairs is None else self.dense_pairs[batch]
+        kv = self.key_valid if batch is None or self.key_valid is None else self.key_valid[batch]
+        if dp is not None:
+            m = m | dp[:, None, None]
+        if kv is None:
+            return fill_empty_rows(m)
+        m = m & kv[:, None, :]
+        return m | (~m.any(dim=-1, keepdim=True) & kv[:, None, :])
+
     def chunk(self, start: int, end: int) -> torch.Tensor:
         """(B, end - start, S) bool mask of queries ``start:end``, empty rows and fallback pairs filled."""
         with torch.no_grad():
             dist = (self.lines[:, start:end] @ self.keys.transpose(-1, -2)).abs()
-            m = dist <= self.half_width
-            if self.dense_pairs is not None:
-                m = m | self.dense_pairs[:, None, None]
-            return fill_empty_rows(m)
+            return self._finish(dist <= self.half_width)
 
     def dense(self) -> torch.Tensor:
         """The whole (B, L, S) mask (filled); for tests and small inputs."""
         return self.chunk(0, self.lines.shape[1])
 
     @torch.no_grad()
-    def key_share(self, chunk_size: int = 1024) -> torch.Tensor:
+    def key_share(self, chunk_size: Optional[int] = None) -> torch.Tensor:
         """(B,) mean share of keys inside each query's (filled) band."""
         B, L, S = self.shape
+        cs = chunk_size or _auto_chunk(B, S)
         tot = torch.zeros(B, device=self.lines.device)
-        for s in range(0, L, chunk_size):
-            tot += self.chunk(s, min(L, s + chunk_size)).float().sum((1, 2))
+        for s in range(0, L, cs):
+            tot += self.chunk(s, min(L, s + cs)).float().sum((1, 2))
         return tot / max(1, L * S)
 
     @torch.no_grad()
-    def contains(self, query_index: torch.Tensor, key_index: torch.Tensor, batch_index: torch.Tensor) -> torch.Tensor:
+    def contains(
+        self, query_index: torch.Tensor, key_index: torch.Tensor, batch_index: torch.Tensor, chunk_size: Optional[int] = None
+    ) -> torch.Tensor:
         """(G,) bool: whether key ``key_index[g]`` is in the (filled) band of query ``query_index[g]``.
 
-        Used for "band recall" (share of ground-truth matches inside the band).
+        Used for "band recall" (share of ground-truth matches inside the band) and to mask
+        ground-truth entries in :func:`band_match`. Memory: one (chunk, S) block at a time.
         """
-        ln = self.lines[batch_index, query_index]  # (G, 3)
-        kp = self.keys[batch_index, key_index]  # (G, 3)
-        inside = (ln * kp).sum(-1).abs() <= self.half_width
-        # A query whose band is empty uses all keys: recompute emptiness for the GT rows only.
-        empty = torch.zeros_like(inside)
-        if inside.numel():
-            uniq, inv = torch.unique(batch_index * self.lines.shape[1] + query_index, return_inverse=True)
-            bq = torch.div(uniq, self.lines.shape[1], rounding_mode="floor")
-            qq = uniq % self.lines.shape[1]
-            d = (self.lines[bq, qq][:, None, :] * self.keys[bq]).sum(-1).abs()  # (U, S)
-            empty = ~(d <= self.half_width).any(-1)[inv]
-        if self.dense_pairs is not None:
-            empty = empty | self.dense_pairs[batch_index]
-        return inside | empty
+        G = query_index.numel()
+        out = torch.zeros(G, dtype=torch.bool, device=self.lines.device)
+        if G == 0:
+            return out
+        L, S = self.lines.shape[1], self.keys.shape[1]
+        uniq, inv = torch.unique(batch_index * L + query_index, return_inverse=True)
+        bq = torch.div(uniq, L, rounding_mode="floor")
+        qq = uniq % L
+        cs = chunk_size or max(1, (64 << 20) // (4 * S))
+        # For each unique GT row, the filled band row; then look the GT keys up in it.
+        order = torch.argsort(inv)
+        inv_sorted = inv[order]
+        keys_sorted = key_index[order]
+        start = 0
+        for u0 in range(0, len(uniq), cs):
+            u1 = min(len(uniq), u0 + cs)
+            b = bq[u0:u1]
+            d = (self.lines[b, qq[u0:u1]][:, None, :] * self.keys[b]).sum(-1).abs()  # (u, S)
+            rows = self._finish((d <= self.half_width)[:, None, :], batch=b)[:, 0]  # (u, S)
+            end = int(torch.searchsorted(inv_sorted, torch.tensor(u1, device=inv.device)))
+            sel = slice(start, end)
+            out[order[sel]] = rows[inv_sorted[sel] - u0, keys_sorted[sel]]
+            start = end
+        return out
 
 
 MaskLike = Union[torch.Tensor, EpipolarBand, None]
