@@ -55,24 +55,26 @@ class ScaleFusion(nn.Module):
     """Paper Eq. 1: ``f32 += Conv1x1(Down(f8))``, ``f8 += Conv1x1(Up(f32))`` (both from the inputs).
 
     Down = 4x4 average pooling (1/8 -> 1/32), Up = bilinear upsampling (align_corners=True).
+    ``with_down=False`` (the last iteration, whose 1/32 output nobody reads) keeps only the f8 update.
     """
 
-    def __init__(self, d_model: int, d_global: int):
+    def __init__(self, d_model: int, d_global: int, with_down: bool = True):
         super().__init__()
-        self.down = nn.Conv2d(d_model, d_global, kernel_size=1, bias=True)
+        self.down = nn.Conv2d(d_model, d_global, kernel_size=1, bias=True) if with_down else None
         self.up = nn.Conv2d(d_global, d_model, kernel_size=1, bias=True)
 
     def forward(self, f32: torch.Tensor, f8: torch.Tensor):
         """f32 ``(B, Cg, h, w)``, f8 ``(B, C, 4h, 4w)`` -> fused (f32, f8), same shapes."""
-        d = self.down(F.avg_pool2d(f8, kernel_size=4, stride=4))
         u = self.up(F.interpolate(f32, size=f8.shape[-2:], mode="bilinear", align_corners=True))
-        return f32 + d, f8 + u
+        if self.down is not None:
+            f32 = f32 + self.down(F.avg_pool2d(f8, kernel_size=4, stride=4))
+        return f32, f8 + u
 
 
 class IterationBlock(nn.Module):
     """The layers of one epipolar iteration t."""
 
-    def __init__(self, conf: SEMConfig):
+    def __init__(self, conf: SEMConfig, last: bool = False):
         super().__init__()
         d_model, d_global = conf.block_dims[2], conf.block_dims[4]
         self.structured = StructuredFusion(d_model, conf.num_anchors)
@@ -81,7 +83,8 @@ class IterationBlock(nn.Module):
         self.fallback_cross = (
             EncoderLayer(d_model, conf.nhead, attention="linear") if conf.fallback_attention == "linear" else None
         )
-        self.scale_fusion = ScaleFusion(d_model, d_global) if conf.fuse_scales_each_iteration else None
+        # the last iteration's 1/32 output is not used: no Down branch there (no dead weights)
+        self.scale_fusion = ScaleFusion(d_model, d_global, with_down=not last) if conf.fuse_scales_each_iteration else None
 
 
 def _to_map(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
@@ -141,7 +144,10 @@ class SEM(nn.Module):
         self.init_local = SelfCrossBlock(d_model, conf.nhead, attention="linear")
         self.init_fusion = ScaleFusion(d_model, d_global)
         n_blocks = 0 if conf.num_iterations == 0 else (1 if conf.share_iteration_weights else conf.num_iterations)
-        self.iterations = nn.ModuleList([IterationBlock(conf) for _ in range(n_blocks)])
+        self.iterations = nn.ModuleList(
+            [IterationBlock(conf, last=(t == n_blocks - 1 and (n_blocks > 1 or conf.num_iterations == 1)))
+             for t in range(n_blocks)]
+        )
         self.fine = FineRefinement(d_model, d_fine, conf.nhead, conf.fine_window, conf.fine_concat_coarse)
 
     # ------------------------------------------------------------------ construction

@@ -1,0 +1,297 @@
+"""Tests of the SEM network's integration (sem_sfm/model): shapes, padding, empty outputs,
+determinism, bands in the right units, gradients to every parameter, strict checkpoints.
+
+The components owned by the epipolar engineer (fundamental, structured, epipolar) have their own
+tests in tests/test_epipolar.py; here they are exercised through the whole model.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sem_sfm.config import ConfigError
+from sem_sfm.errors import SemSfmError
+from sem_sfm.model import SEM, get_config
+from sem_sfm.model.checkpoint import load_checkpoint, save_checkpoint
+from sem_sfm.model.fine import spatial_expectation, unfold_windows
+from sem_sfm.model.position import sine_encoding
+from sem_sfm.model.transformer import full_attention, linear_attention
+
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+#: horizontal epipolar lines (rectified stereo, pure x translation): x1^T F x0 = y0 - y1
+F_RECTIFIED = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _texture(h: int, w: int, seed: int = 0) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    import cv2
+
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.5)
+    img = (img - img.min()) / (img.max() - img.min())
+    return torch.from_numpy(img)[None, None]
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return SEM.from_preset("cpu").eval()
+
+
+def _check_output(out, B, hw0, hw1):
+    K = out["keypoints0"].shape[0]
+    assert out["keypoints0"].shape == (K, 2) and out["keypoints1"].shape == (K, 2)
+    assert out["confidence"].shape == (K,) and out["batch_indexes"].shape == (K,)
+    assert out["matches_coarse"].shape == (K, 3) and out["fine_std"].shape == (K,)
+    assert out["keypoints0"].dtype == torch.float32 and out["batch_indexes"].dtype == torch.long
+    if K:
+        assert int(out["batch_indexes"].min()) >= 0 and int(out["batch_indexes"].max()) < B
+        assert bool((out["confidence"] > 0.2).all()) and bool((out["confidence"] <= 1.0).all())
+        for kp, (h, w) in ((out["keypoints0"], hw0), (out["keypoints1"], hw1)):
+            assert bool(torch.isfinite(kp).all())
+            assert float(kp[:, 0].min()) >= -0.5 - 4 and float(kp[:, 0].max()) <= w - 0.5 + 4
+            assert float(kp[:, 1].min()) >= -0.5 - 4 and float(kp[:, 1].max()) <= h - 0.5 + 4
+    T = get_config("cpu").num_iterations
+    assert out["fallback"].shape == (T, B) and out["fundamental"].shape == (T, B, 3, 3)
+    assert out["hw0_c"] == (math.ceil(hw0[0] / 32) * 4, math.ceil(hw0[1] / 32) * 4)
+    assert out["hw1_c"] == (math.ceil(hw1[0] / 32) * 4, math.ceil(hw1[1] / 32) * 4)
+
+
+@pytest.mark.parametrize("hw0,hw1", [((64, 96), (64, 96)), ((70, 101), (45, 130))])
+def test_shapes_any_size(model, hw0, hw1):
+    x0 = _texture(*hw0, seed=1).expand(2, -1, -1, -1).contiguous()
+    x1 = _texture(*hw1, seed=2).expand(2, -1, -1, -1).contiguous()
+    with torch.no_grad():
+        out = model({"image0": x0, "image1": x1})
+    _check_output(out, 2, hw0, hw1)
+    # keypoints of image 0 are coarse cell centres 8 * cell, inside the unpadded image
+    kp0 = out["keypoints0"]
+    assert bool((kp0 % 8 == 0).all())
+    # the counted fallbacks add up to B * T decisions
+    T = out["fallback"].shape[0]
+    assert sum(v for k, v in out["fallbacks"].items() if k != "oracle") == 2 * T
+
+
+def test_identical_images_match_themselves(model):
+    """Even untrained, identical textured images give matches on the diagonal (i == j)."""
+    x = _texture(96, 128, seed=3)
+    with torch.no_grad():
+        out = model({"image0": x, "image1": x.clone()})
+    mc = out["matches_coarse"]
+    assert mc.shape[0] > 0
+    assert float((mc[:, 1] == mc[:, 2]).float().mean()) > 0.9
+
+
+def test_empty_matches(model):
+    """No match passes the threshold: correctly shaped empty outputs (the fine stage is skipped)."""
+    strict = SEM(get_config("cpu", {"coarse_threshold": 0.999999})).eval()
+    strict.load_state_dict(model.state_dict())
+    x0, x1 = _texture(64, 64, 4), _texture(64, 64, 5)
+    with torch.no_grad():
+        out = strict({"image0": x0, "image1": x1})
+        ref = model({"image0": x0, "image1": x1})
+    assert ref["keypoints0"].shape[0] > 0  # the same pair has matches at the default threshold
+    assert out["keypoints0"].shape == (0, 2) and out["keypoints1"].shape == (0, 2)
+    assert out["confidence"].shape == (0,) and out["batch_indexes"].shape == (0,)
+    assert out["fine_std"].shape == (0,) and out["matches_coarse"].shape == (0, 3)
+    assert out["keypoints1"].dtype == torch.float32
+
+
+def test_tiny_image(model):
+    """Images smaller than one 1/32 cell are padded; everything is border: no match, no error."""
+    with torch.no_grad():
+        out = model({"image0": _texture(20, 17), "image1": _texture(9, 31)})
+    assert out["keypoints0"].shape == (0, 2)
+
+
+def test_bad_input_raises(model):
+    with pytest.raises(ValueError, match="image0"):
+        model({"image0": torch.rand(1, 3, 32, 32), "image1": torch.rand(1, 1, 32, 32)})
+    with pytest.raises(ValueError, match="batch"):
+        model({"image0": torch.rand(2, 1, 32, 32), "image1": torch.rand(1, 1, 32, 32)})
+
+
+def test_deterministic_eval(model):
+    x0, x1 = _texture(96, 96, 7), _texture(96, 96, 7).roll(8, dims=-1)
+    with torch.no_grad():
+        a = model({"image0": x0, "image1": x1})
+        b = model({"image0": x0, "image1": x1})
+    for k in ("keypoints0", "keypoints1", "confidence", "fundamental", "num_confident"):
+        assert torch.equal(a[k], b[k]), k
+    assert a["fallbacks"] == b["fallbacks"]
+
+
+def test_oracle_band_restricts_matching_in_cell_units(model):
+    """With a known F (horizontal lines) the matching matrix of every iteration t >= 1 is NEG
+    outside the band |y1 - y0| <= s0 * 8 px, and band share / recall agree with the geometry."""
+    s0 = 1.0
+    m = SEM(get_config("cpu", {"band_half_width": s0})).eval()
+    m.load_state_dict(model.state_dict())
+    x0, x1 = _texture(64, 96, 11), _texture(64, 96, 12)
+    h, w = 8, 12  # coarse grid
+    iy = torch.arange(h * w) // w
+    same_row = torch.arange(h * w)
+    gt = torch.stack([torch.zeros(h * w, dtype=torch.long), same_row, same_row], 1)  # on the line
+    far = torch.stack([torch.zeros(h * w, dtype=torch.long), same_row, (same_row + 3 * w) % (h * w)], 1)
+    with torch.no_grad():
+        out = m({"image0": x0, "image1": x1, "F": F_RECTIFIED[None], "gt_matches": torch.cat([gt, far])})
+        near = m({"image0": x0, "image1": x1, "F": F_RECTIFIED[None], "gt_matches": gt,
+                  "return_log_matrices": True})
+    inside = (iy[:, None] - iy[None, :]).abs() <= s0  # (L, S) rows within one cell
+    T = out["fallback"].shape[0]
+    assert out["fallbacks"]["oracle"] == T and not bool(out["fallback"].any())
+    lm = near["log_matrices"]
+    assert len(lm) == T + 1
+    assert bool((lm[0] > -1e3).all())  # M_0 is global
+    for t in range(1, T + 1):
+        assert bool((lm[t][0][~inside] <= -1e4 + 1e-3).all())
+        assert bool((lm[t][0][inside] > -1e3).all())
+    expected_share = inside.float().mean()
+    assert torch.allclose(out["band_share"], expected_share.expand(T), atol=1e-6)
+    # the first half of the GT lies on the line, the other half 3 rows (24 px > 8 px) away
+    assert torch.allclose(near["band_recall"], torch.ones(T))
+    assert torch.allclose(out["band_recall"], torch.full((T,), 0.5))
+    # GT log-probabilities: shape (T+1, G), floor outside the band
+    lp = out["gt_log_probs"]
+    assert lp.shape == (T + 1, 2 * h * w)
+    assert bool((lp[1:, h * w:] == lp.min()).all()) and float(lp.min()) == pytest.approx(math.log(1e-6))
+    # every final match lies in the band
+    d = (out["keypoints1"][:, 1] - 8 * (out["matches_coarse"][:, 2] // w).float()).abs()
+    rows0 = out["matches_coarse"][:, 1] // w
+    rows1 = out["matches_coarse"][:, 2] // w
+    assert bool(((rows0 - rows1).abs() <= s0).all())
+    assert bool((d <= 4 + 1e-4).all())
+
+
+def test_gradients_reach_every_parameter():
+    torch.manual_seed(0)
+    conf = get_config("cpu", {"block_dims": [16, 24, 32, 32, 32], "initial_dim": 16, "nhead": 4,
+                              "num_anchors": 8})
+    m = SEM(conf).train()
+    x0, x1 = _texture(64, 64, 21).repeat(2, 1, 1, 1), _texture(64, 64, 22).repeat(2, 1, 1, 1)
+    idx = torch.arange(10, 40)
+    gt = torch.stack([torch.cat([torch.zeros(30), torch.ones(30)]).long(), idx.repeat(2), (idx + 1).repeat(2)], 1)
+    total = 0.0
+    # oracle F: the band path (epipolar layers); no F: the global fallback layers
+    for extra in ({"F": F_RECTIFIED[None].repeat(2, 1, 1)}, {}):
+        out = m({"image0": x0, "image1": x1, "gt_matches": gt, **extra})
+        assert out["gt_log_probs"].shape == (conf.num_iterations + 1, 60)
+        assert out["fine_gt_offsets"].shape == (60, 2) and out["fine_gt_matches"].shape == (60, 3)
+        loss = -out["gt_log_probs"].mean(1).sum() + out["fine_gt_offsets"].square().sum() + out["fine_gt_std"].sum()
+        loss.backward()
+        total += float(loss.detach())
+    assert math.isfinite(total)
+    missing = [n for n, p in m.named_parameters() if p.grad is None or float(p.grad.abs().sum()) == 0.0]
+    assert not missing, f"no gradient reaches: {missing}"
+
+
+def test_checkpoint_round_trip(tmp_path, model):
+    x0, x1 = _texture(64, 96, 31), _texture(64, 96, 32)
+    path = save_checkpoint(model, tmp_path / "sem.pt", meta={"note": "test"})
+    loaded = SEM.from_checkpoint(path).eval()
+    assert loaded.conf == model.conf and loaded.checkpoint_meta == {"note": "test"}
+    with torch.no_grad():
+        a = model({"image0": x0, "image1": x1})
+        b = loaded({"image0": x0, "image1": x1})
+    assert torch.equal(a["keypoints1"], b["keypoints1"]) and torch.equal(a["confidence"], b["confidence"])
+    # fp16 storage: half the size, loads into float32, same model up to fp16 rounding
+    half = save_checkpoint(model, tmp_path / "sem16.pt", half=True)
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    m16 = load_checkpoint(half)
+    assert all(p.dtype == torch.float32 for p in m16.parameters())
+    w, w16 = model.state_dict(), m16.state_dict()
+    assert all(torch.allclose(w[k].float(), w16[k].float(), rtol=1e-3, atol=1e-4) for k in w)
+    # refusing to overwrite
+    with pytest.raises(SemSfmError, match="exists"):
+        save_checkpoint(model, path, overwrite=False)
+
+
+def test_checkpoint_strict_loading(tmp_path, model):
+    path = save_checkpoint(model, tmp_path / "sem.pt")
+    ckpt = torch.load(path, weights_only=True)
+    sd = ckpt["state_dict"]
+    k = next(iter(sd))
+    bad = dict(ckpt, state_dict={**{kk: v for kk, v in sd.items() if kk != k}, k + "_renamed": sd[k]})
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(SemSfmError, match="does not fit"):
+        SEM.from_checkpoint(tmp_path / "bad.pt")
+    # a config key that does not exist
+    torch.save(dict(ckpt, config={**ckpt["config"], "no_such_key": 1}), tmp_path / "badconf.pt")
+    with pytest.raises(SemSfmError, match="no_such_key"):
+        SEM.from_checkpoint(tmp_path / "badconf.pt")
+    torch.save(dict(ckpt, version=99), tmp_path / "v99.pt")
+    with pytest.raises(SemSfmError, match="version"):
+        SEM.from_checkpoint(tmp_path / "v99.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SemSfmError, match="junk.pt"):
+        SEM.from_checkpoint(tmp_path / "junk.pt")
+
+
+def test_config_strict_and_presets():
+    paper, cpu = get_config("paper"), get_config("cpu")
+    assert paper.num_iterations == 4 and paper.band_half_width == 10 and paper.num_anchors == 32
+    assert paper.sigma_h == 0.5 and paper.coarse_threshold == 0.2 and paper.block_dims[2] == 256
+    assert cpu.block_dims[2] < paper.block_dims[2]
+    with pytest.raises(ConfigError, match="band_halfwidth"):
+        get_config("cpu", {"band_halfwidth": 3})
+    with pytest.raises(ConfigError, match="unknown preset"):
+        get_config("gpu")
+    with pytest.raises(ConfigError):
+        get_config("cpu", {"nhead": 5})
+    shared = SEM(get_config("cpu", {"share_iteration_weights": True}))
+    assert len(shared.iterations) == 1
+    n_sep = sum(p.numel() for p in SEM.from_preset("cpu").parameters())
+    assert sum(p.numel() for p in shared.parameters()) < n_sep
+
+
+# ---------------------------------------------------------------- components
+
+
+def test_sine_encoding_layout():
+    pe = sine_encoding(8, 3, 4)
+    assert pe.shape == (8, 3, 4)
+    # channel 0 = sin(x * 1) with x the 1-based column; channel 3 = cos(y * 1)
+    assert torch.allclose(pe[0, 0], torch.sin(torch.arange(1, 5).float()))
+    assert torch.allclose(pe[3, :, 0], torch.cos(torch.arange(1, 4).float()))
+
+
+def test_linear_attention_matches_explicit_formula():
+    torch.manual_seed(0)
+    q, k, v = torch.randn(2, 5, 3, 4), torch.randn(2, 7, 3, 4), torch.randn(2, 7, 3, 4)
+    kv_mask = torch.ones(2, 7, dtype=torch.bool)
+    kv_mask[1, 5:] = False
+    out = linear_attention(q, k, v, None, kv_mask)
+    phi = lambda x: torch.nn.functional.elu(x) + 1  # noqa: E731
+    for b in range(2):
+        n = int(kv_mask[b].sum())
+        for h in range(3):
+            a = phi(q[b, :, h]) @ phi(k[b, :n, h]).T  # (5, n)
+            ref = (a / a.sum(1, keepdim=True)) @ v[b, :n, h]
+            assert torch.allclose(out[b, :, h], ref, atol=1e-5)
+    # full attention ignores masked keys
+    full = full_attention(q, k, v, None, kv_mask)
+    ref = full_attention(q[1:], k[1:, :5], v[1:, :5])
+    assert torch.allclose(full[1:], ref, atol=1e-5)
+
+
+def test_fine_windows_and_expectation():
+    # window of cell (ix, iy) is centred on 1/2-pixel (4 ix, 4 iy)
+    f = torch.arange(16 * 16, dtype=torch.float32).view(1, 1, 16, 16)
+    win = unfold_windows(f, 5)  # (1, 16, 25, 1)
+    assert win.shape == (1, 16, 25, 1)
+    cell = 1 * 4 + 2  # iy = 1, ix = 2 -> centre (8, 4) in the 1/2 map (row 4, col 8)
+    assert float(win[0, cell, 12, 0]) == float(f[0, 0, 4, 8])
+    assert float(win[0, cell, 0, 0]) == float(f[0, 0, 2, 6])
+    # a delta heatmap at the right-middle entry: expectation (1, 0), std ~0
+    heat = torch.zeros(1, 5, 5)
+    heat[0, 2, 4] = 1.0
+    mean, std = spatial_expectation(heat)
+    assert torch.allclose(mean, torch.tensor([[1.0, 0.0]])) and float(std) < 1e-4
+    uni = torch.full((1, 5, 5), 1 / 25)
+    mean, std = spatial_expectation(uni)
+    assert torch.allclose(mean, torch.zeros(1, 2), atol=1e-6)
+    assert float(std) == pytest.approx(2 * math.sqrt((1 + 0.25 + 0 + 0.25 + 1) / 5), rel=1e-4)
