@@ -24,6 +24,7 @@ STAGE_MODULES = [
     "sem_sfm.mapping",
     "sem_sfm.sift",
     "sem_sfm.evaluate",
+    "sem_sfm.retrieval",  # registers the "retrieval" pairs mode (no subcommand of its own)
     "sem_sfm.match",
     "sem_sfm.tracks",
 ]

@@ -161,3 +161,49 @@ def test_missing_checkpoint_is_an_error(images, tmp_path):
     root, names = images
     with pytest.raises(SemSfmError, match="does not exist"):
         _run(images, tmp_path, [(names[0], names[1])], checkpoint=str(tmp_path / "nope.pt"))
+
+
+def _texture(kind: int, rng: np.random.Generator) -> np.ndarray:
+    hh, ww = 300, 400
+    if kind == 0:  # fine noise
+        return cv2.GaussianBlur((rng.random((hh, ww)) * 255).astype(np.uint8), (0, 0), 1.0)
+    if kind == 1:  # checker-like stripes
+        yy, xx = np.mgrid[:hh, :ww]
+        return ((np.sin(xx / 6.0) * np.sin(yy / 9.0) > 0) * 200 + 30).astype(np.uint8)
+    t = np.full((hh, ww), 128, np.uint8)  # blobs
+    for _ in range(60):
+        c = (int(rng.integers(0, ww)), int(rng.integers(0, hh)))
+        cv2.circle(t, c, int(rng.integers(5, 30)), int(rng.integers(0, 255)), -1)
+    return t
+
+
+def test_retrieval_prefers_views_of_the_same_scene(tmp_path):
+    """Three scenes x three views (rotated, scaled, shifted crops): the top-2 neighbours by SEM's
+    backbone GeM descriptor should be views of the same scene (chance level: 2 of 8)."""
+    from sem_sfm.pairs import pairs_modes
+    from sem_sfm.retrieval import RetrievalConfig, compute_descriptors, pairs_from_descriptors
+
+    rng = np.random.default_rng(0)
+    names = []
+    for s in range(3):
+        tex = _texture(s, rng)
+        for v in range(3):
+            m = cv2.getRotationMatrix2D((200, 150), rng.uniform(-10, 10), rng.uniform(0.9, 1.1))
+            m[:, 2] += rng.uniform(-20, 20, 2)
+            img = cv2.warpAffine(tex, m, (400, 300))[30:222, 40:296]
+            names.append(f"s{s}_v{v}.png")
+            cv2.imwrite(str(tmp_path / names[-1]), img)
+    conf = RetrievalConfig(device="cpu", resize_max=160)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        desc = compute_descriptors(tmp_path, names, conf, cache_path=tmp_path / "desc.h5", progress=False)
+        assert desc.shape[0] == 9
+        np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+        pairs = pairs_from_descriptors(names, desc, 2)
+        same = sum(a[:2] == b[:2] for a, b in pairs)
+        assert same >= 0.75 * len(pairs), pairs
+        # cached descriptors are reused exactly
+        again = compute_descriptors(tmp_path, names, conf, cache_path=tmp_path / "desc.h5", progress=False)
+        np.testing.assert_array_equal(desc, again)
+    # registered as a pairs mode of sem_sfm.pairs (`sem-sfm pairs --mode retrieval --overlap K`)
+    assert "retrieval" in pairs_modes()
