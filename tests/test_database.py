@@ -316,3 +316,20 @@ def test_pycolmap_verifies_and_maps_imported_features(tmp_path):
         ref = b.cam_from_world() * a.cam_from_world().inverse()
         errs.append(np.degrees((est.rotation.inverse() * ref.rotation).angle()))
     assert max(errs) < 0.1
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def test_real_image_folder(tmp_path):
+    """The Middlebury temple images (PNG, 640x480, no EXIF): one camera, default focal, ids by name."""
+    img = DATA / "middlebury_templeSparseRing" / "images"
+    if not img.is_dir():
+        pytest.skip(f"{img} is absent")
+    db = D.create_database(img, tmp_path / "db.db")
+    ids = D.image_ids(db)
+    assert len(ids) == 16 and sorted(ids, key=ids.get) == sorted(ids)
+    with D.open_database(db) as d:
+        (cam,) = d.read_all_cameras()
+    assert (cam.width, cam.height) == (640, 480) and not cam.has_prior_focal_length
+    np.testing.assert_allclose(cam.params[:3], [768, 320, 240])

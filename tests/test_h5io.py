@@ -5,6 +5,8 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from sem_sfm import h5io
 from sem_sfm.errors import SemSfmError
@@ -172,3 +174,38 @@ def test_batched_writes_through_open_file(tmp_path):
             h5io.write_features(f, f"im{i}.jpg", *kp(3, i))
         assert h5io.list_features(f) == [f"im{i}.jpg" for i in range(5)]
     np.testing.assert_array_equal(h5io.read_features(path, "im3.jpg")[0], kp(3, 3)[0])
+
+
+_segment = st.text(alphabet="abcXYZ019 _-.()é", min_size=1, max_size=8).filter(lambda s: s not in (".", ".."))
+_name = st.lists(_segment, min_size=1, max_size=3).map("/".join)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(names=st.lists(_name, min_size=2, max_size=5, unique=True), data=st.data())
+def test_round_trip_any_names(tmp_path_factory, names, data):
+    """Any relative names (spaces, '/', '-', '_', '.', non-ASCII) round-trip through all three files."""
+    # an image cannot also be a folder of other images, and '/'->'-' collisions are refused by design
+    names = [n for n in names if not any(m.startswith(n + "/") for m in names)]
+    flat = [n.replace("/", "-") for n in names]
+    if len(names) < 2 or len(set(flat)) < len(flat):
+        return
+    d = tmp_path_factory.mktemp("h5")
+    feats = {}
+    for i, n in enumerate(names):
+        feats[n] = kp(i + 2, i)
+        h5io.write_features(d / "f.h5", n, *feats[n])
+    assert h5io.list_features(d / "f.h5") == sorted(names)
+    for n in names:
+        np.testing.assert_array_equal(h5io.read_features(d / "f.h5", n)[0], feats[n][0])
+    a, b = names[0], names[1]
+    m0 = np.array(data.draw(st.lists(st.integers(-1, len(feats[b][0]) - 1), min_size=len(feats[a][0]),
+                                     max_size=len(feats[a][0]))), np.int32)
+    h5io.write_matches(d / "m.h5", a, b, m0, np.ones(len(m0), np.float32))
+    assert h5io.list_matches_pairs(d / "m.h5") == [(a, b)]
+    np.testing.assert_array_equal(h5io.read_matches(d / "m.h5", a, b)[0], m0)
+    idx, _ = h5io.read_match_indices(d / "m.h5", b, a)
+    assert all(m0[j] == i for i, j in idx) and len(idx) == (m0 >= 0).sum()
+    h5io.write_raw_matches(d / "r.h5", b, a, feats[b][0][:2], feats[a][0][:2], np.ones(2, np.float32))
+    assert h5io.list_raw_pairs(d / "r.h5") == [(b, a)]
+    k0, k1, _ = h5io.read_raw_matches(d / "r.h5", a, b)
+    np.testing.assert_array_equal(k0, feats[a][0][:2])
