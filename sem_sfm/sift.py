@@ -53,7 +53,7 @@ class SiftConfig:
 
     # --- extraction
     max_image_size: int = 1600  # images are downscaled so that their longer side is at most this
-    max_num_features: int = 8192  # SIFT features kept per image (strongest first)
+    max_num_features: int = 8192  # SIFT locations kept per image; each may get 2 orientations
     first_octave: int = -1  # -1 upsamples the image once (finer features)
     peak_threshold: float = 0.02 / 3  # DoG peak threshold (COLMAP: 0.02 / octave_resolution)
     upright: bool = False  # skip orientation estimation (only for upright cameras)
