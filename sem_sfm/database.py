@@ -244,8 +244,10 @@ def import_features(
 
     Keypoints of every image in ``features_path`` are written shifted by +0.5 (pixel-centre to
     COLMAP's pixel-corner origin). Matches are written for every pair of ``pairs_path``, or of
-    ``matches_path`` if no pairs file is given (pairs without any match are skipped). All in one
-    transaction: on an error the database is unchanged.
+    ``matches_path`` if no pairs file is given. Pairs without any match, and pairs of the pairs
+    file that ``matches_path`` does not hold, are skipped (with a warning for the latter; none
+    found at all is an error). All input is read and checked before the first write, and the
+    writes are one transaction: on an input error the database is unchanged.
 
     Refuses (:class:`SemSfmError`) an image of the h5 that is not in the database, a pair whose
     image has no keypoints or no matches entry, match indices out of range, and a database that
@@ -278,11 +280,27 @@ def import_features(
             bad = [n for p in pairs for n in p if n not in ids]
             if bad:
                 raise SemSfmError(f"image {bad[0]!r} of {matches_path} is not in database {database_path}")
+        if pairs_path is not None:
+            # Pairs that the matcher left out (e.g. no match survived) are skipped, not an error;
+            # a pairs file none of whose pairs is in matches.h5 means the wrong files were given.
+            with h5io.open_h5(matches_path, "r") as mf:
+                found = [p for p in pairs if h5io.has_matches(mf, *p)]
+            if pairs and not found:
+                raise SemSfmError(f"h5 file {matches_path} holds none of the {len(pairs)} pairs of {pairs_path}")
+            if len(found) < len(pairs):
+                missing = [p for p in pairs if p not in set(found)]
+                logger.warning(
+                    "import: %d of %d pairs of %s have no entry in %s (skipped), e.g. %s %s",
+                    len(missing), len(pairs), pairs_path, matches_path, *missing[0],
+                )
+            pairs = found
         have = set(feat_names)
         for a, b in pairs:
             for n in (a, b):
                 if n not in have:
-                    raise SemSfmError(f"image {n!r} of pair {a!r} {b!r} has no keypoints in {features_path}")
+                    raise SemSfmError(
+                        f"image {n!r} of pair {a!r} {b!r} in {matches_path} has no keypoints in {features_path}"
+                    )
 
         existing = [n for n in feat_names if db.exists_keypoints(ids[n])]
         if existing and not replace:
@@ -317,8 +335,6 @@ def import_features(
         matches = {}
         with h5io.open_h5(matches_path, "r") as mf:
             for a, b in tqdm(pairs, desc="import matches", disable=len(pairs) < 50):
-                if not h5io.has_matches(mf, a, b):
-                    raise SemSfmError(f"h5 file {matches_path} has no matches for the pair {a!r} {b!r}")
                 m, _ = h5io.read_match_indices(mf, a, b)
                 if len(m) and (m[:, 0].max() >= len(keypoints[a]) or m[:, 1].max() >= len(keypoints[b])):
                     raise SemSfmError(

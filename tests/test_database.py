@@ -173,18 +173,22 @@ def test_import_hand_made_hloc_files(tmp_path):
     assert rec["num_pairs"] == 3 and rec["num_pairs_with_matches"] == 2 and rec["num_matches"] == 4
 
 
-def test_import_refusals_and_replace(tmp_path):
+def test_import_refusals_and_replace(tmp_path, caplog):
     img = make_images(tmp_path / "images", ["a.png", "b.png", "c.png"])
     db = D.create_database(img, tmp_path / "db.db")
     kps = {n: np.arange(8, dtype=np.float32).reshape(4, 2) for n in ["a.png", "b.png", "c.png"]}
     fpath, mpath = write_hloc_files(tmp_path, list(kps), kps, {("a.png", "b.png"): [0, 1, -1, 3]})
-    # a pairs file naming a pair that matches.h5 does not hold
-    (tmp_path / "pairs.txt").write_text("a.png b.png\nb.png c.png\n")
-    with pytest.raises(SemSfmError, match="no matches for the pair 'b.png' 'c.png'"):
+    # a pairs file none of whose pairs matches.h5 holds: wrong files, refused
+    (tmp_path / "pairs.txt").write_text("b.png c.png\na.png c.png\n")
+    with pytest.raises(SemSfmError, match="holds none of the 2 pairs"):
         D.import_features(db, fpath, mpath, tmp_path / "pairs.txt")
     assert D.read_keypoints(db) == {}  # nothing written on error
-    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
-    D.import_features(db, fpath, mpath, tmp_path / "pairs.txt")
+    # a pair the matcher left out is skipped with a warning, the others are imported
+    (tmp_path / "pairs.txt").write_text("a.png b.png\nb.png c.png\n")
+    with caplog.at_level("WARNING", logger="sem_sfm.database"):
+        D.import_features(db, fpath, mpath, tmp_path / "pairs.txt")
+    assert "1 of 2 pairs" in caplog.text
+    assert set(D.read_matches(db)) == {("a.png", "b.png")}
     assert len(D.read_matches(db)[("a.png", "b.png")]) == 3
     # a second import without replace is refused; with replace, keypoints and stale matches are replaced
     with pytest.raises(SemSfmError, match="already has keypoints"):
@@ -209,6 +213,10 @@ def test_import_bad_inputs(tmp_path):
     fpath, mpath = write_hloc_files(tmp_path / "v", list(kps), kps, {("a.png", "b.png"): [5, -1]})
     with pytest.raises(SemSfmError, match="beyond"):
         D.import_features(db, fpath, mpath)
+    (tmp_path / "w").mkdir()
+    f1, m1 = write_hloc_files(tmp_path / "w", ["a.png"], kps, {("a.png", "b.png"): [0, -1]})
+    with pytest.raises(SemSfmError, match="'b.png' of pair 'a.png' 'b.png' .* has no keypoints"):
+        D.import_features(db, f1, m1)
     with pytest.raises(SemSfmError, match="does not exist"):
         D.import_features(tmp_path / "none.db", fpath, mpath)
     (tmp_path / "junk.h5").write_text("junk")
