@@ -185,6 +185,20 @@ def _write_pycolmap_pairs(pairs: list[tuple[str, str]], path: Path) -> None:
 # ----------------------------------------------------------------------------- verify
 
 
+def _count_verified(database_path: Path, min_num_inliers: int) -> tuple[int, int]:
+    """(pairs with at least ``min_num_inliers`` inliers, pairs with a two-view geometry row)."""
+    import sqlite3
+
+    con = sqlite3.connect(f"file:{Path(database_path).resolve()}?mode=ro", uri=True)
+    try:
+        n_ok = con.execute("SELECT COUNT(*) FROM two_view_geometries WHERE rows >= ?",
+                           (min_num_inliers,)).fetchone()[0]
+        n_total = con.execute("SELECT COUNT(*) FROM two_view_geometries").fetchone()[0]
+    finally:
+        con.close()
+    return int(n_ok), int(n_total)
+
+
 def verify(database_path: str | Path, pairs_path: str | Path | None = None,
            conf: VerifyConfig | None = None, overwrite: bool = False) -> Path:
     """Geometrically verify the matches of ``database_path``; returns the database path.
@@ -242,10 +256,7 @@ def verify(database_path: str | Path, pairs_path: str | Path | None = None,
             _write_pycolmap_pairs(pairs, plist)
             pycolmap.verify_matches(str(database_path), str(plist), opts)
     seconds = time.perf_counter() - t0
-    with open_database(database_path) as db:
-        n_ok = sum(1 for g in db.read_two_view_geometries()[1]
-                   if g.inlier_matches.shape[0] >= conf.min_num_inliers)
-        n_total = db.num_verified_image_pairs()
+    n_ok, n_total = _count_verified(database_path, conf.min_num_inliers)
     logger.info("verification: %d of %d pairs with >= %d inliers (%.1f s)", n_ok, n_total,
                 conf.min_num_inliers, seconds)
     write_config_json(record, conf, stage="verify", database_path=str(database_path),
@@ -454,10 +465,9 @@ def run_mapping(database_path: str | Path, image_path: str | Path, output_path: 
     key = config_hash({"config": to_dict(conf), "database": fp,
                        "image_path": str(image_path.resolve())})
     keep = set()
-    if database_path.resolve().parent == output_path.resolve():
-        keep = {database_path.name, verify_record_path(database_path).name,
-                database_path.name + "-journal", database_path.name + "-wal",
-                database_path.name + "-shm"}
+    if output_path.is_dir() and database_path.resolve().parent == output_path.resolve():
+        # The database and its side files (<db>.verify.json, <db>.config.json, -journal, ...).
+        keep = {p.name for p in output_path.iterdir() if p.name.startswith(database_path.name)}
     state = prepare_output(output_path, key, "map", overwrite, _MAP_OWNED, keep)
     if state == "cached":
         logger.info("%s is up to date (same configuration and database)", output_path)

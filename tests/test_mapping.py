@@ -208,3 +208,15 @@ def test_bad_inputs_one_line_errors(synth, tmp_path, capsys):
 
     with pytest.raises(SemSfmError, match="unknown mapper"):
         run_mapping(db, synth["images"], tmp_path / "o3", MapConfig(mapper="hierarchical"))
+
+
+def test_map_into_the_folder_of_the_database(synth, tmp_path):
+    """The database and its side files (``<db>.config.json`` ...) do not make the output non-empty."""
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    side = tmp_path / "database.db.config.json"
+    side.write_text("{}")
+    sparse = run_mapping(db, synth["images"], tmp_path)
+    assert sparse == tmp_path / "sparse" / "0" and (sparse / "images.bin").is_file()
+    assert side.read_text() == "{}" and db.is_file()
+    assert json.loads((tmp_path / "config.json").read_text())["complete"]
