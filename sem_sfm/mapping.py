@@ -224,6 +224,11 @@ def verify(database_path: str | Path, pairs_path: str | Path | None = None,
         if num_matched == 0:
             raise SemSfmError(f"database {database_path} holds no matches to verify "
                               f"(import or match features first)")
+        pairs = None
+        if pairs_path is not None:  # checked before anything in the database changes
+            pairs = read_pairs(pairs_path, names)
+            if not pairs:
+                raise SemSfmError(f"pairs file {pairs_path} lists no pairs")
         previous = None
         if record.is_file():
             try:
@@ -236,11 +241,6 @@ def verify(database_path: str | Path, pairs_path: str | Path | None = None,
             db.clear_two_view_geometries()
         elif num_verified:
             logger.info("%d pairs already verified in %s: kept", num_verified, database_path)
-    pairs = None
-    if pairs_path is not None:
-        pairs = read_pairs(pairs_path, names)
-        if not pairs:
-            raise SemSfmError(f"pairs file {pairs_path} lists no pairs")
     t0 = time.perf_counter()
     logger.info("verifying %s pairs of %s", len(pairs) if pairs is not None else num_matched,
                 database_path)
