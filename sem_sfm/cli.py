@@ -24,9 +24,15 @@ STAGE_MODULES = [
     "sem_sfm.mapping",
     "sem_sfm.sift",
     "sem_sfm.evaluate",
+    "sem_sfm.report",  # `compare`: SEM vs SIFT, run or reused, report.html
     "sem_sfm.retrieval",  # registers the "retrieval" pairs mode (no subcommand of its own)
     "sem_sfm.match",
+    "sem_sfm.match_pair",
     "sem_sfm.tracks",
+    "sem_sfm.workflow",  # registers the "covisibility" pairs mode; its flags live on `sem-sfm match`
+    "sem_sfm.export",
+    "sem_sfm.triangulate",
+    "sem_sfm.reconstruct",
 ]
 
 

@@ -369,6 +369,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
     p.add_argument("--batch_size", type=int, help="pairs per forward pass")
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
+    p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.set_defaults(func=_cli)
 
@@ -379,7 +380,7 @@ def _overrides(args, keys: Sequence[str]) -> dict:
 
 def _cli(args) -> int:
     conf = PRESETS.get_conf(
-        args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches"))
+        args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads"))
     )
     out = run_match(args.image_path, args.pairs_path, args.output_path, conf, overwrite=args.overwrite)
     print(f"wrote {out}")

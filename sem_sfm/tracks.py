@@ -63,10 +63,12 @@ logger = logging.getLogger(__name__)
 class TracksConfig:
     """How dense per-pair matches are merged into shared per-image keypoints."""
 
-    cell_size: float = 4.0  # side of the quantisation cell in original-image pixels (one keypoint per cell)
+    # side of the quantisation cell in original-image pixels (one keypoint per cell); on rendered
+    # scenes with exact dense matches, 2 px gave better poses than 4 or 8 px (see tests/test_reconstruct.py)
+    cell_size: float = 2.0
     position: str = "weighted"  # sub-pixel position of a keypoint: "weighted" (score-weighted mean) | "best"
     max_keypoints: int = 8192  # cap of keypoints per image, best by accumulated match score (0 = no cap)
-    max_error: float = 4.0  # re-assign matches of dropped keypoints to a kept one within this many pixels
+    max_error: float = 3.0  # re-assign matches of dropped keypoints to a kept one within this many pixels
     min_score: float = 0.0  # ignore raw matches whose confidence is below this
     max_rounds: int = 64  # safety limit on the vectorised rounds of the greedy one-to-one step
     consistent: bool = True  # drop matches that would join two keypoints of one image into one track
@@ -78,7 +80,7 @@ PRESETS = Presets(
     {
         "default": {},
         # finer cells: more precise positions, somewhat shorter tracks
-        "fine": {"cell_size": 2.0, "max_error": 2.0},
+        "fine": {"cell_size": 1.0, "max_error": 2.0},
         # coarse cells as for an 8-px coarse grid: longest tracks, up to ~4 px position error
         "coarse": {"cell_size": 8.0, "max_error": 6.0},
     },

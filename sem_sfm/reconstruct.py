@@ -1,0 +1,438 @@
+"""``sem-sfm reconstruct IMAGE_PATH OUTPUT_PATH``: the whole SEM pipeline, every stage cached.
+
+Stages and what they leave in ``OUTPUT_PATH``::
+
+    pairs      pairs.txt (+ pairs.txt.config.json)        exhaustive | sequential | retrieval | file
+    match      matches_raw.h5 (+ matches_raw.json)        SEM on every pair (resumable)
+    tracks     tracks/features.h5, tracks/matches.h5, tracks/tracks.json   (the merge)
+    database   database.db (+ .config.json)               images, cameras, keypoints, matches
+    verify     (in database.db, + .verify.json)           COLMAP geometric verification
+    map        sem/models/<i>, sem/sparse/0 (binary + text), sem/config.json, sem/timings.json
+    evaluate   sem/metrics.json                           (against --reference_model if given)
+    sift       sift/...  (with --with-sift)               COLMAP SIFT on the same pairs, same metrics
+    summary    reconstruct.json                           configuration, stage times, metrics
+
+Every stage records the configuration and inputs it was made from and is skipped on a re-run
+when they are unchanged (the printed stage table says "cached"); a changed setting recomputes
+that stage and everything after it, never serving a stale result. Matching writes every pair
+as soon as it is done, so killing the run during matching and re-running loses nothing.
+
+An existing ``OUTPUT_PATH`` that was not made by this command (no ``reconstruct.json``) is
+refused unless ``--overwrite``; ``--overwrite`` recomputes every stage.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .config import Presets, atomic_write_text, config_hash, to_dict
+from .database import DatabaseConfig
+from .errors import NothingReconstructed, SemSfmError
+from .mapping import MapConfig, VerifyConfig
+from .match import MatchConfig
+from .sift import SiftConfig
+from .tracks import TracksConfig
+
+logger = logging.getLogger(__name__)
+
+PAIR_MODES = ("auto", "exhaustive", "sequential", "retrieval", "file")
+SUMMARY = "reconstruct.json"
+# What this command writes in OUTPUT_PATH (and removes with --overwrite); nothing else is touched.
+OWNED = (
+    "pairs.txt", "pairs.txt.config.json", "global_descriptors.h5", "matches_raw.h5", "matches_raw.json",
+    "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db-journal",
+    "database.db-wal", "database.db-shm", "sem", "sift", "comparison.txt", SUMMARY,
+)
+
+
+@dataclass(frozen=True)
+class PairsStageConfig:
+    """Which pairs are matched."""
+
+    mode: str = "auto"  # auto (exhaustive up to exhaustive_max_images, else retrieval) | exhaustive | sequential | retrieval | file
+    exhaustive_max_images: int = 40  # auto: exhaustive pairs for at most this many images
+    overlap: int = 10  # sequential: each image with its next `overlap` images (name order)
+    loop_closure_every: int = 0  # sequential: every N-th image is a keyframe paired with all keyframes (0 = off)
+    num_neighbours: int = 10  # retrieval: pairs per image (top-k by SEM-backbone GeM descriptor)
+    pairs_path: str = ""  # file: the pairs file to use
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """The configuration of every stage of ``sem-sfm reconstruct``."""
+
+    pairs: PairsStageConfig = field(default_factory=PairsStageConfig)  # pair selection
+    match: MatchConfig = field(default_factory=MatchConfig)  # SEM matching
+    tracks: TracksConfig = field(default_factory=TracksConfig)  # the merge into shared keypoints
+    database: DatabaseConfig = field(default_factory=DatabaseConfig)  # cameras of the database
+    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0))  # geometric verification
+    map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0))  # COLMAP mapping
+    sift: SiftConfig = field(default_factory=SiftConfig)  # the SIFT baseline (--with-sift)
+
+
+PRESETS = Presets(
+    ReconstructConfig,
+    {
+        "default": {},
+        # quicker on a CPU: smaller images for SEM, sequential pairs where names are a sequence
+        "fast": {"match": {"resize_max": 480}},
+        # a GPU: larger images and batches
+        "gpu": {"match": {"resize_max": 832, "batch_size": 4, "device": "cuda", "mixed_precision": True}},
+    },
+)
+
+
+class _Stages:
+    """Stage bookkeeping: keys, times, cached flags, persisted in reconstruct.json."""
+
+    def __init__(self, output_path: Path, conf: ReconstructConfig):
+        self.output_path = output_path
+        self.path = output_path / SUMMARY
+        self.data: dict[str, Any] = {"stages": {}}
+        if self.path.is_file():
+            try:
+                self.data = json.loads(self.path.read_text())
+                self.data.setdefault("stages", {})
+            except (OSError, ValueError):
+                self.data = {"stages": {}}
+        self.data["config"] = to_dict(conf)
+        self.rows: list[tuple[str, float, str]] = []
+
+    def previous_key(self, name: str) -> str | None:
+        st = self.data["stages"].get(name) or {}
+        return st.get("key") if st.get("complete") else None
+
+    def run(self, name: str, key: str, fn: Callable[[bool], Any], detail: Callable[[Any], str] | None = None):
+        """Run ``fn(stale)``; ``stale`` = this stage's previous output has another key (recompute)."""
+        prev = self.data["stages"].get(name) or {}
+        stale = bool(prev) and prev.get("key") != key
+        self.data["stages"][name] = {"key": key, "complete": False}
+        self.save()
+        t0 = time.perf_counter()
+        result = fn(stale)
+        sec = time.perf_counter() - t0
+        self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3)}
+        self.save()
+        self.rows.append((name, sec, detail(result) if detail else ""))
+        return result
+
+    def save(self) -> None:
+        atomic_write_text(self.path, json.dumps(self.data, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: ReconstructConfig):
+    from . import pairs as P
+
+    pc = conf.pairs
+    mode = pc.mode
+    if mode not in PAIR_MODES:
+        raise SemSfmError(f"reconstruct: unknown pairs mode {mode!r} ({' | '.join(PAIR_MODES)})")
+    if mode == "auto":
+        mode = "exhaustive" if len(names) <= pc.exhaustive_max_images else "retrieval"
+    if mode == "exhaustive":
+        pairs = P.pairs_exhaustive(names)
+    elif mode == "sequential":
+        pairs = P.pairs_sequential(names, overlap=pc.overlap, loop_closure_every=pc.loop_closure_every)
+    elif mode == "retrieval":
+        from .retrieval import RetrievalConfig, pairs_retrieval
+
+        rconf = RetrievalConfig(num_neighbours=pc.num_neighbours, device=conf.match.device,
+                                checkpoint=conf.match.checkpoint, preset=conf.match.preset)
+        pairs = pairs_retrieval(image_path, names, rconf, cache_path=output_path / "global_descriptors.h5")
+    else:
+        if not pc.pairs_path:
+            raise SemSfmError("reconstruct: pairs mode 'file' needs --pairs_path")
+        pairs = P.read_pairs(pc.pairs_path, names)
+    if not pairs:
+        raise SemSfmError(f"reconstruct: no pairs to match for the {len(names)} image(s) of {image_path}")
+    return mode, P.unique_pairs(pairs)
+
+
+def _write_if_changed(path: Path, pairs) -> bool:
+    from .pairs import write_pairs
+
+    text = "".join(f"{a} {b}\n" for a, b in pairs)
+    if path.is_file() and path.read_text(encoding="utf-8") == text:
+        return False
+    write_pairs(path, pairs)
+    return True
+
+
+def _check_output(output_path: Path, overwrite: bool) -> None:
+    if output_path.exists() and not output_path.is_dir():
+        raise SemSfmError(f"output path {output_path} exists and is not a folder")
+    if not output_path.exists():
+        return
+    entries = [p.name for p in output_path.iterdir()]
+    if overwrite:
+        for name in OWNED:
+            p = output_path / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        return
+    if entries and not (output_path / SUMMARY).is_file():
+        raise SemSfmError(
+            f"output folder {output_path} is not empty and was not made by `sem-sfm reconstruct` "
+            f"({', '.join(sorted(entries)[:3])}{', ...' if len(entries) > 3 else ''}); "
+            "pass --overwrite or choose another folder"
+        )
+
+
+def reconstruct(
+    image_path: str | Path,
+    output_path: str | Path,
+    conf: ReconstructConfig | None = None,
+    reference_path: str | Path | None = None,
+    with_sift: bool = False,
+    overwrite: bool = False,
+) -> dict:
+    """Run pairs -> match -> tracks -> database -> verify -> map -> evaluate (-> SIFT) into ``output_path``.
+
+    Returns the summary dict also written to ``output_path/reconstruct.json``: ``stages``
+    (key, seconds), ``metrics`` (``{"SEM": evaluate_model dict, "SIFT": ...}``), ``model_path``
+    (``output_path/sem/sparse/0``) and ``stage_table`` (rows ``[stage, seconds, detail]``).
+    Raises :class:`NothingReconstructed` if SEM's matches give no model (after the earlier stages
+    are saved, so a re-run with other settings reuses them).
+    """
+    from . import database as D
+    from . import mapping as M
+    from .evaluate import evaluate_model
+    from .images import list_images
+    from .match import run_match, stage_record
+    from .tracks import read_track_summary, run_tracks
+
+    conf = conf or ReconstructConfig()
+    image_path, output_path = Path(image_path), Path(output_path)
+    names = list_images(image_path)
+    if len(names) < 2:
+        raise SemSfmError(f"reconstruct: {image_path} holds {len(names)} image; at least 2 are needed")
+    if reference_path is not None and not Path(reference_path).exists():
+        raise SemSfmError(f"reference model {reference_path} does not exist")
+    _check_output(output_path, overwrite)
+    output_path.mkdir(parents=True, exist_ok=True)
+    st = _Stages(output_path, conf)
+    t_all = time.perf_counter()
+
+    # ---- pairs ------------------------------------------------------------------------------
+    pairs_path = output_path / "pairs.txt"
+    pairs_key = config_hash({"pairs": to_dict(conf.pairs), "images": names,
+                             "match_model": stage_record(conf.match)["model"]
+                             if conf.pairs.mode in ("auto", "retrieval") else None})
+
+    def do_pairs(stale):
+        mode, pairs = _compute_pairs(image_path, output_path, names, conf)
+        changed = _write_if_changed(pairs_path, pairs)
+        return mode, len(pairs), changed
+
+    mode, n_pairs, _ = st.run("pairs", pairs_key, do_pairs,
+                              lambda r: f"{r[1]} {r[0]} pairs of {len(names)} images")
+    # ---- match (resumable; run_match decides what is left to do) ------------------------------
+    raw_path = output_path / "matches_raw.h5"
+
+    def do_match(stale):
+        run_match(image_path, pairs_path, raw_path, conf.match)
+        info_path = raw_path.with_suffix(".json")
+        return json.loads(info_path.read_text()) if info_path.is_file() else {}
+
+    match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key})
+    minfo = st.run("match", match_key, do_match,
+                   lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
+                             f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)")
+    del minfo
+    # ---- tracks -------------------------------------------------------------------------------
+    tracks_dir = output_path / "tracks"
+
+    def do_tracks(stale):
+        run_tracks(raw_path, tracks_dir, conf.tracks, pairs=_read(pairs_path, names))
+        return read_track_summary(tracks_dir)
+
+    tinfo = st.run("tracks", config_hash({"tracks": to_dict(conf.tracks), "match": match_key}), do_tracks,
+                   lambda r: f"{r['stats']['keypoints']} keypoints, {r['tracks']['tracks']} tracks, "
+                             f"mean length {r['tracks']['mean_length']:.2f}")
+    # ---- database + import ------------------------------------------------------------------------
+    db_path = output_path / "database.db"
+    db_key = config_hash({"database": to_dict(conf.database), "images": names, "tracks": tinfo["hash"]})
+
+    def do_database(stale):
+        if st.previous_key("database") == db_key and db_path.is_file():
+            return "cached"
+        D.create_database(image_path, db_path, conf.database, image_list=names, overwrite=True)
+        for side in (M.verify_record_path(db_path),):
+            if side.exists():
+                side.unlink()
+        D.import_features(db_path, tracks_dir / "features.h5", tracks_dir / "matches.h5")
+        return "imported"
+
+    st.run("database", db_key, do_database, lambda r: r)
+    # ---- verify ---------------------------------------------------------------------------------
+    verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
+
+    def do_verify(stale):
+        if st.previous_key("verify") == verify_key and M.verify_record_path(db_path).is_file():
+            return "cached"
+        M.verify(db_path, None, conf.verify, overwrite=True)
+        rec = json.loads(M.verify_record_path(db_path).read_text())
+        return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
+
+    st.run("verify", verify_key, do_verify, lambda r: r)
+    # ---- map ------------------------------------------------------------------------------------
+    sem_dir = output_path / "sem"
+    map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
+    error: NothingReconstructed | None = None
+
+    def do_map(stale):
+        stale = stale or (sem_dir.exists() and st.previous_key("map") != map_key)
+        return M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=stale)
+
+    try:
+        st.run("map", map_key, do_map, lambda r: str(r))
+    except NothingReconstructed as e:
+        error = e
+        st.data["stages"].pop("map", None)
+        st.save()
+    # ---- metrics --------------------------------------------------------------------------------
+    metrics: dict[str, Any] = {}
+    if error is None:
+        metrics["SEM"] = st.run("evaluate", map_key, lambda s: evaluate_model(sem_dir, reference_path),
+                                lambda m: _metric_line(m))
+    # ---- SIFT on the same pairs ---------------------------------------------------------------------
+    if with_sift:
+        from .sift import run_sift
+
+        sift_dir = output_path / "sift"
+        sift_key = config_hash({"sift": to_dict(conf.sift), "pairs": pairs_key, "images": names})
+
+        def do_sift(stale):
+            stale = stale or (sift_dir.exists() and st.previous_key("sift") != sift_key)
+            try:
+                return run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=stale)
+            except NothingReconstructed as e:
+                logger.warning("SIFT reconstructed nothing: %s", e)
+                return None
+
+        sparse = st.run("sift", sift_key, do_sift, lambda r: str(r) if r else "nothing reconstructed")
+        if sparse is not None:
+            metrics["SIFT"] = evaluate_model(sift_dir, reference_path)
+    st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}
+    st.data["model_path"] = str(sem_dir / "sparse" / "0") if error is None else None
+    st.data["stage_table"] = [[n, round(s, 3), d] for n, s, d in st.rows]
+    st.data["total_seconds"] = round(time.perf_counter() - t_all, 3)
+    st.data["pairs_mode"] = mode
+    st.data["num_pairs"] = n_pairs
+    st.save()
+    if metrics:
+        from .evaluate import format_table
+
+        labels = list(metrics)
+        table = format_table([metrics[k] for k in labels], labels=labels)
+        atomic_write_text(output_path / "comparison.txt", table + "\n")
+        st.data["table"] = table
+    if error is not None:
+        raise error
+    return st.data
+
+
+def _read(pairs_path: Path, names):
+    from .pairs import read_pairs
+
+    return read_pairs(pairs_path, names)
+
+
+def _metric_line(m: dict) -> str:
+    s = f"{m['num_registered']}/{m['num_images']} registered, {m['num_points3D']} points, " \
+        f"track {m['mean_track_length']:.2f}"
+    if m.get("auc"):
+        s += f", AUC@5 {m['auc'].get('5', float('nan')):.1f}"
+    return s
+
+
+def format_stage_table(rows) -> str:
+    w = max(len(r[0]) for r in rows) if rows else 5
+    return "\n".join(f"  {n:<{w}}  {s:8.2f}s  {d}" for n, s, d in rows)
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reconstruct",
+        help="the whole SEM pipeline: pairs, match, tracks, database, verify, map, metrics (cached)",
+        description="Reconstruct an image folder with SEM matches and COLMAP. Every stage is cached in "
+        "OUTPUT_PATH and reused on a re-run; an interrupted matching run resumes.",
+    )
+    p.add_argument("image_path", type=Path, help="image folder")
+    p.add_argument("output_path", type=Path, help="output folder (created; caches live here)")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
+    p.add_argument("--pairs", choices=PAIR_MODES, help="pair selection (default auto: exhaustive up to 40 images, "
+                   "else retrieval)")
+    p.add_argument("--overlap", type=int, help="sequential: neighbours after each image")
+    p.add_argument("--num_neighbours", type=int, help="retrieval: pairs per image")
+    p.add_argument("--pairs_path", help="pairs mode 'file': the pairs file")
+    p.add_argument("--device", help="SEM device: auto | cpu | cuda")
+    p.add_argument("--resize_max", type=int, help="longest side of the images fed to SEM")
+    p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
+    p.add_argument("--batch_size", type=int, help="pairs per SEM forward pass")
+    p.add_argument("--num_threads", type=int, help="CPU threads for SEM (0 = torch's default)")
+    p.add_argument("--cell_size", type=float, help="tracks: quantisation cell in pixels")
+    p.add_argument("--camera_mode", choices=["SINGLE", "PER_FOLDER", "PER_IMAGE"], help="cameras of the database")
+    p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
+    p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
+    p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper")
+    p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
+    p.add_argument("--with-sift", dest="with_sift", action="store_true",
+                   help="also run COLMAP's SIFT pipeline on the same pairs and print the comparison")
+    p.add_argument("--overwrite", action="store_true", help="recompute everything in OUTPUT_PATH")
+    p.set_defaults(func=_cli)
+
+
+def conf_from_args(args) -> ReconstructConfig:
+    over: dict[str, dict] = {"pairs": {}, "match": {}, "tracks": {}, "database": {}, "map": {}}
+    if args.pairs is not None:
+        over["pairs"]["mode"] = args.pairs
+    for k in ("overlap", "num_neighbours", "pairs_path"):
+        if getattr(args, k) is not None:
+            over["pairs"][k] = getattr(args, k)
+    if args.pairs_path is not None and args.pairs is None:
+        over["pairs"]["mode"] = "file"
+    for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads"):
+        if getattr(args, k) is not None:
+            over["match"][k] = getattr(args, k)
+    if args.cell_size is not None:
+        over["tracks"]["cell_size"] = args.cell_size
+    for k in ("camera_mode", "camera_model", "camera_params"):
+        if getattr(args, k) is not None:
+            over["database"][k] = getattr(args, k)
+    if args.mapper is not None:
+        over["map"]["mapper"] = args.mapper
+    sift_over = {k: v for k, v in over["database"].items()}
+    if sift_over:
+        over["sift"] = sift_over  # the same cameras for SIFT
+    return PRESETS.get_conf(args.preset, {k: v for k, v in over.items() if v})
+
+
+def _cli(args) -> int:
+    conf = conf_from_args(args)
+    try:
+        info = reconstruct(args.image_path, args.output_path, conf, args.reference_model,
+                           with_sift=args.with_sift, overwrite=args.overwrite)
+    except NothingReconstructed:
+        summary = Path(args.output_path) / SUMMARY
+        if summary.is_file():
+            rows = json.loads(summary.read_text()).get("stage_table") or []
+            print(format_stage_table(rows))
+        raise
+    print("stages:")
+    print(format_stage_table(info["stage_table"]))
+    print(f"total {info['total_seconds']:.1f}s")
+    if info.get("table"):
+        print()
+        print(info["table"])
+    print(f"\nmodel: {info['model_path']}")
+    return 0
+

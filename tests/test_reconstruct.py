@@ -1,0 +1,148 @@
+"""sem_sfm.reconstruct: the pipeline after matching on a rendered scene, and the stage caches.
+
+``test_exact_dense_matches_reconstruct_the_scene`` feeds the pipeline's downstream stages
+(tracks -> database -> verify -> map -> evaluate, the real COLMAP) with dense matches made the
+way SEM makes them (image 0 on its 8-px coarse grid, image 1 at the rendered ground-truth
+correspondence plus noise), so it checks the merge and everything after it against the scene's
+ground truth without depending on trained weights. The end-to-end test runs the real SEM (the
+shipped weights if any, else random ones) and checks the caching, not the accuracy.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The committed demo scene (first 8 views) if present, else a small rendering of it."""
+    from sem_sfm.scenes.gt import read_scene_gt
+
+    demo = REPO / "sample_scenes" / "demo"
+    if (demo / "gt" / "colmap_text" / "images.txt").is_file():
+        gt = read_scene_gt(demo)
+        return demo, dict(list(gt.items())[:8])
+    from sem_sfm.scenes.library import write_scene
+
+    out = tmp_path_factory.mktemp("demo")
+    write_scene("demo", out, n_views=8, size=(320, 240), overwrite=True)
+    return out, read_scene_gt(out)
+
+
+def _oracle_matches(gt, path, noise=0.3, seed=0, outliers=0.0):
+    from sem_sfm import h5io
+    from sem_sfm.scenes.gt import correspond, relative_pose
+
+    rng = np.random.default_rng(seed)
+    n_pairs = 0
+    for a, b in itertools.combinations(sorted(gt), 2):
+        g0, g1 = gt[a], gt[b]
+        w, h = g0["size"]
+        xs, ys = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
+        p0 = np.stack([xs.ravel(), ys.ravel()], 1)
+        p1, ok = correspond(p0, g0["depth"], g1["depth"], g0["K"], g1["K"],
+                            relative_pose(g0["cam_from_world"], g1["cam_from_world"]))
+        if ok.sum() < 30:
+            continue
+        k0, k1 = p0[ok], p1[ok] + rng.normal(0, noise, (ok.sum(), 2))
+        bad = rng.random(len(k1)) < outliers
+        k1[bad] = rng.uniform([0, 0], [w - 1, h - 1], (bad.sum(), 2))
+        h5io.write_raw_matches(path, a, b, k0, k1, rng.uniform(0.5, 1.0, len(k0)), {"config": {"oracle": noise}})
+        n_pairs += 1
+    return n_pairs
+
+
+def test_exact_dense_matches_reconstruct_the_scene(scene, tmp_path):
+    from sem_sfm import database as D
+    from sem_sfm import mapping as M
+    from sem_sfm.evaluate import evaluate_model
+    from sem_sfm.tracks import TracksConfig, read_track_summary, run_tracks
+
+    root, gt = scene
+    names = sorted(gt)
+    raw = tmp_path / "matches_raw.h5"
+    assert _oracle_matches(gt, raw) >= len(names)
+    run_tracks(raw, tmp_path / "tracks", TracksConfig())
+    summary = read_track_summary(tmp_path / "tracks")
+    # a grid point of view i is matched in the pairs (i, j > i) that see it: on an orbit, stars of
+    # 2-4 views; the merge keeps them (naive import would give exactly 2)
+    assert summary["tracks"]["mean_length"] >= 2.4
+    assert summary["tracks"]["histogram"].get("4", 0) > 0 or summary["tracks"]["histogram"].get(4, 0) > 0
+    db = D.create_database(root / "images", tmp_path / "database.db", image_list=names)
+    D.import_features(db, tmp_path / "tracks" / "features.h5", tmp_path / "tracks" / "matches.h5")
+    M.verify(db, None, M.VerifyConfig(random_seed=0, num_threads=1))
+    sparse = M.run_mapping(db, root / "images", tmp_path / "sem", M.MapConfig(random_seed=0, num_threads=1))
+    assert (sparse / "images.bin").is_file() and (sparse / "images.txt").is_file()
+    gt_dir = tmp_path / "gt"
+    _subset_reference(root / "gt" / "colmap_text", names, gt_dir)
+    m = evaluate_model(tmp_path / "sem", gt_dir)
+    assert m["num_registered"] == len(names)
+    assert m["mean_track_length"] >= 3.0  # COLMAP's own tracks, not length-2 fragments
+    assert m["auc"]["5"] >= 90.0, m["auc"]
+    assert m["mean_reprojection_error"] < 1.0
+
+
+def _subset_reference(model_dir, names, out):
+    """A COLMAP text model holding only the images ``names`` of ``model_dir``."""
+    out.mkdir(parents=True, exist_ok=True)
+    keep = set(names)
+    lines = [ln for ln in (model_dir / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    kept = []
+    for head, pts in zip(lines[0::2], lines[1::2] + [""] * (len(lines[0::2]) - len(lines[1::2]))):
+        if head.split()[-1] in keep:
+            kept += [head, pts]
+    (out / "images.txt").write_text("\n".join(kept) + "\n")
+    (out / "cameras.txt").write_text((model_dir / "cameras.txt").read_text())
+    (out / "points3D.txt").write_text("")
+
+
+def test_reconstruct_end_to_end_caches_and_refuses_foreign_output(scene, tmp_path):
+    """The real command on 4 small views: a re-run reuses every stage (matches untouched), and a
+    folder not made by reconstruct is refused without --overwrite."""
+    import shutil
+
+    from sem_sfm.errors import NothingReconstructed, SemSfmError
+    from sem_sfm.match import MatchConfig
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+
+    root, gt = scene
+    img = tmp_path / "images"
+    img.mkdir()
+    for n in sorted(gt)[:4]:
+        shutil.copy(root / "images" / n, img / n)
+    conf = ReconstructConfig(match=MatchConfig(resize_max=128, device="cpu", num_threads=1))
+    out = tmp_path / "out"
+
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            try:
+                return reconstruct(img, out, conf)
+            except (NothingReconstructed, SemSfmError) as e:  # random weights may give no model
+                return str(e)
+
+    run()
+    raw = out / "matches_raw.h5"
+    assert raw.is_file() and len(__import__("sem_sfm.h5io").h5io.list_raw_pairs(raw)) == 6
+    mtime = raw.stat().st_mtime_ns
+    tracks_mtime = (out / "tracks" / "features.h5").stat().st_mtime_ns
+    run()
+    assert raw.stat().st_mtime_ns == mtime
+    assert (out / "tracks" / "features.h5").stat().st_mtime_ns == tracks_mtime
+    summary = json.loads((out / "reconstruct.json").read_text())
+    assert summary["stages"]["match"]["complete"] and summary["stages"]["tracks"]["complete"]
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(SemSfmError, match="not made by `sem-sfm reconstruct`"):
+        reconstruct(img, foreign, conf)
+    assert (foreign / "notes.txt").read_text() == "mine"
