@@ -46,6 +46,8 @@ TRAIN_SEED_BASE = 1_000_000
 #: First seed of the held-out validation range (seeds VAL_SEED_BASE .. VAL_SEED_BASE + 9,999).
 VAL_SEED_BASE = 0
 VAL_SEED_COUNT = 10_000
+#: First seed of the held-out test range (10,000 .. 19,999), used only by ``pipelines/eval_pairs.py``.
+TEST_SEED_BASE = 10_000
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -104,7 +106,9 @@ class RenderedPairs(torch.utils.data.Dataset):
     """Pairs rendered by :func:`sem_sfm.scenes.sample_pair`, deterministic per index.
 
     Args:
-        split: "train" (seeds ``TRAIN_SEED_BASE + index``) or "val" (seeds ``VAL_SEED_BASE + index``, held out).
+        split: "train" (seeds ``TRAIN_SEED_BASE + index``), "val" (seeds ``VAL_SEED_BASE + index``, held out,
+            used for validation / model selection) or "test" (seeds ``TEST_SEED_BASE + index``, held out, used only
+            for the final measurement). These ranges equal ``sem_sfm.scenes.sampler.SPLITS``.
         length: number of items (for "val" at most VAL_SEED_COUNT).
         size: (W, H) of the rendered images.
         overlap: (lo, hi) co-visibility range asked of the sampler.
@@ -116,14 +120,14 @@ class RenderedPairs(torch.utils.data.Dataset):
 
     def __init__(self, split: str = "train", length: int = 1000, size=(320, 240), overlap=(0.3, 0.8), kind=None,
                  cache_dir: str | os.PathLike | None = None, seed_offset: int = 0):
-        if split not in ("train", "val"):
-            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
-        if split == "val" and seed_offset + length > VAL_SEED_COUNT:
-            raise ValueError(f"at most {VAL_SEED_COUNT} validation seeds")
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
+        if split in ("val", "test") and seed_offset + length > VAL_SEED_COUNT:
+            raise ValueError(f"at most {VAL_SEED_COUNT} {split} seeds")
         self.split, self.length, self.size = split, int(length), (int(size[0]), int(size[1]))
         self.overlap, self.kind = tuple(overlap), kind
         self.cache_dir = Path(cache_dir) if cache_dir else None
-        self.base = (TRAIN_SEED_BASE if split == "train" else VAL_SEED_BASE) + int(seed_offset)
+        self.base = {"train": TRAIN_SEED_BASE, "val": VAL_SEED_BASE, "test": TEST_SEED_BASE}[split] + int(seed_offset)
 
     def __len__(self) -> int:
         return self.length
@@ -132,7 +136,10 @@ class RenderedPairs(torch.utils.data.Dataset):
         return self.base + int(index)
 
     def _render(self, seed: int) -> dict:
-        from ..scenes import sample_pair
+        try:
+            from ..scenes import sample_pair
+        except ImportError:  # the package re-export may not exist in every version
+            from ..scenes.sampler import sample_pair
 
         kw = {"size": self.size, "overlap": self.overlap}
         if self.kind is not None:

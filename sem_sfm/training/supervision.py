@@ -258,12 +258,20 @@ def supervise_homography(batch: dict, hw0_c, hw1_c, hw1: tuple[int, int], hw0: t
     with torch.no_grad():
         w0, v0 = warp_homography(g0, H01, hw1)
         w1, v1 = warp_homography(g1, H10, hw0)
+        # grid points in the padding of their own image are not part of the image
+        v0 = v0 & _inside(g0, hw0)
+        v1 = v1 & _inside(g1, hw1)
         if "mask0" in batch:
             v0 = v0 & _mask_at(batch["mask0"], g0) & _mask_at(batch["mask1"], w0)
             v1 = v1 & _mask_at(batch["mask1"], g1) & _mask_at(batch["mask0"], w1)
         out = coarse_matches_from_warps(w0, v0, w1, v1, hw0_c, hw1_c, conf)
     out.update(w_pt0_i=w0, valid0=v0, hw0_c=hw0_c, hw1_c=hw1_c)
     return out
+
+
+def _inside(pts: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    H, W = hw
+    return (pts[..., 0] >= -0.5) & (pts[..., 0] <= W - 0.5) & (pts[..., 1] >= -0.5) & (pts[..., 1] <= H - 0.5)
 
 
 def _mask_at(mask: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -276,8 +284,21 @@ def _mask_at(mask: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return ok & torch.gather(mask.reshape(B, -1), 1, idx)
 
 
-def supervise(batch: dict, hw0_c, hw1_c, conf: SupervisionConfig = SupervisionConfig()) -> dict:
-    """Dispatch on the batch's kind: depth (``depth0`` present) or homography (``H_0to1`` present)."""
+def padded_grid(hw: tuple[int, int], multiple: int = 32, scale: int = 8) -> tuple[int, int]:
+    """Coarse grid (h_c, w_c) of an image of size hw=(H, W) padded to multiples of ``multiple`` (as SEM pads)."""
+    H, W = hw
+    return (-(-H // multiple) * multiple // scale, -(-W // multiple) * multiple // scale)
+
+
+def supervise(batch: dict, hw0_c=None, hw1_c=None, conf: SupervisionConfig = SupervisionConfig()) -> dict:
+    """Dispatch on the batch's kind: depth (``depth0`` present) or homography (``H_0to1`` present).
+
+    ``hw0_c``/``hw1_c`` default to SEM's padded grids (:func:`padded_grid` of the image sizes).
+    """
+    if hw0_c is None:
+        hw0_c = padded_grid(tuple(batch["image0"].shape[-2:]), 32, conf.scale)
+    if hw1_c is None:
+        hw1_c = padded_grid(tuple(batch["image1"].shape[-2:]), 32, conf.scale)
     if "depth0" in batch:
         return supervise_depth(batch, hw0_c, hw1_c, conf)
     if "H_0to1" in batch:

@@ -1,0 +1,310 @@
+#!/usr/bin/env python
+"""Pairwise accuracy of SEM against COLMAP SIFT, measured in one run on the same pairs.
+
+    python pipelines/eval_pairs.py --checkpoint sem_sfm/weights/default.pt --output_path outputs/eval
+
+Sets (each skipped cleanly when its data is absent):
+
+* ``rendered``: held-out rendered pairs from the scene generator's **test** split (seeds 10,000 ..; never used
+  for training, nor for model selection, which uses the val split), rendered at ``--rendered_size``;
+  reported for all pairs and for the texture-poor half (pairs whose mean image-gradient magnitude is
+  below the median of the set);
+* ``temple`` / ``fountain``: ``../shared/data/middlebury_templeSparseRing`` and ``strecha_fountain_p11``,
+  every pair of ground-truth views whose optical axes are at most ``--max_view_angle`` degrees apart
+  ("enough overlap"; the GT models carry no 3-D points to measure co-visibility);
+* ``graffiti``: ``../shared/data/oxford_graffiti``, pairs 1-2 .. 1-6 with their homographies.
+
+Protocols (``shared/design/evaluation.md``): relative pose by essential-matrix RANSAC, threshold 0.5 px over
+the mean focal length, confidence 0.99999, error max(angle R, angle t), AUC@5/10/20 degrees; homography with
+at most 1000 matches, RANSAC 3 px, mean corner error, AUC@3/5/10 px, images resized to shorter side 480.
+
+SIFT: pycolmap's SIFT (COLMAP defaults, at most ``--sift_max_size`` px per side as COLMAP's extractor),
+matched by mutual nearest neighbour with Lowe's ratio test 0.8 (COLMAP's max_ratio), then the same RANSAC.
+SEM: the checkpoint at ``--resize`` px longest side, matches mapped back to original pixels.
+Prints one table and writes ``results.json`` (per pair errors, match counts, timings).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+# ------------------------------------------------------------------------------------------ matchers
+class SEMMatcher:
+    name = "SEM"
+
+    def __init__(self, checkpoint: str, resize: int, device: str = "cpu"):
+        import torch
+
+        from sem_sfm.model import SEM
+
+        self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
+        self.resize, self.device, self.torch = resize, device, torch
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray, resize: int | None = None, short_side: int | None = None):
+        import cv2
+
+        from sem_sfm.match import resized_size, to_original
+
+        torch = self.torch
+        ims, sizes = [], []
+        for im in (img0, img1):
+            h, w = im.shape[:2]
+            if short_side:
+                s = short_side / min(h, w)
+                rw, rh = int(round(w * s)), int(round(h * s))
+            else:
+                rw, rh = resized_size(w, h, resize or self.resize)
+            g = cv2.resize(im, (rw, rh), interpolation=cv2.INTER_AREA) if (rw, rh) != (w, h) else im
+            ims.append(torch.from_numpy(g.astype(np.float32) / 255.0)[None, None].to(self.device))
+            sizes.append(((rw, rh), (w, h)))
+        with torch.inference_mode():
+            out = self.model({"image0": ims[0], "image1": ims[1]})
+        kp0 = to_original(out["keypoints0"].float().cpu().numpy(), *sizes[0])
+        kp1 = to_original(out["keypoints1"].float().cpu().numpy(), *sizes[1])
+        return kp0.astype(np.float64), kp1.astype(np.float64), out["confidence"].float().cpu().numpy()
+
+
+class SIFTMatcher:
+    name = "SIFT"
+
+    def __init__(self, max_size: int = 1600, ratio: float = 0.8):
+        import pycolmap
+
+        self.pycolmap, self.max_size, self.ratio = pycolmap, max_size, ratio
+        self.sift = pycolmap.Sift()
+
+    def features(self, img: np.ndarray):
+        import cv2
+
+        h, w = img.shape[:2]
+        s = min(1.0, self.max_size / max(h, w))
+        g = cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else img
+        kp, desc = self.sift.extract(np.ascontiguousarray(g))
+        # COLMAP keypoints have the pixel-corner origin: pixel-centre = corner - 0.5; back to original size
+        xy = (kp[:, :2].astype(np.float64)) / s - 0.5
+        d = desc.astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+        return xy, d
+
+    def __call__(self, img0, img1, **_):
+        xy0, d0 = self.features(img0)
+        xy1, d1 = self.features(img1)
+        if len(xy0) < 2 or len(xy1) < 2:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        sim = d0 @ d1.T
+        dist = np.sqrt(np.clip(2 - 2 * sim, 0, None))
+        nn12 = np.argsort(dist, axis=1)[:, :2]
+        best = dist[np.arange(len(d0)), nn12[:, 0]]
+        second = dist[np.arange(len(d0)), nn12[:, 1]]
+        nn21 = dist.argmin(0)
+        keep = (best < self.ratio * second) & (nn21[nn12[:, 0]] == np.arange(len(d0)))
+        i = np.nonzero(keep)[0]
+        j = nn12[i, 0]
+        return xy0[i], xy1[j], 1.0 - best[i]
+
+
+# ------------------------------------------------------------------------------------------ pair sets
+def _grey(img):
+    import cv2
+
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+
+
+def rendered_pairs(n: int, size, cache_dir: Path | None):
+    """Held-out test-split pairs: (id, img0, img1, K0, K1, T_0to1, texture score)."""
+    from sem_sfm.training.datasets import RenderedPairs
+
+    ds = RenderedPairs("test", n, size, (0.3, 0.8), None, cache_dir=cache_dir)
+    for k in range(n):
+        s = ds[k]
+        i0 = (s["image0"][0].numpy() * 255).round().astype(np.uint8)
+        i1 = (s["image1"][0].numpy() * 255).round().astype(np.uint8)
+        yield s["pair_id"], i0, i1, s["K0"].numpy(), s["K1"].numpy(), s["T_0to1"].numpy(), texture_score(i0, i1)
+
+
+def texture_score(*imgs) -> float:
+    """Mean Sobel gradient magnitude (grey levels per pixel) over the images."""
+    import cv2
+
+    v = []
+    for im in imgs:
+        f = im.astype(np.float32)
+        gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8
+        gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8
+        v.append(float(np.sqrt(gx**2 + gy**2).mean()))
+    return float(np.mean(v))
+
+
+def gt_pairs(scene: Path, max_view_angle: float):
+    """Pairs of a GT COLMAP text model with optical axes <= max_view_angle degrees apart."""
+    import cv2
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(scene / "gt" / "colmap_text"))
+    views = {}
+    for im in rec.images.values():
+        T = im.cam_from_world()
+        R = np.asarray(T.rotation.matrix(), np.float64)
+        t = np.asarray(T.translation, np.float64).reshape(3)
+        cam = rec.cameras[im.camera_id]
+        K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+        K[0, 2] -= 0.5  # COLMAP's principal point is in corner-origin pixels
+        K[1, 2] -= 0.5
+        views[im.name] = (R, t, K)
+    names = sorted(views)
+    cache = {}
+
+    def load(n):
+        if n not in cache:
+            img = cv2.imread(str(scene / "images" / n), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise FileNotFoundError(scene / "images" / n)
+            cache[n] = img
+        return cache[n]
+
+    for a, b in itertools.combinations(names, 2):
+        Ra, ta, Ka = views[a]
+        Rb, tb, Kb = views[b]
+        ang = math.degrees(math.acos(np.clip(Ra[2] @ Rb[2], -1, 1)))
+        if ang > max_view_angle:
+            continue
+        R = Rb @ Ra.T
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = tb - R @ ta
+        yield f"{a}-{b}", load(a), load(b), Ka, Kb, T, None
+
+
+def graffiti_pairs(scene: Path):
+    import cv2
+
+    img1 = cv2.imread(str(scene / "images" / "img1.ppm"), cv2.IMREAD_GRAYSCALE)
+    for n in range(2, 7):
+        imn = cv2.imread(str(scene / "images" / f"img{n}.ppm"), cv2.IMREAD_GRAYSCALE)
+        H = np.loadtxt(scene / "gt" / f"H1to{n}p")
+        yield f"1-{n}", img1, imn, H
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+def eval_pose(matchers, pairs, label, results, sem_kw=None):
+    from sem_sfm.evaluate import pose_auc
+    from sem_sfm.training.metrics import epipolar_precision, relative_pose_error
+
+    rows = {m.name: [] for m in matchers}
+    for pid, i0, i1, K0, K1, T, tex in pairs:
+        for m in matchers:
+            t0 = time.perf_counter()
+            kp0, kp1, conf = m(i0, i1, **(sem_kw or {})) if m.name == "SEM" else m(i0, i1)
+            dt = time.perf_counter() - t0
+            err = relative_pose_error(kp0, kp1, K0, K1, T)
+            rows[m.name].append({"pair": pid, "error": err, "matches": int(len(kp0)), "seconds": dt,
+                                 "precision": epipolar_precision(kp0, kp1, K0, K1, T), "texture": tex})
+    for name, r in rows.items():
+        subsets = {label: r}
+        if r and r[0]["texture"] is not None:
+            med = float(np.median([x["texture"] for x in r]))
+            subsets[f"{label} (texture-poor half)"] = [x for x in r if x["texture"] <= med]
+        for sl, rr in subsets.items():
+            auc = pose_auc([x["error"] for x in rr], [5, 10, 20])
+            results.setdefault(sl, {})[name] = {
+                "auc5": auc[0], "auc10": auc[1], "auc20": auc[2], "pairs": len(rr),
+                "matches": float(np.mean([x["matches"] for x in rr])) if rr else 0.0,
+                "precision": float(np.nanmean([x["precision"] for x in rr])) if rr and
+                np.isfinite([x["precision"] for x in rr]).any() else float("nan"),
+                "seconds": float(np.median([x["seconds"] for x in rr])) if rr else 0.0,
+                "per_pair": rr,
+            }
+
+
+def eval_homography(matchers, pairs, results):
+    from sem_sfm.evaluate import pose_auc
+    from sem_sfm.training.metrics import homography_corner_error
+
+    rows = {m.name: [] for m in matchers}
+    for pid, i0, i1, H in pairs:
+        for m in matchers:
+            t0 = time.perf_counter()
+            kp0, kp1, conf = m(i0, i1, short_side=480) if m.name == "SEM" else m(i0, i1)
+            dt = time.perf_counter() - t0
+            err = homography_corner_error(kp0, kp1, H, i0.shape[:2], conf, 1000, 3.0)
+            rows[m.name].append({"pair": pid, "error": err, "matches": int(len(kp0)), "seconds": dt})
+    for name, r in rows.items():
+        auc = pose_auc([x["error"] for x in r], [3, 5, 10])
+        results.setdefault("graffiti (homography, px)", {})[name] = {
+            "auc3": auc[0], "auc5": auc[1], "auc10": auc[2], "pairs": len(r),
+            "matches": float(np.mean([x["matches"] for x in r])), "per_pair": r,
+            "seconds": float(np.median([x["seconds"] for x in r])),
+        }
+
+
+def format_table(results: dict) -> str:
+    lines = [f"{'set':40s} {'method':6s} {'pairs':>5s} {'AUC@a':>7s} {'AUC@b':>7s} {'AUC@c':>7s} {'matches':>8s} {'prec':>6s}"]
+    for sl, by in results.items():
+        for name, r in by.items():
+            keys = ["auc3", "auc5", "auc10"] if "auc3" in r else ["auc5", "auc10", "auc20"]
+            prec = r.get("precision", float("nan"))
+            lines.append(f"{sl:40s} {name:6s} {r['pairs']:5d} " + " ".join(f"{r[k]:7.1f}" for k in keys)
+                         + f" {r['matches']:8.0f} {prec:6.2f}")
+    lines.append("(pose sets: AUC@5/10/20 degrees; graffiti: AUC@3/5/10 px; prec = epipolar precision)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="SEM checkpoint")
+    ap.add_argument("--output_path", type=Path, default=None, help="folder for results.json")
+    ap.add_argument("--sets", default="rendered,temple,fountain,graffiti")
+    ap.add_argument("--resize", type=int, default=640, help="SEM input: longest side (pose sets)")
+    ap.add_argument("--rendered_pairs", type=int, default=24)
+    ap.add_argument("--rendered_size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
+    ap.add_argument("--rendered_cache", type=Path, default=Path("outputs/render_cache_test"))
+    ap.add_argument("--max_view_angle", type=float, default=45.0)
+    ap.add_argument("--sift_max_size", type=int, default=1600)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    sets = [s.strip() for s in args.sets.split(",") if s.strip()]
+    matchers = [SEMMatcher(args.checkpoint, args.resize, args.device), SIFTMatcher(args.sift_max_size)]
+    results: dict = {}
+    t0 = time.time()
+    if "rendered" in sets:
+        eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), args.rendered_cache),
+                  f"rendered test {args.rendered_size[0]}x{args.rendered_size[1]}", results)
+    for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):
+        if key in sets:
+            if (DATA / folder / "gt").is_dir():
+                eval_pose(matchers, gt_pairs(DATA / folder, args.max_view_angle), key, results)
+            else:
+                print(f"{key}: {DATA / folder} absent, skipped")
+    if "graffiti" in sets:
+        if (DATA / "oxford_graffiti" / "gt").is_dir():
+            eval_homography(matchers, graffiti_pairs(DATA / "oxford_graffiti"), results)
+        else:
+            print("graffiti: data absent, skipped")
+    print(format_table(results))
+    print(f"total {time.time() - t0:.0f} s; SEM resize {args.resize}; checkpoint {args.checkpoint}")
+    if args.output_path:
+        args.output_path.mkdir(parents=True, exist_ok=True)
+        (args.output_path / "results.json").write_text(json.dumps(
+            {"args": {k: str(v) for k, v in vars(args).items()}, "results": results}, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

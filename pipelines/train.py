@@ -1,0 +1,87 @@
+#!/usr/bin/env python
+"""Train SEM: ``python pipelines/train.py --preset cpu --output_path outputs/train_cpu``.
+
+Resumes from ``output_path/last.pt`` when it exists (same configuration required; ``--overwrite`` starts
+over). ``--set key=value`` overrides config fields (JSON values: ``--set steps=50 --set image_size=[160,128]``).
+Presets: cpu (track a: faithful, from scratch), cpu-disk (track b: DISK head start), gpu, paper (MegaDepth).
+At the end, ``--export PATH`` writes ``best.pt`` (or the last weights if no validation ran) as an fp16 SEM
+checkpoint loadable with ``SEM.from_checkpoint``. Outputs: see ``sem_sfm/training/trainer.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def parse_set(items):
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise SystemExit(f"--set expects key=value, got {it!r}")
+        k, v = it.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def export(output_path: Path, dest: Path) -> Path:
+    """fp16 SEM checkpoint of the run's best (else last) weights."""
+    import torch
+
+    from sem_sfm.model import SEM
+    from sem_sfm.model.checkpoint import read_checkpoint, save_checkpoint
+
+    best = output_path / "best.pt"
+    if best.exists():
+        model = SEM.from_checkpoint(best)
+        meta = read_checkpoint(best).get("meta", {})
+    else:
+        st = torch.load(output_path / "last.pt", map_location="cpu", weights_only=False)
+        from sem_sfm.config import from_dict
+        from sem_sfm.model.config import SEMConfig
+
+        model = SEM(from_dict(SEMConfig, st["model_config"]))
+        model.load_state_dict(st["model"], strict=True)
+        meta = {"step": st["step"], "train_config": st["train_config"]}
+    return save_checkpoint(model, dest, meta=meta, half=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="cpu", help="training preset (cpu, cpu-disk, gpu, paper)")
+    ap.add_argument("--output_path", required=True, type=Path, help="run folder (checkpoints, metrics, plot)")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field")
+    ap.add_argument("--steps", type=int, default=None, help="stop at this step this time (resume later)")
+    ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    ap.add_argument("--overwrite", action="store_true", help="start over in an existing output_path")
+    ap.add_argument("--export", type=Path, default=None, help="write the best weights here as fp16")
+    ap.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs only)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s", datefmt="%H:%M:%S")
+
+    from sem_sfm.config import ConfigError
+    from sem_sfm.errors import SemSfmError
+    from sem_sfm.training.trainer import train
+
+    try:
+        last = train(args.preset, args.output_path, parse_set(args.set), device=args.device,
+                     overwrite=args.overwrite, steps=args.steps, progress=not args.no_progress)
+        print(f"state: {last}")
+        if args.export:
+            print(f"exported: {export(args.output_path, args.export)}")
+    except (SemSfmError, ConfigError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Training configuration: one frozen dataclass, presets by name (``cpu``, ``cpu-disk``, ``gpu``, ``paper``).
+
+``cpu`` is the faithful recipe scaled to a 2-core machine (small SEM preset, rendered pairs at reduced
+resolution); ``cpu-disk`` is track (b): the same, but the backbone first gets a head start from DISK's
+MegaDepth-trained descriptors (distillation stage) and keeps a small distillation term afterwards;
+``gpu`` is the paper-sized network on rendered pairs (one GPU); ``paper`` is the paper's recipe on MegaDepth
+(needs ``megadepth_root`` and ``megadepth_scene_info``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..config import Presets
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    # ---- model ----
+    model_preset: str = "cpu"  # SEM preset (sem_sfm.model.config.SEM_PRESETS): "cpu" or "paper"
+    init_checkpoint: str = ""  # start from these weights (model only; "" = random init)
+
+    # ---- data ----
+    data: str = "rendered"  # rendered | homographic | megadepth | mixed (rendered + homographic, alternating)
+    image_size: tuple[int, int] = (320, 240)  # (W, H) of rendered / homographic pairs; multiples of 32
+    overlap: tuple[float, float] = (0.3, 0.8)  # rendered: co-visibility range asked of the scene sampler
+    scene_kind: str = ""  # rendered: scene kind for sem_sfm.scenes.sample_pair ("" = the sampler's default)
+    train_pairs: int = 100_000  # rendered/homographic: number of distinct training items (seeds)
+    cache_dir: str = ""  # rendered: cache rendered pairs here as npz ("" = no cache)
+    homography_path: str = ""  # homographic: folder of photos (never ../shared/data: measurement only)
+    megadepth_root: str = ""  # megadepth: root the scene-info paths are relative to
+    megadepth_scene_info: tuple[str, ...] = ()  # megadepth: scene-info npz files
+    megadepth_resize: int = 832  # megadepth: longer side after resizing, zero-padded to a square (LoFTR)
+    num_workers: int = 0  # DataLoader workers (0 = load in the training process)
+
+    # ---- optimisation (LoFTR / SEM) ----
+    batch_size: int = 1  # pairs per step
+    steps: int = 2000  # total optimisation steps (the distillation stage included)
+    lr: float = 1e-3  # peak learning rate after warm-up (paper: 1e-3 at batch 8)
+    weight_decay: float = 0.1  # AdamW weight decay (LoFTR)
+    warmup_steps: int = 100  # linear warm-up from warmup_ratio * lr
+    warmup_ratio: float = 0.1  # learning rate at step 0 relative to lr
+    decay_milestones: tuple[int, ...] = (1200, 1600)  # steps at which the lr is multiplied by decay_gamma
+    decay_gamma: float = 0.5  # step decay factor
+    grad_clip: float = 0.5  # max gradient norm (LoFTR: 0.5); 0 = off
+    amp: bool = True  # bf16/fp16 autocast on CUDA (ignored on CPU)
+    seed: int = 0  # seed of torch / numpy / sampling order
+    threads: int = 1  # torch threads on CPU (machines here are shared: keep it small)
+
+    # ---- loss (paper Sec. 3.5) ----
+    coarse_weight: float = 1.0  # weight of the summed per-iteration coarse NLL
+    fine_weight: float = 1.0  # weight of LoFTR's fine loss
+    # gradient through the 1e-6 clamp of M at GT entries inside the band (straight-through): without it, GT
+    # entries below 1e-6 (nearly all at initialisation: M ~ 1/(L*S)) get no gradient. Needs the model's
+    # log matrices: memory (T+1) * B * L * S floats.
+    straight_through_nll: bool = True
+
+    # ---- DISK head start (track b) ----
+    distill_steps: int = 0  # first steps train only the backbone to predict DISK's descriptors
+    distill_weight: float = 0.0  # weight of the distillation term after the distillation stage (0 = off)
+    distill_lr: float = 3e-3  # learning rate of the distillation stage
+
+    # ---- bookkeeping ----
+    val_every: int = 200  # validate on held-out rendered pairs every this many steps (0 = never)
+    val_pairs: int = 16  # number of held-out validation pairs (seeds VAL_SEED_BASE ..)
+    ckpt_every: int = 100  # save a checkpoint every this many steps
+    log_every: int = 10  # write a metrics line every this many steps
+
+
+TRAIN_PRESETS = Presets(
+    TrainConfig,
+    {
+        # what a 2-core shared machine affords: 256x192 rendered pairs, batch 1, rendered pairs cached
+        "cpu": {
+            "image_size": [256, 192],
+            "steps": 1500,
+            "lr": 5e-4,
+            "warmup_steps": 50,
+            "decay_milestones": [1000, 1300],
+            "val_every": 100,
+            "val_pairs": 12,
+            "ckpt_every": 25,
+            "cache_dir": "outputs/render_cache",
+        },
+        # track b: the first 200 steps distil DISK's descriptors into the backbone (same data), then as cpu
+        "cpu-disk": {
+            "image_size": [256, 192],
+            "steps": 1500,
+            "lr": 5e-4,
+            "warmup_steps": 50,
+            "decay_milestones": [1000, 1300],
+            "val_every": 100,
+            "val_pairs": 12,
+            "ckpt_every": 25,
+            "cache_dir": "outputs/render_cache",
+            "distill_steps": 200,
+        },
+        "gpu": {
+            "model_preset": "paper",
+            "image_size": [640, 480],
+            "batch_size": 8,
+            "steps": 20000,
+            "warmup_steps": 1000,
+            "decay_milestones": [12000, 16000],
+            "num_workers": 8,
+            "val_every": 1000,
+            "val_pairs": 64,
+            "ckpt_every": 500,
+            "threads": 8,
+        },
+        "paper": {
+            "model_preset": "paper",
+            "data": "megadepth",
+            "batch_size": 8,
+            "steps": 150000,
+            "warmup_steps": 4800,
+            "decay_milestones": [24000, 48000, 72000, 96000, 120000],
+            "num_workers": 8,
+            "val_every": 5000,
+            "val_pairs": 64,
+            "ckpt_every": 2000,
+            "threads": 8,
+        },
+    },
+)
