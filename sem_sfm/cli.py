@@ -33,6 +33,7 @@ STAGE_MODULES = [
     "sem_sfm.export",
     "sem_sfm.triangulate",
     "sem_sfm.reconstruct",
+    "sem_sfm.training.cli",  # `train`
 ]
 
 
