@@ -17,7 +17,8 @@ Images are matched by NAME between the two models (image ids are not comparable)
 
 Public functions: :func:`pose_auc`, :func:`relative_pose_errors`, :func:`evaluate_model`,
 :func:`compare_models`, :func:`format_table`, :func:`load_model`.
-CLI: ``sem-sfm evaluate`` and ``sem-sfm compare``.
+CLI: ``sem-sfm evaluate``; ``sem-sfm compare`` (registered by :mod:`sem_sfm.report`, whose
+table-only form ``--input_path A --input_path2 B`` is :func:`_cli_compare` here).
 """
 
 from __future__ import annotations
@@ -458,21 +459,8 @@ def add_cli(subparsers) -> None:
                    help="metrics JSON to write (default: metrics.json in the output/model folder)")
     p.set_defaults(func=_cli_evaluate)
 
-    c = subparsers.add_parser(
-        "compare",
-        help="side-by-side metrics of two reconstructions of the same images",
-        description="Read two reconstructions (model folders or sem-sfm output folders) of the "
-        "same images and print their metrics side by side; with --reference_model also the "
-        "relative pose AUCs against the ground truth.",
-    )
-    c.add_argument("--input_path", "--input_path1", dest="input_path", required=True,
-                   help="first model folder or sem-sfm output folder")
-    c.add_argument("--input_path2", required=True, help="second model folder or sem-sfm output folder")
-    c.add_argument("--label1", default=None, help="column name of the first (default: folder name)")
-    c.add_argument("--label2", default=None, help="column name of the second (default: folder name)")
-    c.add_argument("--reference_model", default=None, help="ground-truth COLMAP model folder")
-    c.add_argument("--output_path", default=None, help="write the comparison as JSON here")
-    c.set_defaults(func=_cli_compare)
+    # `sem-sfm compare` is registered by sem_sfm.report (run-or-reuse SEM and SIFT, HTML report);
+    # its table-only form `--input_path A --input_path2 B` calls _cli_compare below.
 
 
 def _cli_evaluate(args) -> int:
