@@ -30,7 +30,6 @@ import hashlib
 import json
 import logging
 import time
-import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,7 +128,6 @@ def load_model(conf: MatchConfig, device: str):
             f"weights of preset {conf.preset!r}; matches will be meaningless (pass --checkpoint PATH)"
         )
         logger.warning(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
         import torch
 
         with torch.random.fork_rng(devices=[]):  # reproducible: a resumed run gets the same weights
@@ -361,7 +359,7 @@ def add_cli(subparsers) -> None:
         "in original-image pixels (pixel-centre origin). An interrupted run continues where it stopped.",
     )
     p.add_argument("--image_path", required=True, type=Path, help="image folder")
-    p.add_argument("--pairs_path", required=True, type=Path, help="pairs file (name0 name1 per line)")
+    p.add_argument("--pairs_path", type=Path, help="pairs file (name0 name1 per line); optional with --database_path")
     p.add_argument("--output_path", required=True, type=Path, help="matches_raw.h5 to write")
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
@@ -371,6 +369,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
     p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    from .workflow import add_match_database_args  # --database_path: SEM into an existing COLMAP database
+
+    add_match_database_args(p)
     p.set_defaults(func=_cli)
 
 
@@ -382,6 +383,12 @@ def _cli(args) -> int:
     conf = PRESETS.get_conf(
         args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads"))
     )
+    if getattr(args, "database_path", None) is not None:  # see sem_sfm.workflow
+        from .workflow import cli_match_into_database
+
+        return cli_match_into_database(args, conf)
+    if args.pairs_path is None:
+        raise SemSfmError("match: --pairs_path is required (unless --database_path matches into a database)")
     out = run_match(args.image_path, args.pairs_path, args.output_path, conf, overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0

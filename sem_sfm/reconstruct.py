@@ -108,22 +108,37 @@ class _Stages:
         st = self.data["stages"].get(name) or {}
         return st.get("key") if st.get("complete") else None
 
-    def run(self, name: str, key: str, fn: Callable[[bool], Any], detail: Callable[[Any], str] | None = None):
-        """Run ``fn(stale)``; ``stale`` = this stage's previous output has another key (recompute)."""
+    def run(self, name: str, key: str, fn: Callable[[bool], Any], detail: Callable[[Any], str] | None = None,
+            watch: tuple[Path, ...] = ()):
+        """Run ``fn(reuse)``; ``reuse`` = this stage last completed with the same ``key``.
+
+        The stage table says "cached" when every path in ``watch`` existed before and was not
+        modified by the stage.
+        """
         prev = self.data["stages"].get(name) or {}
-        stale = bool(prev) and prev.get("key") != key
+        reuse = bool(prev.get("complete")) and prev.get("key") == key
+        before = [_mtime(p) for p in watch]
         self.data["stages"][name] = {"key": key, "complete": False}
         self.save()
         t0 = time.perf_counter()
-        result = fn(stale)
+        result = fn(reuse)
         sec = time.perf_counter() - t0
-        self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3)}
+        cached = bool(watch) and all(b is not None and b == _mtime(p) for b, p in zip(before, watch))
+        self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3), "cached": cached}
         self.save()
-        self.rows.append((name, sec, detail(result) if detail else ""))
+        text = detail(result) if detail else ""
+        self.rows.append((name, sec, ("(cached) " if cached else "") + str(text)))
         return result
 
     def save(self) -> None:
         atomic_write_text(self.path, json.dumps(self.data, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def _mtime(p: Path) -> int | None:
+    try:
+        return p.stat().st_mtime_ns
+    except OSError:
+        return None
 
 
 def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: ReconstructConfig):
@@ -227,17 +242,17 @@ def reconstruct(
                              "match_model": stage_record(conf.match)["model"]
                              if conf.pairs.mode in ("auto", "retrieval") else None})
 
-    def do_pairs(stale):
+    def do_pairs(reuse):
         mode, pairs = _compute_pairs(image_path, output_path, names, conf)
         changed = _write_if_changed(pairs_path, pairs)
         return mode, len(pairs), changed
 
     mode, n_pairs, _ = st.run("pairs", pairs_key, do_pairs,
-                              lambda r: f"{r[1]} {r[0]} pairs of {len(names)} images")
+                              lambda r: f"{r[1]} {r[0]} pairs of {len(names)} images", watch=(pairs_path,))
     # ---- match (resumable; run_match decides what is left to do) ------------------------------
     raw_path = output_path / "matches_raw.h5"
 
-    def do_match(stale):
+    def do_match(reuse):
         run_match(image_path, pairs_path, raw_path, conf.match)
         info_path = raw_path.with_suffix(".json")
         return json.loads(info_path.read_text()) if info_path.is_file() else {}
@@ -245,25 +260,25 @@ def reconstruct(
     match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key})
     minfo = st.run("match", match_key, do_match,
                    lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
-                             f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)")
+                             f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)", watch=(raw_path,))
     del minfo
     # ---- tracks -------------------------------------------------------------------------------
     tracks_dir = output_path / "tracks"
 
-    def do_tracks(stale):
+    def do_tracks(reuse):
         run_tracks(raw_path, tracks_dir, conf.tracks, pairs=_read(pairs_path, names))
         return read_track_summary(tracks_dir)
 
     tinfo = st.run("tracks", config_hash({"tracks": to_dict(conf.tracks), "match": match_key}), do_tracks,
                    lambda r: f"{r['stats']['keypoints']} keypoints, {r['tracks']['tracks']} tracks, "
-                             f"mean length {r['tracks']['mean_length']:.2f}")
+                             f"mean length {r['tracks']['mean_length']:.2f}", watch=(tracks_dir / "tracks.json",))
     # ---- database + import ------------------------------------------------------------------------
     db_path = output_path / "database.db"
     db_key = config_hash({"database": to_dict(conf.database), "images": names, "tracks": tinfo["hash"]})
 
-    def do_database(stale):
-        if st.previous_key("database") == db_key and db_path.is_file():
-            return "cached"
+    def do_database(reuse):
+        if reuse and db_path.is_file():
+            return "reused"
         D.create_database(image_path, db_path, conf.database, image_list=names, overwrite=True)
         for side in (M.verify_record_path(db_path),):
             if side.exists():
@@ -271,29 +286,29 @@ def reconstruct(
         D.import_features(db_path, tracks_dir / "features.h5", tracks_dir / "matches.h5")
         return "imported"
 
-    st.run("database", db_key, do_database, lambda r: r)
+    # (not the database file itself: opening it with pycolmap touches it)
+    st.run("database", db_key, do_database, lambda r: r, watch=(D.config_path_for(db_path),))
     # ---- verify ---------------------------------------------------------------------------------
     verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
 
-    def do_verify(stale):
-        if st.previous_key("verify") == verify_key and M.verify_record_path(db_path).is_file():
-            return "cached"
+    def do_verify(reuse):
+        if reuse and M.verify_record_path(db_path).is_file():
+            return "reused"
         M.verify(db_path, None, conf.verify, overwrite=True)
         rec = json.loads(M.verify_record_path(db_path).read_text())
         return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
 
-    st.run("verify", verify_key, do_verify, lambda r: r)
+    st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
     # ---- map ------------------------------------------------------------------------------------
     sem_dir = output_path / "sem"
     map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
     error: NothingReconstructed | None = None
 
-    def do_map(stale):
-        stale = stale or (sem_dir.exists() and st.previous_key("map") != map_key)
-        return M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=stale)
+    def do_map(reuse):
+        return M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=not reuse and sem_dir.exists())
 
     try:
-        st.run("map", map_key, do_map, lambda r: str(r))
+        st.run("map", map_key, do_map, lambda r: str(r), watch=(sem_dir / "config.json",))
     except NothingReconstructed as e:
         error = e
         st.data["stages"].pop("map", None)
@@ -310,15 +325,16 @@ def reconstruct(
         sift_dir = output_path / "sift"
         sift_key = config_hash({"sift": to_dict(conf.sift), "pairs": pairs_key, "images": names})
 
-        def do_sift(stale):
-            stale = stale or (sift_dir.exists() and st.previous_key("sift") != sift_key)
+        def do_sift(reuse):
             try:
-                return run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=stale)
+                return run_sift(image_path, sift_dir, pairs_path, conf.sift,
+                                overwrite=not reuse and sift_dir.exists())
             except NothingReconstructed as e:
                 logger.warning("SIFT reconstructed nothing: %s", e)
                 return None
 
-        sparse = st.run("sift", sift_key, do_sift, lambda r: str(r) if r else "nothing reconstructed")
+        sparse = st.run("sift", sift_key, do_sift, lambda r: str(r) if r else "nothing reconstructed",
+                        watch=(sift_dir / "config.json",))
         if sparse is not None:
             metrics["SIFT"] = evaluate_model(sift_dir, reference_path)
     st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}

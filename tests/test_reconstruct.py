@@ -134,11 +134,23 @@ def test_reconstruct_end_to_end_caches_and_refuses_foreign_output(scene, tmp_pat
     assert raw.is_file() and len(__import__("sem_sfm.h5io").h5io.list_raw_pairs(raw)) == 6
     mtime = raw.stat().st_mtime_ns
     tracks_mtime = (out / "tracks" / "features.h5").stat().st_mtime_ns
+    db_rec = out / "database.db.config.json"  # rewritten whenever the database is (re)created
+    db_mtime = db_rec.stat().st_mtime_ns
     run()
     assert raw.stat().st_mtime_ns == mtime
     assert (out / "tracks" / "features.h5").stat().st_mtime_ns == tracks_mtime
+    assert db_rec.stat().st_mtime_ns == db_mtime
     summary = json.loads((out / "reconstruct.json").read_text())
-    assert summary["stages"]["match"]["complete"] and summary["stages"]["tracks"]["complete"]
+    for stage in ("pairs", "match", "tracks", "database"):
+        assert summary["stages"][stage]["complete"] and summary["stages"][stage]["cached"], stage
+    # a changed merge setting recomputes the merge and what follows, but not the matches
+    from sem_sfm.tracks import TracksConfig
+
+    conf = ReconstructConfig(match=conf.match, tracks=TracksConfig(cell_size=4.0))
+    run()
+    summary = json.loads((out / "reconstruct.json").read_text())
+    assert summary["stages"]["match"]["cached"] and not summary["stages"]["tracks"]["cached"]
+    assert json.loads((out / "tracks" / "tracks.json").read_text())["config"]["cell_size"] == 4.0
 
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -146,3 +158,44 @@ def test_reconstruct_end_to_end_caches_and_refuses_foreign_output(scene, tmp_pat
     with pytest.raises(SemSfmError, match="not made by `sem-sfm reconstruct`"):
         reconstruct(img, foreign, conf)
     assert (foreign / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.slow
+def test_kill_during_matching_then_rerun_loses_nothing(scene, tmp_path):
+    """kill -9 the real command while it matches; the re-run keeps every finished pair."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from sem_sfm import h5io
+
+    root, gt = scene
+    img = tmp_path / "images"
+    img.mkdir()
+    for n in sorted(gt)[:6]:
+        shutil.copy(root / "images" / n, img / n)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sem_sfm", "reconstruct", str(img), str(out), "--resize_max", "160",
+           "--num_threads", "1", "--device", "cpu"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    raw = out / "matches_raw.h5"
+    done_at_kill = 0
+    t0 = time.time()
+    while time.time() - t0 < 300 and proc.poll() is None:
+        time.sleep(0.5)
+        try:
+            done_at_kill = len(h5io.list_raw_pairs(raw)) if raw.exists() else 0
+        except Exception:  # noqa: BLE001 - the writer may hold the file
+            continue
+        if done_at_kill >= 3:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 3 <= done_at_kill < 15
+    subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    assert len(h5io.list_raw_pairs(raw)) == 15
+    info = json.loads(raw.with_suffix(".json").read_text())
+    assert info["pairs_reused"] >= done_at_kill and info["pairs_matched_this_run"] == 15 - info["pairs_reused"]
