@@ -30,7 +30,7 @@ class Material:
     """How a surface looks. Surface coordinates ``(s, t)`` (metres) map to texture periods by
     ``uv = rot(angle) @ (s, t) / tile_m + offset``."""
 
-    texture: tuple[str, int]  # (kind, index) key into a TextureBank, or ("photo", i)
+    texture: tuple  # (kind, index) or (kind, index, texels) key into a TextureBank; ("photo", i) for photos
     tile_m: float = 1.0  # metres covered by one texture period
     angle: float = 0.0  # rotation of the texture on the surface, radians
     offset: tuple[float, float] = (0.0, 0.0)  # texture offset in periods

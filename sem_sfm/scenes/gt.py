@@ -146,7 +146,7 @@ def write_colmap_text(output_path: str | Path, views: list[dict], shared_camera:
     lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
              f"# Number of cameras: {len(cams)}"]
     for i, (W, H, fx, fy, cx, cy) in enumerate(cams, 1):
-        lines.append(f"{i} PINHOLE {W} {H} {fx:.12g} {fy:.12g} {cx:.12g} {cy:.12g}")
+        lines.append(f"{i} PINHOLE {W} {H} {fx:.17g} {fy:.17g} {cx:.17g} {cy:.17g}")
     (out / "cameras.txt").write_text("\n".join(lines) + "\n")
     lines = ["# Image list with two lines of data per image:",
              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
@@ -155,7 +155,7 @@ def write_colmap_text(output_path: str | Path, views: list[dict], shared_camera:
         T = np.asarray(v["cam_from_world"], np.float64)
         q = _rot_to_quat(T[:3, :3])
         t = T[:3, 3]
-        vals = " ".join(f"{x:.15g}" for x in (*q, *t))
+        vals = " ".join(f"{x:.17g}" for x in (*q, *t))
         lines.append(f"{i} {vals} {c} {v['name']}")
         lines.append("")
     (out / "images.txt").write_text("\n".join(lines) + "\n")

@@ -11,6 +11,8 @@ tile); ``lod`` is the mip level (0 = full resolution, ``lod = log2(texels per pi
 Kinds made in code (``KINDS``):
 
 - ``noise``: multi-octave (1/f) colour noise, rich in detail at every scale (well textured).
+- ``leaves``: "dead leaves": overlapping discs, boxes and triangles of power-law sizes and random
+  colours over noise; edges and corners at every scale, like natural images (the most distinctive).
 - ``blobs``: thresholded low-frequency noise patches over fine noise (camouflage / stone).
 - ``bricks``: running-bond bricks with mortar and per-brick colour variation (repetitive).
 - ``tiles``: square tiles with grout, colours from a 1-3 colour palette (strongly repetitive).
@@ -29,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-KINDS = ("noise", "blobs", "bricks", "tiles", "windows", "checker", "plain", "planks")
+KINDS = ("noise", "leaves", "blobs", "bricks", "tiles", "windows", "checker", "plain", "planks")
 
 
 class Texture:
@@ -48,7 +50,6 @@ class Texture:
         while self.levels[-1].shape[0] > 1:
             a = self.levels[-1]
             self.levels.append(0.25 * (a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]))
-        self._flat = [lv.reshape(-1, 3) for lv in self.levels]
 
     @property
     def size(self) -> int:
@@ -82,23 +83,20 @@ class Texture:
         return out
 
     def _bilinear(self, level: int, uv: np.ndarray) -> np.ndarray:
-        size = self.levels[level].shape[0]
-        flat = self._flat[level]
-        x = uv[:, 0] * size - 0.5
-        y = uv[:, 1] * size - 0.5
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None]
-        fy = (y - y0).astype(np.float32)[:, None]
-        ix0 = x0.astype(np.int64) % size
-        iy0 = y0.astype(np.int64) % size
-        ix1 = (ix0 + 1) % size
-        iy1 = (iy0 + 1) % size
-        r0 = iy0 * size
-        r1 = iy1 * size
-        top = flat[r0 + ix0] * (1 - fx) + flat[r0 + ix1] * fx
-        bot = flat[r1 + ix0] * (1 - fx) + flat[r1 + ix1] * fx
-        return top * (1 - fy) + bot * fy
+        """Bilinear lookup with wrap-around (OpenCV remap: weights quantised to 1/32 texel)."""
+        import cv2
+
+        img = self.levels[level]
+        size = img.shape[0]
+        n = uv.shape[0]
+        cols = 1024
+        rows = -(-n // cols)
+        maps = np.zeros((2, rows * cols), np.float32)  # remap wants 2-D maps under 32767 wide
+        maps[0, :n] = np.mod(uv[:, 0] * size - 0.5, size)
+        maps[1, :n] = np.mod(uv[:, 1] * size - 0.5, size)
+        out = cv2.remap(img, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_WRAP)
+        return out.reshape(-1, 3)[:n]
 
 
 # ----------------------------------------------------------------------------- generators
@@ -148,6 +146,50 @@ def tex_noise(rng: np.random.Generator, n: int) -> np.ndarray:
     img = _palette_map(_squash(a, 1.3), colors)
     img *= (1.0 + 0.25 * np.tanh(b))[..., None]
     return np.clip(img, 0, 1)
+
+
+def tex_leaves(rng: np.random.Generator, n: int) -> np.ndarray:
+    import cv2
+
+    img = tex_noise(rng, n) * np.float32(0.6) + np.float32(0.2)
+    img = np.ascontiguousarray(img)
+    rmin, rmax = n / 120.0, n / 5.0
+    count = int(rng.integers(400, 900))  # the same look at any resolution (sizes scale with n)
+    # radii with density ~ r^-3 (scale invariant), largest first so small ones stay visible
+    u = rng.random(count)
+    r = 1.0 / np.sqrt(u / rmin**2 + (1 - u) / rmax**2)
+    r = np.sort(r)[::-1]
+    palette = rng.uniform(0.0, 1.0, (int(rng.integers(4, 9)), 3))
+    shift = 4  # sub-pixel precision bits for cv2 drawing
+    for ri in r:
+        cx, cy = rng.uniform(0, n, 2)
+        col = palette[int(rng.integers(0, len(palette)))] * rng.uniform(0.6, 1.1)
+        col = tuple(float(c) for c in np.clip(col + rng.normal(0, 0.05, 3), 0, 1))
+        shape = rng.integers(0, 3)
+        ang = rng.uniform(0, 2 * np.pi)
+        if shape == 0:
+            pts = None
+        elif shape == 1:
+            a = ang + np.array([0, 0.5, 1.0, 1.5]) * np.pi
+            asp = rng.uniform(0.4, 1.0)
+            pts = np.stack([np.cos(a) * ri, np.sin(a) * ri * asp], 1)
+            c, s_ = np.cos(ang), np.sin(ang)
+            pts = pts @ np.array([[c, s_], [-s_, c]])
+        else:
+            a = ang + np.sort(rng.uniform(0, 2 * np.pi, 3))
+            pts = np.stack([np.cos(a) * ri, np.sin(a) * ri], 1)
+        for ox in (-n, 0, n):
+            for oy in (-n, 0, n):
+                x, y = cx + ox, cy + oy
+                if x + ri < 0 or x - ri > n or y + ri < 0 or y - ri > n:
+                    continue
+                if pts is None:
+                    cv2.circle(img, (int(x * 16), int(y * 16)), int(ri * 16), col, -1, cv2.LINE_AA, shift)
+                else:
+                    q = np.round((pts + [x, y]) * 16).astype(np.int32)
+                    cv2.fillPoly(img, [q], col, cv2.LINE_AA, shift)
+    fine = _fbm(rng, n, beta=1.5, fmin=n / 32)
+    return np.clip(img * (1.0 + 0.05 * fine)[..., None], 0, 1).astype(np.float32)
 
 
 def tex_blobs(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -265,6 +307,7 @@ def tex_planks(rng: np.random.Generator, n: int) -> np.ndarray:
 
 GENERATORS = {
     "noise": tex_noise,
+    "leaves": tex_leaves,
     "blobs": tex_blobs,
     "bricks": tex_bricks,
     "tiles": tex_tiles,
@@ -303,7 +346,7 @@ def photo_texture(path: str | Path, seed: int, size: int = 512) -> Texture:
 
 
 class TextureBank:
-    """Memoised textures: ``bank.get(kind, index)``; ``kind="photo"`` draws from ``photo_folder``.
+    """Memoised textures: ``bank.get(kind, index[, size])``; ``kind="photo"`` draws from ``photo_folder``.
 
     The cache only saves time: ``get`` returns the same texture whatever was asked before, so
     scenes built from seeds are deterministic.
@@ -322,9 +365,10 @@ class TextureBank:
                 raise SemSfmError(f"texture folder {root} holds no image")
         self.get = functools.lru_cache(maxsize=cache)(self._get)
 
-    def _get(self, kind: str, index: int) -> Texture:
+    def _get(self, kind: str, index: int, size: int | None = None) -> Texture:
+        size = size or self.size
         if kind == "photo":
             if not self.photos:
                 raise ValueError("photo textures need TextureBank(photo_folder=...)")
-            return photo_texture(self.photos[index % len(self.photos)], index, self.size)
-        return make_texture(kind, index, self.size)
+            return photo_texture(self.photos[index % len(self.photos)], index, size)
+        return make_texture(kind, index, size)

@@ -1,0 +1,74 @@
+"""Regenerate the rendered sample scenes (bit for bit from their seeds).
+
+    python pipelines/make_sample_scenes.py                       # all scenes into sample_scenes/
+    python pipelines/make_sample_scenes.py --scenes demo --output_path /tmp/scenes
+    python pipelines/make_sample_scenes.py --check               # regenerate into a temp dir, compare hashes
+
+Each scene folder gets ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and ``gt/scene.json``; the
+hand-written ``README.md`` beside them is left alone. ``--check`` exits non-zero if any file differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sem_sfm.scenes.library import SCENES, write_scene  # noqa: E402
+
+GENERATED = ("images", "gt")
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    """``{relative path: sha256}`` of the generated files of a scene folder."""
+    out = {}
+    for sub in GENERATED:
+        for p in sorted((root / sub).rglob("*")):
+            if p.is_file():
+                out[p.relative_to(root).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def regenerate(name: str, target: Path, n_views: int | None = None) -> Path:
+    """Write scene ``name`` into ``target`` (its generated parts replaced, README kept)."""
+    import shutil
+
+    target.mkdir(parents=True, exist_ok=True)
+    for sub in GENERATED:
+        if (target / sub).exists():
+            shutil.rmtree(target / sub)
+    kwargs = {} if n_views is None else {"n_views": n_views}
+    return write_scene(name, target, overwrite=True, **kwargs)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    ap.add_argument("--output_path", default=str(REPO / "sample_scenes"), help="folder holding one folder per scene")
+    ap.add_argument("--check", action="store_true", help="regenerate into a temporary folder and compare with output_path")
+    args = ap.parse_args(argv)
+    out = Path(args.output_path)
+    if not args.check:
+        for name in args.scenes:
+            path = regenerate(name, out / name)
+            size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+            print(f"{name}: {path} ({size / 1e6:.2f} MB)")
+        return 0
+    bad = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.scenes:
+            fresh = tree_hashes(regenerate(name, Path(tmp) / name))
+            shipped = tree_hashes(out / name)
+            diff = sorted(k for k in fresh.keys() | shipped.keys() if fresh.get(k) != shipped.get(k))
+            print(f"{name}: {len(fresh)} files, {'identical' if not diff else f'{len(diff)} differ: ' + ', '.join(diff[:5])}")
+            bad += bool(diff)
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

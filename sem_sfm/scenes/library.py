@@ -1,0 +1,157 @@
+"""Named scenes shipped in ``sample_scenes/`` and the writer of a scene folder.
+
+- ``demo``: a furnished, richly textured room (noise, blobs, bricks, planks, posters) with a cluster
+  of boxes, stairs, a sphere and a pillar in the middle; 16 views on an orbit around the cluster.
+  SIFT reconstructs it fully.
+- ``hard``: the same kind of orbit in a room of plain paint, two-colour tiles, identical windows,
+  bricks and checkerboards: low texture and strong repetition, where SIFT falls short.
+
+:func:`write_scene` renders the views and writes ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and
+``gt/scene.json`` (layout in :mod:`sem_sfm.scenes.gt`). Everything is drawn from the seed, so the
+same seed gives the same bytes on the same library versions.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SemSfmError
+from .cameras import intrinsics, orbit
+from .geometry import Cylinder, Material, Planar, Scene, Sphere, box, rect, stairs
+from .gt import write_colmap_text, write_depth_png, write_image_png
+from .render import CameraEffects, EffectsConfig, RenderConfig, render, sample_effects
+from .textures import TextureBank
+
+X = np.array([1.0, 0.0, 0.0])
+Y = np.array([0.0, 1.0, 0.0])
+Z = np.array([0.0, 0.0, 1.0])
+
+# Mild per-view camera effects for the shipped scenes.
+SHIPPED_EFFECTS = EffectsConfig(exposure=(0.85, 1.15), gamma=(0.9, 1.1), vignetting=(0.0, 0.25),
+                                blur_sigma=(0.0, 0.5), noise_sigma=(0.0, 0.004))
+
+
+def _room(sc: Scene, L: float, D: float, Hh: float, floor: Material, ceiling: Material, walls: list[Material]):
+    x0, y0 = -L / 2, -D / 2
+    sc.add(rect((x0, y0, 0), X, Y, (L, D), floor))
+    sc.add(rect((x0, y0, Hh), X, Y, (L, D), ceiling))
+    specs = [((x0, y0, 0), X, L), ((x0 + L, y0 + D, 0), -X, L), ((x0, y0 + D, 0), -Y, D), ((x0 + L, y0, 0), Y, D)]
+    for (o, a, w), m in zip(specs, walls):
+        sc.add(rect(o, a, Z, (w, Hh), m))
+    return specs
+
+
+def _poster(sc: Scene, wall, s: float, z: float, size, m: Material):
+    o, a, _ = wall
+    n_in = np.cross(Z, a)
+    sc.add(rect(np.asarray(o) + s * a + z * Z + 0.01 * n_in, a, Z, size, m))
+
+
+def demo_scene(rng: np.random.Generator) -> Scene:
+    def tex(kind, tile, tint=None, texels=None):
+        t = tint if tint is not None else tuple(float(x) for x in rng.uniform(0.8, 1.2, 3))
+        key = (kind, int(rng.integers(0, 1000))) + ((texels,) if texels else ())
+        return Material(key, tile, offset=(float(rng.random()), float(rng.random())), tint=t)
+
+    sc = Scene(sky=None, light_dir=(0.4, 0.25, 1.0), ambient=0.5, diffuse=0.5, name="demo")
+    # room surfaces carry one texture period each (no repetition), at 2048 texels (6 mm per texel)
+    walls = _room(sc, 12.0, 10.0, 4.0, tex("leaves", 12.0, texels=2048), tex("noise", 12.0),
+                  [tex("leaves", 12.0, texels=2048), tex("noise", 12.0, texels=2048),
+                   tex("leaves", 12.0, texels=2048), tex("blobs", 12.0, texels=2048)])
+    for w in walls:
+        for k in range(3):
+            _poster(sc, w, 1.0 + k * (w[2] - 2.5) / 3 + rng.uniform(0, 0.5), rng.uniform(1.0, 2.0),
+                    (rng.uniform(0.8, 1.4), rng.uniform(0.7, 1.1)),
+                    tex(str(rng.choice(["leaves", "noise", "planks", "bricks"])), 1.0))
+    sc.add(box((0.0, 0.0, 0), (1.2, 0.9, 0.8), [tex("leaves", 1.2) for _ in range(6)], yaw=0.3))
+    sc.add(box((0.1, 0.05, 0.8), (0.5, 0.5, 0.45), tex("blobs", 0.8), yaw=1.0))
+    sc.add(box((-1.2, 0.8, 0), (0.7, 0.7, 1.2), [tex("planks", 1.0) for _ in range(6)], yaw=-0.2))
+    sc.add(box((1.1, -0.9, 0), (0.7, 1.0, 0.6), tex("bricks", 0.8), yaw=0.8))
+    sc.add(stairs(np.array([0.5, 1.0, 0]), 0.4, 4, 0.9, 0.3, 0.18, tex("noise", 1.2)))
+    m = tex("leaves", 2 * np.pi * 0.4 / 2)
+    sc.add(Sphere((-1.0, -0.8, 0.4), 0.4, m))
+    sc.add(Cylinder((-0.1, -1.3, 0), Z, 0.22, 1.1, tex("blobs", 2 * np.pi * 0.22)))
+    sc.add(Planar(np.array([-0.1, -1.3, 1.1]), X, Y, (0.22, 0.22), tex("noise", 0.5), disk=True))
+    return sc
+
+
+def hard_scene(rng: np.random.Generator) -> Scene:
+    def tex(kind, tile, tint=(1.0, 1.0, 1.0)):
+        return Material((kind, int(rng.integers(0, 1000))), tile, tint=tint)
+
+    sc = Scene(sky=None, light_dir=(0.4, 0.25, 1.0), ambient=0.55, diffuse=0.45, name="hard")
+    _room(sc, 12.0, 10.0, 4.0, tex("checker", 1.0), tex("plain", 4.0),
+          [tex("plain", 4.0), tex("windows", 3.0), tex("plain", 4.0), tex("tiles", 1.5)])
+    plain = tex("plain", 2.0)
+    sc.add(box((0.0, 0.0, 0), (1.2, 0.9, 0.8), plain, yaw=0.3))
+    sc.add(box((0.1, 0.05, 0.8), (0.5, 0.5, 0.45), tex("checker", 0.5), yaw=1.0))
+    sc.add(box((-1.3, 0.9, 0), (0.8, 0.8, 1.3), tex("plain", 2.0), yaw=-0.2))
+    sc.add(box((1.2, -1.1, 0), (0.7, 1.0, 0.6), tex("tiles", 0.6), yaw=0.8))
+    sc.add(stairs(np.array([0.6, 1.2, 0]), 0.4, 4, 0.9, 0.3, 0.18, tex("plain", 2.0)))
+    sc.add(Sphere((-1.1, -1.0, 0.45), 0.45, tex("plain", 2 * np.pi * 0.45)))
+    sc.add(Cylinder((-0.2, -1.8, 0), Z, 0.25, 2.2, tex("plain", 2 * np.pi * 0.25)))
+    return sc
+
+
+def _orbit_views(rng, n=16, size=(640, 480), hfov=65.0, radius=4.2, height=1.6):
+    K = intrinsics(size, hfov)
+    poses = orbit((0, 0, 0), radius, height, n, target=(0.0, 0.0, 0.6), rng=rng, jitter=0.08, height_wave=0.3)
+    return [(f"view_{i:03d}.png", K, T) for i, T in enumerate(poses)]
+
+
+SCENES = {
+    "demo": {"build": demo_scene, "views": _orbit_views, "seed": 2024,
+             "about": "textured room, object cluster, 16-view orbit"},
+    "hard": {"build": hard_scene, "views": _orbit_views, "seed": 2025,
+             "about": "plain, tiled, checkered and repetitive surfaces, 16-view orbit"},
+}
+
+
+def write_scene(name: str, output_path: str | Path, seed: int | None = None, size: tuple[int, int] = (640, 480),
+                n_views: int = 16, overwrite: bool = False, effects: EffectsConfig = SHIPPED_EFFECTS,
+                only: list[int] | None = None) -> Path:
+    """Render the named scene into ``output_path`` (see module docstring); returns ``output_path``.
+
+    ``only``: render just these view indexes (the model and scene.json still list every view, and
+    the rendered files are byte-identical to a full run): for quick regeneration checks.
+    """
+    from tqdm import tqdm
+
+    if name not in SCENES:
+        raise SemSfmError(f"unknown scene {name!r} (known: {', '.join(SCENES)})")
+    out = Path(output_path)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise SemSfmError(f"{out} exists and is not empty: pass overwrite=True (--overwrite) to replace it")
+    spec = SCENES[name]
+    seed = spec["seed"] if seed is None else int(seed)
+    rng = np.random.default_rng(seed)
+    scene = spec["build"](rng)
+    views = spec["views"](rng, n=n_views, size=size)
+    bank = TextureBank(size=1024, cache=64)
+    conf = RenderConfig()
+    records = []
+    for old in (out / "images").glob("*.png") if out.exists() else []:
+        old.unlink()
+    for old in (out / "gt" / "depth").glob("*.png") if out.exists() else []:
+        old.unlink()
+    for i, (vname, K, T) in enumerate(tqdm(views, desc=f"render {name}", unit="view")):
+        fx = sample_effects(rng, effects) if effects is not None else CameraEffects.none()
+        records.append({"name": vname, "K": K, "size": size, "cam_from_world": T})
+        if only is not None and i not in only:
+            continue
+        img, depth = render(scene, bank, K, T, size, fx, conf)
+        write_image_png(out / "images" / vname, img)
+        write_depth_png(out / "gt" / "depth" / (Path(vname).stem + ".png"), depth)
+    write_colmap_text(out / "gt" / "colmap_text", records)
+    meta = {
+        "scene": name, "seed": seed, "size": list(size), "n_views": n_views, "about": spec["about"],
+        "depth": "gt/depth/<stem>.png: uint16 z-depth in millimetres, 0 = no surface",
+        "pixel_convention": "gt/colmap_text is a COLMAP model (pixel-corner origin); "
+                            "sem_sfm.scenes.read_scene_gt returns K with the pixel-centre origin",
+        "texture_size": 1024,
+    }
+    (out / "gt" / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return out

@@ -1,0 +1,330 @@
+"""Rendered scenes: exact geometry, occlusion-aware correspondences, photometric agreement, GT on disk."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sem_sfm.scenes import (
+    CameraEffects,
+    Cylinder,
+    Material,
+    RenderConfig,
+    Scene,
+    Sphere,
+    TextureBank,
+    box,
+    correspond,
+    intrinsics,
+    look_at,
+    read_scene_gt,
+    rect,
+    relative_pose,
+    render,
+    sample_pair,
+    split_of,
+    split_seeds,
+    write_colmap_text,
+)
+from sem_sfm.scenes.gt import read_depth_png, write_depth_png
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLES = REPO / "sample_scenes"
+X, Y, Z = np.eye(3)
+SIZE = (320, 240)
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return TextureBank(size=256)
+
+
+def _wall_scene(kind="leaves", occluder=False, ambient=0.5):
+    """A 20 x 10 m wall in the plane y = 3 (facing -y) and, optionally, a box in front of it."""
+    sc = Scene(sky=None, ambient=ambient, diffuse=1 - ambient)
+    sc.add(rect((-10, 3, -4), X, Z, (20, 10), Material((kind, 3), tile_m=10.0)))
+    if occluder:
+        sc.add(box((0.0, 1.5, 1.0), (0.6, 0.6, 0.8), Material(("noise", 1), 1.0)))
+    return sc
+
+
+def _plane_homography(K0, K1, T01, n0, d0):
+    """H mapping view-0 pixels to view-1 pixels for the plane n0 . X0 = d0 (view-0 camera frame)."""
+    R, t = T01[:3, :3], T01[:3, 3]
+    return K1 @ (R + np.outer(t, n0) / d0) @ np.linalg.inv(K0)
+
+
+def test_correspondence_agrees_with_plane_homography(bank):
+    sc = _wall_scene()
+    K0 = intrinsics(SIZE, 60.0)
+    K1 = intrinsics(SIZE, 50.0, pp_offset=(3.0, -2.0))
+    T0 = look_at((-0.8, -1.0, 1.5), (0.2, 3.0, 2.0))
+    T1 = look_at((1.2, -0.5, 2.2), (-0.3, 3.0, 1.7), roll=0.1)
+    _, depth0 = render(sc, bank, K0, T0, SIZE)
+    _, depth1 = render(sc, bank, K1, T1, SIZE)
+    assert (depth0 > 0).all() and (depth1 > 0).all()
+    T01 = relative_pose(T0, T1)
+    # the wall plane y = 3 in view 0's frame: n0 . X0 = d0
+    n_w = np.array([0.0, 1.0, 0.0])
+    n0 = T0[:3, :3] @ n_w
+    d0 = 3.0 + n0 @ T0[:3, 3]
+    H = _plane_homography(K0, K1, T01, n0, d0)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([2, 2], [SIZE[0] - 3, SIZE[1] - 3], (2000, 2))  # sub-pixel positions
+    p1, valid = correspond(pts, depth0, depth1, K0, K1, T01)
+    h = np.c_[pts, np.ones(len(pts))] @ H.T
+    ref = h[:, :2] / h[:, 2:]
+    inside = (ref[:, 0] > 1) & (ref[:, 0] < SIZE[0] - 2) & (ref[:, 1] > 1) & (ref[:, 1] < SIZE[1] - 2)
+    assert inside.sum() > 500
+    assert valid[inside].all()
+    assert not valid[(ref[:, 0] < -1) | (ref[:, 0] > SIZE[0]) | (ref[:, 1] < -1) | (ref[:, 1] > SIZE[1])].any()
+    err = np.linalg.norm(p1[inside] - ref[inside], axis=1)
+    assert err.max() < 0.01, err.max()
+
+
+def _segment_hits_box(C, P, lo, hi):
+    """Does the segment C -> P (rows of P) cross the axis-aligned box [lo, hi]? (slab test)"""
+    d = P - C
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - C) / d
+        t2 = (hi - C) / d
+    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    return (tmax >= np.maximum(tmin, 0)) & (tmin <= 1)
+
+
+def test_occluded_points_return_none(bank):
+    sc = _wall_scene(occluder=True)
+    K = intrinsics(SIZE, 60.0)
+    T0 = look_at((0.0, -1.5, 1.4), (0.0, 3.0, 1.4))
+    T1 = look_at((1.8, -1.2, 1.4), (0.0, 3.0, 1.4))
+    _, depth0 = render(sc, bank, K, T0, SIZE)
+    _, depth1 = render(sc, bank, K, T1, SIZE)
+    T01 = relative_pose(T0, T1)
+    ys, xs = np.mgrid[0 : SIZE[1] : 2, 0 : SIZE[0] : 2]
+    pts = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    p1, valid = correspond(pts, depth0, depth1, K, K, T01)
+    # 3D points of view 0 (pixel centres: the depth is exact there)
+    z = depth0[pts[:, 1].astype(int), pts[:, 0].astype(int)].astype(float)
+    Xc = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(K).T * z[:, None]
+    Xw = (Xc - T0[:3, 3]) @ T0[:3, :3]
+    on_wall = np.abs(Xw[:, 1] - 3.0) < 1e-4
+    C1 = -T1[:3, :3].T @ T1[:3, 3]
+    lo, hi = np.array([-0.3, 1.2, 1.0]), np.array([0.3, 1.8, 1.8])
+    m = 0.03  # metres of margin around the silhouette
+    surely_hidden = on_wall & _segment_hits_box(C1, Xw, lo + m, hi - m)
+    surely_seen = on_wall & ~_segment_hits_box(C1, Xw, lo - m, hi + m)
+    proj = (Xw @ T1[:3, :3].T + T1[:3, 3]) @ K.T
+    uv = proj[:, :2] / proj[:, 2:]
+    in_view = (uv[:, 0] > 1) & (uv[:, 0] < SIZE[0] - 2) & (uv[:, 1] > 1) & (uv[:, 1] < SIZE[1] - 2)
+    assert (surely_hidden & in_view).sum() > 100  # the box hides part of the wall seen by view 0
+    assert not valid[surely_hidden].any()
+    assert np.isnan(p1[surely_hidden]).all()
+    assert valid[surely_seen & in_view].all()
+    np.testing.assert_allclose(p1[surely_seen & in_view], uv[surely_seen & in_view], atol=1e-3)
+
+
+def test_corresponding_pixels_agree_photometrically(bank):
+    import cv2
+
+    sc = _wall_scene(kind="noise")
+    K = intrinsics(SIZE, 55.0)
+    T0 = look_at((-0.5, -0.5, 1.8), (0.0, 3.0, 2.0))
+    T1 = look_at((0.7, -0.3, 2.1), (0.2, 3.0, 1.9))
+    img0, depth0 = render(sc, bank, K, T0, SIZE, CameraEffects.none())
+    img1, depth1 = render(sc, bank, K, T1, SIZE, CameraEffects.none())
+    T01 = relative_pose(T0, T1)
+    ys, xs = np.mgrid[4 : SIZE[1] - 4, 4 : SIZE[0] - 4]
+    pts = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    p1, valid = correspond(pts, depth0, depth1, K, K, T01)
+    ok = valid & (p1[:, 0] > 2) & (p1[:, 0] < SIZE[0] - 3) & (p1[:, 1] > 2) & (p1[:, 1] < SIZE[1] - 3)
+    assert ok.mean() > 0.5
+    a = img0[pts[ok, 1].astype(int), pts[ok, 0].astype(int)].astype(np.float32)
+
+    def sample(p):  # bilinear lookup of image 1 at sub-pixel points (remap maps must be < 32767 wide)
+        n = len(p)
+        cols = 256
+        rows = -(-n // cols)
+        m = np.zeros((2, rows * cols), np.float32)
+        m[:, :n] = p.T
+        out = cv2.remap(img1.astype(np.float32), m[0].reshape(rows, cols), m[1].reshape(rows, cols), cv2.INTER_LINEAR)
+        return out.reshape(-1, 3)[:n]
+
+    diff = np.abs(sample(p1[ok]) - a).mean()
+    shifted = np.abs(sample(p1[ok] + [2.0, 0.0]) - a).mean()
+    assert diff < 3.0, diff  # gray levels (of 255)
+    assert shifted > 3 * diff, (diff, shifted)
+
+
+def test_curved_surfaces_correspond_to_their_analytic_points(bank):
+    sc = Scene(sky=None)
+    sc.add(Sphere((0.0, 2.0, 1.0), 0.7, Material(("leaves", 1), 1.0)))
+    sc.add(Cylinder((1.2, 2.5, 0.0), Z, 0.3, 2.0, Material(("noise", 1), 1.0)))
+    K = intrinsics(SIZE, 60.0)
+    T0 = look_at((-0.5, -1.0, 1.3), (0.3, 2.0, 1.0))
+    T1 = look_at((0.8, -0.8, 1.6), (0.3, 2.0, 1.0))
+    _, depth0 = render(sc, bank, K, T0, SIZE)
+    _, depth1 = render(sc, bank, K, T1, SIZE)
+    T01 = relative_pose(T0, T1)
+    ys, xs = np.nonzero(depth0 > 0)
+    pts = np.stack([xs, ys], 1).astype(float)
+    # analytic: intersect each view-0 ray with the sphere, project into view 1
+    rays = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(K).T  # z = 1 rays
+    c = T0[:3, :3] @ np.array([0.0, 2.0, 1.0]) + T0[:3, 3]
+    dd = (rays**2).sum(1)
+    dc = rays @ c
+    disc = dc**2 - dd * (c @ c - 0.49)
+    on_sphere = disc > 0
+    zs = (dc - np.sqrt(np.maximum(disc, 0))) / dd
+    on_sphere &= np.abs(zs - depth0[ys, xs]) < 1e-4
+    X1 = (rays * zs[:, None]) @ T01[:3, :3].T + T01[:3, 3]
+    uv = (X1 @ K.T)[:, :2] / (X1 @ K.T)[:, 2:]
+    p1, valid = correspond(pts, depth0, depth1, K, K, T01)
+    sel = on_sphere & valid
+    assert sel.sum() > 1000 and on_sphere.sum() > 1000
+    assert np.abs(p1[sel] - uv[sel]).max() < 0.01
+    assert valid[~on_sphere].mean() > 0.5  # the cylinder is seen from both views too
+
+
+def test_mip_mapping_prevents_aliasing(bank):
+    """A checkerboard floor to the horizon: filtered renders are smooth far away, unfiltered ones alias."""
+    sc = Scene(sky=None, ambient=1.0, diffuse=0.0)
+    sc.add(rect((-200, -5, 0), X, Y, (400, 400), Material(("checker", 2), tile_m=0.5)))
+    K = intrinsics(SIZE, 60.0)
+    T = look_at((0, 0, 1.5), (0, 30, 0.9))
+    far = (slice(SIZE[1] // 2 + 2, SIZE[1] // 2 + 14), slice(None))
+    good, _ = render(sc, bank, K, T, SIZE)
+    bad, _ = render(sc, bank, K, T, SIZE, conf=RenderConfig(lod_bias=-30.0))
+    g = good[far].astype(float)
+    b = bad[far].astype(float)
+    assert g.std() < 0.3 * b.std(), (g.std(), b.std())
+    assert abs(g.mean() - b.mean()) < 20  # same average brightness
+
+
+def test_gt_model_round_trip_through_pycolmap(tmp_path):
+    rng = np.random.default_rng(1)
+    views = []
+    for i in range(5):
+        T = look_at(rng.normal(0, 3, 3), rng.normal(0, 1, 3), roll=rng.uniform(-3, 3))
+        K = intrinsics((640, 480), rng.uniform(40, 90), pp_offset=tuple(rng.uniform(-5, 5, 2)))
+        views.append({"name": f"sub/im{i}.png", "K": K, "size": (640, 480), "cam_from_world": T})
+    root = tmp_path / "scene"
+    write_colmap_text(root / "gt" / "colmap_text", views)
+    for v in views:
+        d = rng.uniform(0.5, 60, (480, 640)).astype(np.float32)
+        d[:10] = 0
+        v["depth"] = d
+        write_depth_png(root / "gt" / "depth" / (Path(v["name"]).stem + ".png"), d)
+    gt = read_scene_gt(root)
+    assert list(gt) == sorted(v["name"] for v in views)
+    for v in views:
+        g = gt[v["name"]]
+        np.testing.assert_allclose(g["cam_from_world"], v["cam_from_world"], atol=1e-12)
+        np.testing.assert_allclose(g["K"], v["K"], atol=1e-9)
+        assert g["size"] == (640, 480)
+        assert np.abs(g["depth"] - v["depth"]).max() <= 0.0006  # millimetre quantisation
+        assert (g["depth"][:10] == 0).all()
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(root / "gt" / "colmap_text"))
+    cam = next(iter(rec.cameras.values()))
+    assert cam.model.name == "PINHOLE"
+    assert rec.num_images() == 5 and rec.num_points3D() == 0
+    assert read_depth_png(root / "gt" / "depth" / "im0.png").dtype == np.float32
+
+
+def test_sample_pair_contract():
+    seed = split_seeds("val", 1, offset=7)[0]
+    assert split_of(seed) == "val" and split_of(split_seeds("train", 1)[0]) == "train"
+    p = sample_pair(seed, size=(640, 480), overlap=(0.2, 0.6))
+    assert p["image0"].shape == (480, 640, 3) and p["image0"].dtype == np.uint8
+    assert p["image1"].shape == (480, 640, 3)
+    assert p["depth0"].shape == (480, 640) and p["depth0"].dtype == np.float32
+    assert p["K0"].shape == (3, 3) and p["T_0to1"].shape == (4, 4)
+    assert 0.2 <= p["overlap"] <= 0.6 and isinstance(p["scene_id"], str)
+    np.testing.assert_allclose(p["T_0to1"], relative_pose(p["cam_from_world0"], p["cam_from_world1"]), atol=1e-12)
+    # correspondences are cycle consistent and cover roughly the reported overlap
+    ys, xs = np.mgrid[0:480:8, 0:640:8]
+    pts = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    p1, v = correspond(pts, p["depth0"], p["depth1"], p["K0"], p["K1"], p["T_0to1"])
+    assert abs(v.mean() - p["overlap"]) < 0.5 and v.sum() > 100
+    back, vb = correspond(p1[v], p["depth1"], p["depth0"], p["K1"], p["K0"], np.linalg.inv(p["T_0to1"]))
+    assert vb.mean() > 0.95
+    err = np.linalg.norm(back[vb] - pts[v][vb], axis=1)
+    # exact on planes; creases and depth edges (interpolated or nearest depth) cost up to a pixel
+    assert np.median(err) < 1e-4 and np.percentile(err, 95) < 0.01 and err.max() < 1.5
+    # deterministic from the seed
+    q = sample_pair(seed, size=(640, 480), overlap=(0.2, 0.6))
+    assert np.array_equal(p["image0"], q["image0"]) and np.array_equal(p["depth1"], q["depth1"])
+
+
+def test_sample_pair_832_square():
+    p = sample_pair(split_seeds("val", 1, offset=3)[0], size=(832, 832), overlap=(0.1, 0.7))
+    assert p["image0"].shape == (832, 832, 3) and p["depth1"].shape == (832, 832)
+    assert (p["depth0"] > 0).mean() >= 0.6
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("name", ["demo", "hard"])
+def test_shipped_scene_is_complete(name):
+    root = SAMPLES / name
+    if not (root / "gt" / "colmap_text" / "images.txt").is_file():
+        pytest.skip(f"{root} not generated")
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    assert size < 10e6
+    assert (root / "README.md").is_file()
+    gt = read_scene_gt(root)
+    assert 12 <= len(gt) <= 20
+    images = sorted(p.name for p in (root / "images").glob("*.png"))
+    assert images == sorted(gt)
+    for g in gt.values():
+        assert g["size"] == (640, 480) and g["depth"].shape == (480, 640)
+        assert (g["depth"] > 0).mean() > 0.99  # closed rooms: every pixel sees a surface
+
+
+def test_shipped_scene_regenerates_bit_for_bit(tmp_path):
+    """One view of the hard scene (cheap textures) plus the whole GT model, regenerated from the seed."""
+    from sem_sfm.scenes.library import write_scene
+
+    root = SAMPLES / "hard"
+    if not (root / "images" / "view_000.png").is_file():
+        pytest.skip(f"{root} not generated")
+    out = write_scene("hard", tmp_path / "hard", only=[0])
+    for rel in ["images/view_000.png", "gt/depth/view_000.png", "gt/colmap_text/cameras.txt",
+                "gt/colmap_text/images.txt", "gt/colmap_text/points3D.txt", "gt/scene.json"]:
+        assert _sha(out / rel) == _sha(root / rel), rel
+
+
+@pytest.mark.slow
+def test_make_sample_scenes_check_all():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, str(REPO / "pipelines" / "make_sample_scenes.py"), "--check"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.slow
+def test_sift_reconstructs_demo_and_struggles_on_hard(tmp_path):
+    from sem_sfm.evaluate import evaluate_model
+    from sem_sfm.sift import run_sift
+
+    res = {}
+    for name in ("demo", "hard"):
+        root = SAMPLES / name
+        if not (root / "images").is_dir():
+            pytest.skip(f"{root} not generated")
+        try:
+            run_sift(root / "images", tmp_path / name)
+            res[name] = evaluate_model(tmp_path / name, root / "gt" / "colmap_text")
+        except Exception:  # nothing reconstructed
+            res[name] = {"num_registered": 0, "auc": {"5": 0.0}}
+    assert res["demo"]["num_registered"] == 16 and res["demo"]["auc"]["5"] >= 80
+    assert res["hard"]["num_registered"] < 16 or res["hard"]["auc"]["5"] < 50
