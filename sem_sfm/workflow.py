@@ -181,6 +181,7 @@ def _sqlite_copy(src: Path, dst: Path) -> None:
         a = sqlite3.connect(f"file:{src.resolve()}?mode=ro", uri=True)
         b = sqlite3.connect(str(dst))
         a.backup(b)
+        b.execute("PRAGMA journal_mode=DELETE")  # a single self-contained file, no -wal beside it
     except sqlite3.Error as e:
         for c in (a, b):
             if c is not None:
@@ -218,16 +219,58 @@ def feature_counts(database_path: str | os.PathLike) -> dict[str, int]:
 
 def read_database_layout(database_path: str | os.PathLike) -> dict:
     """What :func:`match_into_database` must leave unchanged: ``{"images": {name: (image_id,
-    camera_id)}, "cameras": {camera_id: (model, width, height, params tuple)}}``."""
-    from .database import open_database
+    camera_id)}, "cameras": {camera_id: (model name, width, height, params tuple)}}``.
 
-    with open_database(database_path) as db:
-        images = {im.name: (int(im.image_id), int(im.camera_id)) for im in db.read_all_images()}
-        cameras = {
-            int(c.camera_id): (str(c.model.name), int(c.width), int(c.height), tuple(float(x) for x in c.params))
-            for c in db.read_all_cameras()
-        }
+    Read with SQLite in read-only mode (opening a database with pycolmap writes to the file).
+    """
+    import pycolmap
+
+    path = Path(database_path)
+    if not path.is_file():
+        raise SemSfmError(f"database {path} does not exist")
+    try:
+        con = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+    except sqlite3.Error as e:
+        raise SemSfmError(f"cannot open database {path}: {e}") from None
+    try:
+        images = {str(n): (int(i), int(c)) for i, n, c in con.execute("SELECT image_id, name, camera_id FROM images")}
+        cameras = {}
+        for cid, model, w, h, params in con.execute("SELECT camera_id, model, width, height, params FROM cameras"):
+            try:
+                mname = pycolmap.CameraModelId(int(model)).name
+            except ValueError:
+                mname = str(model)
+            cameras[int(cid)] = (mname, int(w), int(h), tuple(np.frombuffer(params or b"", np.float64).tolist()))
+    except sqlite3.Error as e:
+        raise SemSfmError(f"cannot read database {path}: not a COLMAP database ({e})") from None
+    finally:
+        con.close()
     return {"images": images, "cameras": cameras}
+
+
+FEATURE_TABLES = ("keypoints", "descriptors", "matches", "two_view_geometries")
+
+
+def non_feature_digest(database_path: str | os.PathLike) -> str:
+    """SHA-1 of every table of a database except the feature tables (:data:`FEATURE_TABLES`):
+    cameras, images, rigs, frames, pose priors, ... -- what matching into it must not change."""
+    import hashlib
+
+    path = Path(database_path)
+    con = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
+    try:
+        tables = sorted(r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+                        if r[0] not in FEATURE_TABLES and not r[0].startswith("sqlite_"))
+        h = hashlib.sha1()
+        for t in tables:
+            h.update(t.encode())
+            for row in con.execute(f'SELECT * FROM "{t}" ORDER BY rowid'):
+                h.update(repr(row).encode())
+        return h.hexdigest()
+    except sqlite3.Error as e:
+        raise SemSfmError(f"cannot read database {path}: {e}") from None
+    finally:
+        con.close()
 
 
 def _check_images(database_path: Path, image_path: Path, layout: dict) -> list[str]:
@@ -357,6 +400,7 @@ def match_into_database(
         raise SemSfmError(f"work folder {output_path} exists and is not a folder")
     t0 = time.perf_counter()
     layout = read_database_layout(database_path)
+    digest = non_feature_digest(database_path)
     names = _check_images(database_path, image_path, layout)
     before = feature_counts(database_path)
     has_features = any(before.values())
@@ -405,9 +449,9 @@ def match_into_database(
             logger.error("workflow: import failed; %s restored from %s", database_path, backup)
         raise
     timings["import"] = time.perf_counter() - t
-    after_layout = read_database_layout(database_path)
-    if after_layout != layout:  # pragma: no cover - import_features writes features only
-        raise SemSfmError(f"internal error: images or cameras of {database_path} changed during the import")
+    if non_feature_digest(database_path) != digest:  # pragma: no cover - only feature tables are written
+        raise SemSfmError(f"internal error: tables other than features of {database_path} changed; "
+                          f"the backup is {backup}")
     after = feature_counts(database_path)
     timings["total"] = time.perf_counter() - t0
     write_config_json(
