@@ -606,16 +606,31 @@ def fig_heatmaps(names, sides, counts, failed, conf, path: Path, tried=()) -> Pa
 
 def _view_frame(centres_by_side: Sequence[np.ndarray], dirs_by_side: Sequence[np.ndarray],
                 ups_by_side: Sequence[np.ndarray]):
-    """Orthonormal axes ``(h1, h2, up)`` of the scene: up from the cameras' image 'up' vectors."""
+    """Orthonormal axes ``(h1, h2, up)`` of the scene for drawing.
+
+    ``up``: the normal of the cameras' plane when the camera centres lie near a plane (a ring
+    or an arc around the object, the usual capture), oriented so that the cameras look down
+    on average; otherwise the dominant axis of the cameras' image-up vectors (sign-blind:
+    some views may be upside down or sideways). ``h1``: the main horizontal spread.
+    """
     C = np.concatenate([c for c in centres_by_side if len(c)] or [np.zeros((1, 3))])
+    D = np.concatenate([d for d in dirs_by_side if len(d)] or [np.zeros((1, 3))])
     U = np.concatenate([u for u in ups_by_side if len(u)] or [np.array([[0.0, 0.0, 1.0]])])
-    # The dominant axis of the image-up vectors, sign-blind (some views may be upside down),
-    # oriented to agree with most of them.
-    w, vecs = np.linalg.eigh(U.T @ U)
-    up = vecs[:, -1]
-    if np.sum(np.sign(U @ up)) < 0:
-        up = -up
     P = C - C.mean(0)
+    sv, axes = np.zeros(3), np.eye(3)
+    if len(P) >= 3:
+        _, sv, axes = np.linalg.svd(P, full_matrices=False)
+        sv = np.pad(sv, (0, 3 - len(sv)))
+    if len(P) >= 3 and sv[1] > 0.2 * sv[0] and sv[2] < 0.5 * sv[1]:
+        up = axes[2] / np.linalg.norm(axes[2])
+        look = float(np.mean(D @ up))
+        if look > 0 or (abs(look) < 1e-9 and np.sum(np.sign(U @ up)) < 0):
+            up = -up
+    else:
+        _, vecs = np.linalg.eigh(U.T @ U)
+        up = vecs[:, -1]
+        if np.sum(np.sign(U @ up)) < 0:
+            up = -up
     P = P - np.outer(P @ up, up)
     if len(P) >= 2 and np.linalg.norm(P) > 1e-9:
         _, _, vt = np.linalg.svd(P, full_matrices=False)
@@ -634,7 +649,8 @@ def fig_models(sides, drawn, gt_draw, failed, conf, path: Path, frame_note: str)
     plt = _plt()
     cams = [d["centres"] for d in drawn.values()] + ([gt_draw["centres"]] if gt_draw else [])
     ups = [d["ups"] for d in drawn.values()] + ([gt_draw["ups"]] if gt_draw else [])
-    h1, h2, up = _view_frame(cams, [], ups)
+    dirs = [d["dirs"] for d in drawn.values()] + ([gt_draw["dirs"]] if gt_draw else [])
+    h1, h2, up = _view_frame(cams, dirs, ups)
     el = math.radians(30)
     az = math.radians(45)
     d_ob = math.cos(az) * h1 + math.sin(az) * h2
@@ -673,7 +689,7 @@ def fig_models(sides, drawn, gt_draw, failed, conf, path: Path, frame_note: str)
                 continue
             d = drawn[s.label]
             if len(d["xyz"]):
-                ax.scatter(d["xyz"] @ ex, d["xyz"] @ ey, s=0.6, c=d["rgb"], linewidths=0, rasterized=True)
+                ax.scatter(d["xyz"] @ ex, d["xyz"] @ ey, s=1.5, c=d["rgb"], linewidths=0, rasterized=True)
             if gt_draw:
                 g = gt_draw["centres"]
                 ax.scatter(g @ ex, g @ ey, s=40, facecolors="none", edgecolors="k", lw=1.2,
@@ -864,6 +880,7 @@ def write_report(
     if reference is not None:
         gc = sorted(target)
         gt_draw = {"centres": np.array([target[n][0] for n in gc]).reshape(-1, 3),
+                   "dirs": np.array([target[n][1] for n in gc]).reshape(-1, 3),
                    "ups": np.array([-np.asarray(im.cam_from_world().rotation.matrix())[1]
                                     for im in reference.images.values() if im.has_pose]).reshape(-1, 3)}
 

@@ -201,3 +201,56 @@ def test_camera_centres_are_minus_rt_t(scene):
         T = rec.find_image_with_name(name).cam_from_world()
         R, t = np.asarray(T.rotation.matrix()), np.asarray(T.translation)
         assert np.allclose(c, -R.T @ t) and np.allclose(d, R[2])
+
+
+def test_view_frame_up_is_the_ring_normal_even_with_sideways_images():
+    """Cameras on a ring above the object, looking down at it, images rolled 90 degrees."""
+    from sem_sfm.report import _view_frame
+
+    a = np.radians(np.arange(0, 360, 30))
+    C = np.stack([3 * np.cos(a), 3 * np.sin(a), np.full_like(a, 1.5)], 1)
+    D = -C / np.linalg.norm(C, axis=1, keepdims=True)  # towards the origin, hence downwards
+    U = np.cross(D, [0.0, 0.0, 1.0])  # image "up" horizontal: every view rolled sideways
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    h1, h2, up = _view_frame([C], [D], [U])
+    assert np.allclose(up, [0, 0, 1], atol=1e-9)
+    assert abs(h1 @ up) < 1e-9 and abs(h2 @ up) < 1e-9 and abs(h1 @ h2) < 1e-9
+
+
+@pytest.mark.slow
+def test_compare_runs_sem_and_sift_on_the_same_pairs_then_reuses_them(tmp_path):
+    """End to end on 5 images of the demo scene: both sides run once, the second call reuses them."""
+    import shutil
+
+    from sem_sfm.reconstruct import PRESETS as RECON_PRESETS
+    from sem_sfm.report import compare
+
+    demo = Path(__file__).resolve().parents[1] / "sample_scenes" / "demo"
+    if not (demo / "images").is_dir():
+        pytest.skip("sample_scenes/demo is absent")
+    img = tmp_path / "images"
+    img.mkdir()
+    for n in sorted(p.name for p in (demo / "images").iterdir())[:5]:
+        shutil.copy(demo / "images" / n, img / n)
+    gt = pycolmap.Reconstruction(str(demo / "gt" / "colmap_text"))
+    for im in list(gt.images.values()):
+        if im.name not in {p.name for p in img.iterdir()}:
+            gt.deregister_frame(im.frame_id)
+    (tmp_path / "gt").mkdir()
+    gt.write_text(str(tmp_path / "gt"))
+    conf = RECON_PRESETS.get_conf("default", {"match": {"resize_max": 160, "device": "cpu"}})
+    out = tmp_path / "out"
+    res = compare(img, out, tmp_path / "gt", conf, FAST)
+    assert (out / "report.html").is_file() and res["labels"] == ["SEM", "SIFT"]
+    assert (out / "sift" / "pairs.txt").read_text() == (out / "pairs.txt").read_text()  # the same pairs
+    for label, sub in (("SEM", "sem"), ("SIFT", "sift")):
+        if label in res["failed"]:
+            assert label not in res["metrics"]
+            continue
+        assert json.loads(json.dumps(res["metrics"][label], default=str)) == _evaluator(out / sub, tmp_path / "gt",
+                                                                                        tmp_path)
+    assert "SIFT" in res["metrics"], res["failed"]
+    mtime = (out / "matches_raw.h5").stat().st_mtime
+    res2 = compare(img, out, tmp_path / "gt", conf, FAST)
+    assert (out / "matches_raw.h5").stat().st_mtime == mtime  # SEM's matches reused, not recomputed
+    assert res2["metrics"].keys() == res["metrics"].keys()
