@@ -208,8 +208,9 @@ def test_cli_matches_importer_into_a_sem_sfm_database(tmp_path, capsys):
 
     images = tmp_path / "images"
     (images / "sub").mkdir(parents=True)
-    for n in ("a.png", "sub/b.png", "c.png"):
-        cv2.imwrite(str(images / n), np.full((480, 640, 3), 128, np.uint8))
+    rng = np.random.default_rng(2)
+    for n in ("a.png", "sub/b.png", "c.png"):  # distinct pixels (identical files count as duplicates)
+        cv2.imwrite(str(images / n), rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))
     src = tmp_path / "tracks"
     src.mkdir()
     data = _h5_inputs(src)
