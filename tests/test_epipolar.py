@@ -286,6 +286,47 @@ def test_band_fallbacks_fill_rows_and_pairs():
     assert band_mask(Fz, cells[:1], cells[:1], 1.0).all()
 
 
+def _plan_to_dense(band: EpipolarBand) -> torch.Tensor:
+    B, L, S = band.shape
+    out = torch.zeros(B, L, S, dtype=torch.bool)
+    for b, (order, entries) in enumerate(band.blocks()):
+        assert torch.equal(torch.sort(order).values, torch.arange(L))
+        for s, e, ki, m in entries:
+            rows = order[s:e]
+            out[b, rows[:, None], ki[None, :]] = True if m is None else m
+    return out
+
+
+@pytest.mark.parametrize("motion", ["sideways", "forward", "parallel", "rank3", "padded"])
+def test_block_plan_reproduces_the_band(motion):
+    """The block-sparse plan (pencil ordering + wedge union) covers exactly the dense band."""
+    rng = np.random.default_rng(12)
+    W8, H8 = 40, 30
+    cells = _t(_grid(W8, H8)[None])
+    S = np.array([[8, 0, 3.5], [0, 8, 3.5], [0, 0, 1.0]])
+    K = np.array([[256.0, 0, 160], [0, 256.0, 120], [0, 0, 1]])
+    Ki = np.linalg.inv(K)
+    R = _rotation(rng, 0.15)
+    t = {"sideways": [1.0, 0.2, 0.1], "forward": [0.1, 0.05, 1.0], "parallel": [1.0, 0.0, 0.0],
+         "rank3": [1.0, 0.2, 0.1], "padded": [0.7, -0.5, 0.3]}[motion]
+    if motion == "parallel":
+        R = np.eye(3)  # epipole at infinity: parallel epipolar lines
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = S.T @ Ki.T @ tx @ R @ Ki @ S
+    if motion == "rank3":
+        F = F + 0.05 * np.abs(F).max() * rng.normal(size=(3, 3))
+    kv = None
+    if motion == "padded":
+        kv = torch.ones(1, W8 * H8, dtype=torch.bool)
+        kv[0, -5 * W8 :] = False
+    band = EpipolarBand.from_fundamental(_t(F[None]), cells, cells, 3.0, key_valid=kv)
+    band.block_size = 64
+    dense = band.dense()
+    assert torch.equal(_plan_to_dense(band), dense)
+    if motion in ("sideways", "forward", "parallel"):
+        assert band.computed_share() < 0.6, band.computed_share()
+
+
 # ----------------------------------------------------------------------------- attention
 def _reference_attention(layer: EpipolarAttention, x, src, mask):
     """Plain masked multi-head softmax attention + LoFTR layer, written out explicitly."""
@@ -329,12 +370,18 @@ def test_band_attention_equals_dense_reference(device):
     with torch.no_grad():
         ref = _reference_attention(layer, x, src, mask)
         out = layer(x, src, mask)
-        band = EpipolarBand.from_fundamental(F, cells, cells, 3.0)
-        out_band = layer(x, src, band)
         dense = layer(x, src, None)
+        band = EpipolarBand.from_fundamental(F, cells, cells, 3.0)
+        ref_band = _reference_attention(layer, x, src, band_mask(F, cells, cells, 3.0))
+        outs_band = []
+        for block in (0, 16, 256):  # chunked path; block-sparse with many / one block per pair
+            band.block_size, band._plan = block, None
+            outs_band.append(layer(x, src, band))
+        assert band.computed_share() <= 1.0
     assert torch.isfinite(out).all()
     torch.testing.assert_close(out, ref, atol=2e-5, rtol=1e-4)
-    torch.testing.assert_close(out_band[1], ref[1], atol=2e-5, rtol=1e-4)
+    for ob in outs_band:
+        torch.testing.assert_close(ob, ref_band, atol=2e-5, rtol=1e-4)
     # Empty rows got global attention; other rows differ from global attention.
     torch.testing.assert_close(out[0, :5], dense[0, :5], atol=2e-5, rtol=1e-4)
     assert (out[0, 50:] - dense[0, 50:]).abs().max() > 1e-2
@@ -356,6 +403,7 @@ def test_gradients_reach_every_parameter():
     rng = np.random.default_rng(8)
     F, cells = _random_band(rng, 1, 10, 8, 2.0)
     band = EpipolarBand.from_fundamental(F, cells, cells, 2.0)
+    band.block_size = 16  # several blocks -> checkpointed block-sparse path
     C, NA = 32, 4
     fusion = StructuredFusion(C, num_anchors=NA)
     attn = EpipolarAttention(C, nhead=8, chunk_size=16)  # several chunks -> checkpointed path
@@ -398,6 +446,8 @@ def test_band_matching_dense_and_lean_agree(device):
     f0 = (torch.randn(B, W8 * H8, C, device=device) * 3).requires_grad_()
     f1 = (torch.randn(B, W8 * H8, C, device=device) * 3).requires_grad_()
     ref, m = _reference_log_dual_softmax(f0.double(), f1.double(), mask, 0.1)
+    s_ref = torch.einsum("blc,bsc->bls", f0.double(), f1.double()) / C / 0.1
+    ref_lse_col = torch.where(m, s_ref, torch.full_like(s_ref, NEG)).logsumexp(1)
     logm = band_log_dual_softmax(f0, f1, mask, 0.1)
     assert torch.isfinite(logm).all()
     inside = m
@@ -407,17 +457,20 @@ def test_band_matching_dense_and_lean_agree(device):
     gb = torch.randint(0, B, (G,), device=device)
     gi = torch.randint(0, W8 * H8, (G,), device=device)
     gj = torch.randint(0, W8 * H8, (G,), device=device)
-    res = band_match(f0, f1, band, 0.1, chunk_size=23, gt=(gb, gi, gj))
-    torch.testing.assert_close(res.gt_log_m, logm[gb, gi, gj], atol=1e-3, rtol=1e-4)
-    torch.testing.assert_close(res.row_max, logm.max(2).values, atol=1e-3, rtol=1e-4)
-    torch.testing.assert_close(res.col_max, logm.max(1).values, atol=1e-3, rtol=1e-4)
-    assert (res.row_argmax == logm.argmax(2)).float().mean() > 0.99
-    assert (res.col_argmax == logm.argmax(1)).float().mean() > 0.99
-    # Gradients of the gathered GT entries equal those of the dense matrix.
-    g_lean = torch.autograd.grad(res.gt_log_m.clamp_min(-100).sum(), [f0, f1])
-    g_dense = torch.autograd.grad(logm[gb, gi, gj].clamp_min(-100).sum(), [f0, f1])
-    for a, b in zip(g_lean, g_dense):
-        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3)
+    g_dense = torch.autograd.grad(logm[gb, gi, gj].clamp_min(-100).sum(), [f0, f1], retain_graph=True)
+    for block in (0, 16, 1000):  # chunked path; block-sparse plan with many / one block
+        band.block_size, band._plan = block, None
+        res = band_match(f0, f1, band, 0.1, chunk_size=23, gt=(gb, gi, gj))
+        torch.testing.assert_close(res.gt_log_m, logm[gb, gi, gj], atol=1e-3, rtol=1e-4)
+        torch.testing.assert_close(res.row_max, logm.max(2).values, atol=1e-3, rtol=1e-4)
+        torch.testing.assert_close(res.col_max, logm.max(1).values, atol=1e-3, rtol=1e-4)
+        torch.testing.assert_close(res.lse_col, ref_lse_col.float(), atol=1e-3, rtol=1e-4)
+        assert (res.row_argmax == logm.argmax(2)).float().mean() > 0.99
+        assert (res.col_argmax == logm.argmax(1)).float().mean() > 0.99
+        # Gradients of the gathered GT entries equal those of the dense matrix.
+        g_lean = torch.autograd.grad(res.gt_log_m.clamp_min(-100).sum(), [f0, f1])
+        for a, b in zip(g_lean, g_dense):
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3)
     matched, conf = mutual_nearest(res, threshold=0.0)
     P = logm.exp()
     mnn = (P == P.max(2, keepdim=True).values) & (P == P.max(1, keepdim=True).values)

@@ -24,7 +24,7 @@ uses dense (global) attention and matching for all its queries.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple, Optional, Union
 
 import torch
@@ -112,6 +112,10 @@ class EpipolarBand:
     half_width: float
     dense_pairs: Optional[torch.Tensor] = None
     key_valid: Optional[torch.Tensor] = None
+    #: queries per block of the block-sparse plan (:meth:`blocks`); 0 = no plan, plain
+    #: chunks of the full key set (same results, dense compute).
+    block_size: int = 256
+    _plan: Optional[list] = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_fundamental(
@@ -160,9 +164,126 @@ class EpipolarBand:
         return self.chunk(0, self.lines.shape[1])
 
     @torch.no_grad()
-    def key_share(self, chunk_size: Optional[int] = None) -> torch.Tensor:
-        """(B,) mean share of keys inside each query's (filled) band."""
+    def _pencil(self, b: int):
+        """Pencil angles of pair ``b``: (order (L,), sorted query angles (L,), key angles (S,) or None).
+
+        All epipolar lines of a pair pass through the epipole, so they form a pencil, a 2-D
+        subspace of line space (finite or infinite epipole alike). Each line gets its angle
+        ``psi`` in that subspace (mod pi: lines have no sign) and each key the angle of the
+        pencil line through it. Sorting queries by ``psi`` puts similar bands together.
+        Undefined lines (every key inside) get -1 and come first. The key angles are None
+        when the lines are not a pencil (``F`` of rank 3), which disables the wedge test.
+        """
+        ln = self.lines[b].to(torch.float64)  # (L, 3)
+        # Work in centred, scaled key coordinates so that (a, b) and c weigh alike.
+        kc = self.keys[b, :, :2].to(torch.float64)
+        centre = kc.mean(0)
+        scale = (kc - centre).abs().mean().clamp_min(1e-12)
+        lc = torch.stack([ln[:, 0] * scale, ln[:, 1] * scale, ln[:, 0] * centre[0] + ln[:, 1] * centre[1] + ln[:, 2]], -1)
+        evals, vecs = torch.linalg.eigh(lc.T @ lc)  # ascending; the top two span the pencil
+        va, vb = vecs[:, 2], vecs[:, 1]
+        psi = torch.remainder(torch.atan2(lc @ vb, lc @ va), math.pi)
+        undefined = ln.abs().sum(-1) == 0
+        psi = torch.where(undefined, torch.full_like(psi, -1.0), psi)
+        order = torch.argsort(psi, stable=True)
+        pencil = bool(evals[0] <= 1e-9 * evals[2].clamp_min(1e-300))
+        psi_keys = None
+        if pencil:
+            u = torch.cat([(kc - centre) / scale, torch.ones_like(kc[:, :1])], -1)  # (S, 3)
+            # line alpha * va + beta * vb contains u  <=>  alpha (va.u) + beta (vb.u) = 0
+            psi_keys = torch.remainder(torch.atan2(-(u @ va), u @ vb), math.pi)
+        return order, psi[order], psi_keys
+
+    def query_order(self, b: int) -> torch.Tensor:
+        """(L,) permutation of pair ``b``'s queries that puts similar epipolar lines together."""
+        return self._pencil(b)[0]
+
+    @torch.no_grad()
+    def blocks(self) -> list:
+        """Block-sparse plan: per pair, blocks of similar queries and the union of their keys.
+
+        Returns (and caches) a list over pairs ``b`` of ``(order (L,), [(start, end, key_idx (K,),
+        mask (end - start, K) bool or None), ...])``: queries ``order[start:end]`` attend only to
+        keys ``key_idx`` with ``mask`` (filled as in :meth:`chunk`; None = all of them). Fallback
+        pairs get one all-key entry per chunk.
+
+        The union of a block's bands is found without testing every (query, key) pair: the
+        block's lines are an interval of the pencil, and a key is within ``half_width`` of some
+        line of the interval iff the pencil line through it lies in the interval (distance 0)
+        or it is within ``half_width`` of one of the two end lines (|sin| is concave, so the
+        nearest line of the interval is an end). Only the (block, union) distances are then
+        computed, so the plan costs about what the attention over it costs.
+        """
+        if self._plan is not None:
+            return self._plan
         B, L, S = self.shape
+        dev = self.lines.device
+        Q = max(1, int(self.block_size) or 256)
+        hw = self.half_width
+        tol = 1e-4 * max(1.0, abs(hw))
+        plan = []
+        for b in range(B):
+            kv = None if self.key_valid is None else self.key_valid[b]
+            all_keys = torch.arange(S, device=dev) if kv is None else torch.nonzero(kv).flatten()
+            if self.dense_pairs is not None and bool(self.dense_pairs[b]):
+                order = torch.arange(L, device=dev)
+                plan.append((order, [(s, min(L, s + Q), all_keys, None) for s in range(0, L, Q)]))
+                continue
+            order, psi, psi_keys = self._pencil(b)
+            keys_b = self.keys[b]
+            entries = []
+            for s in range(0, L, Q):
+                e = min(L, s + Q)
+                qi = order[s:e]
+                lines_q = self.lines[b, qi]  # (Q, 3)
+                m = None
+                if psi_keys is not None and float(psi[s]) >= 0:
+                    ends = self.lines[b, qi[[0, -1]]]  # (2, 3)
+                    near = ((ends @ keys_b.T).abs() <= hw + tol).any(0)  # (S,)
+                    wedge = (psi_keys >= psi[s] - 1e-9) & (psi_keys <= psi[e - 1] + 1e-9)
+                    cand = near | wedge
+                    if kv is not None:
+                        cand = cand & kv
+                    ki = torch.nonzero(cand).flatten()
+                    if len(ki) < 0.9 * len(all_keys):
+                        m = (lines_q @ keys_b[ki].T).abs() <= hw  # (Q, K)
+                        if not bool(m.any(1).all()):
+                            m = None  # a row with an empty band: fill it, using every key
+                        else:
+                            entries.append((s, e, ki, m))
+                            continue
+                d = (lines_q @ keys_b.T).abs()  # (Q, S)
+                m = self._finish((d <= hw)[None], batch=torch.tensor([b], device=dev))[0]
+                union = m.any(0)
+                if kv is not None:
+                    union = union & kv
+                if int(union.sum()) >= 0.9 * len(all_keys):
+                    km = m[:, all_keys]
+                    entries.append((s, e, all_keys, None if bool(km.all()) else km))
+                else:
+                    ki = torch.nonzero(union).flatten()
+                    entries.append((s, e, ki, m[:, ki]))
+            plan.append((order, entries))
+        self._plan = plan
+        return plan
+
+    @torch.no_grad()
+    def computed_share(self) -> float:
+        """Share of the (query, key) pairs that the block-sparse plan computes (vs dense L x S)."""
+        B, L, S = self.shape
+        tot = sum((e - s) * len(ki) for _, entries in self.blocks() for s, e, ki, _ in entries)
+        return tot / max(1, B * L * S)
+
+    @torch.no_grad()
+    def key_share(self, chunk_size: Optional[int] = None) -> torch.Tensor:
+        """(B,) mean share of keys inside each query's (filled) band (from the plan when there is one)."""
+        B, L, S = self.shape
+        if self.block_size:
+            counts = [
+                sum(float((e - s) * len(ki)) if m is None else float(m.sum()) for s, e, ki, m in entries)
+                for _, entries in self.blocks()
+            ]
+            return torch.tensor(counts, device=self.lines.device) / max(1, L * S)
         cs = chunk_size or _auto_chunk(B, S)
         tot = torch.zeros(B, device=self.lines.device)
         for s in range(0, L, cs):
@@ -260,6 +381,9 @@ class EpipolarAttention(nn.Module):
         """Masked multi-head attention. q (B, H, L, D), k/v (B, H, S, D) -> (B, H, L, D)."""
         if mask is None:
             return Fnn.scaled_dot_product_attention(q, k, v)
+        use_ckpt = self.checkpoint_chunks and torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)
+        if isinstance(mask, EpipolarBand) and mask.block_size:
+            return self._attend_blocks(q, k, v, mask, use_ckpt)
         B, H, L, _ = q.shape
         S = k.shape[2]
         cs = self.chunk_size or _auto_chunk(B, S, H)
@@ -269,7 +393,6 @@ class EpipolarAttention(nn.Module):
             return Fnn.scaled_dot_product_attention(qc, kk, vv, attn_mask=m)
 
         outs = []
-        use_ckpt = self.checkpoint_chunks and torch.is_grad_enabled() and (q.requires_grad or k.requires_grad)
         for s in range(0, L, cs):
             e = min(L, s + cs)
             if use_ckpt and L > cs:
@@ -277,6 +400,30 @@ class EpipolarAttention(nn.Module):
             else:
                 outs.append(one(q[:, :, s:e], k, v, s, e))
         return torch.cat(outs, dim=2)
+
+    @staticmethod
+    def _attend_blocks(q, k, v, band: "EpipolarBand", use_ckpt: bool) -> torch.Tensor:
+        """Block-sparse band attention: each block of similar queries sees only its key union."""
+
+        def one(qb, kb, vb, m):
+            # 4-D inputs: the fused CPU kernel needs a batch dimension (3-D falls back to math).
+            return Fnn.scaled_dot_product_attention(qb[None], kb[None], vb[None], attn_mask=m)[0]
+
+        outs = []
+        for b, (order, entries) in enumerate(band.blocks()):
+            parts = []
+            for s, e, ki, m in entries:
+                qb = q[b][:, order[s:e]]  # (H, Q, D)
+                kb = k[b][:, ki]  # (H, K, D)
+                vb = v[b][:, ki]
+                mm = None if m is None else m[None, None]
+                if use_ckpt:
+                    parts.append(checkpoint(one, qb, kb, vb, mm, use_reentrant=False))
+                else:
+                    parts.append(one(qb, kb, vb, mm))
+            inv = torch.argsort(order)
+            outs.append(torch.cat(parts, dim=1)[:, inv])
+        return torch.stack(outs, 0)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, mask: MaskLike = None) -> torch.Tensor:
         """Update ``x`` (B, L, C) by attending to ``source`` (B, S, C) within ``mask``.
@@ -380,6 +527,11 @@ def band_match(
     S = f1.shape[1]
     cs = chunk_size or _auto_chunk(B, S)
     grad = torch.is_grad_enabled() and (f0.requires_grad or f1.requires_grad)
+    if isinstance(mask, EpipolarBand) and mask.block_size:
+        lse_row, lse_col, row_max, row_arg, col_max, col_arg = _match_blocks(f0, f1, mask, temperature, grad)
+        return BandMatchResult(
+            row_max, row_arg, col_max, col_arg, lse_row, lse_col, _gather_gt(f0, f1, mask, temperature, lse_row, lse_col, gt)
+        )
     rows, cols = [], []
     for s in range(0, L, cs):
         e = min(L, s + cs)
@@ -412,18 +564,92 @@ def band_match(
             col_max = torch.where(better, cm, col_max)
             col_arg = torch.where(better, ca + s, col_arg)
 
-    gt_log_m = None
-    if gt is not None:
-        b, i, j = gt
-        sij = (f0[b, i] * f1[b, j]).sum(-1) / (C * temperature)
-        gt_log_m = 2 * sij - lse_row[b, i] - lse_col[b, j]
-        if mask is not None:
-            if isinstance(mask, EpipolarBand):
-                inside = mask.contains(i, j, b)
-            else:
-                inside = fill_empty_rows(mask.to(torch.bool))[b, i, j]
-            gt_log_m = torch.where(inside, gt_log_m, torch.full_like(gt_log_m, NEG))
+    gt_log_m = _gather_gt(f0, f1, mask, temperature, lse_row, lse_col, gt)
     return BandMatchResult(row_max, row_arg, col_max, col_arg, lse_row, lse_col, gt_log_m)
+
+
+def _gather_gt(f0, f1, mask, temperature, lse_row, lse_col, gt):
+    """log M at ground-truth entries (G,) with gradient, NEG outside the (filled) band."""
+    if gt is None:
+        return None
+    C = f0.shape[-1]
+    b, i, j = gt
+    sij = (f0[b, i] * f1[b, j]).sum(-1) / (C * temperature)
+    gt_log_m = 2 * sij - lse_row[b, i] - lse_col[b, j]
+    if mask is not None:
+        if isinstance(mask, EpipolarBand):
+            inside = mask.contains(i, j, b)
+        else:
+            inside = fill_empty_rows(mask.to(torch.bool))[b, i, j]
+        gt_log_m = torch.where(inside, gt_log_m, torch.full_like(gt_log_m, NEG))
+    return gt_log_m
+
+
+def _block_lse(f0b, f1b, m, temperature):
+    """Row and column log-sum-exps of one block's masked similarity. (Q, C), (K, C) -> (Q,), (K,)."""
+    sim = _similarity(f0b, f1b, temperature)
+    if m is not None:
+        sim = sim.masked_fill(~m, NEG)
+    return sim.logsumexp(1), sim.logsumexp(0)
+
+
+def _match_blocks(f0, f1, band: EpipolarBand, temperature: float, grad: bool):
+    """band_match over the block-sparse plan: same results as the dense banded computation.
+
+    Keys outside a block's union contribute exp(NEG) = 0 to its rows; each column's
+    log-sum-exp is gathered over the blocks that touch it, with a floor of NEG + log(L) (what
+    the dense computation gives a column that no band covers).
+    """
+    B, L, _ = f0.shape
+    S = f1.shape[1]
+    dev = f0.device
+    plan = band.blocks()
+    row_parts, col_idx, col_val = [], [], []
+    for b, (order, entries) in enumerate(plan):
+        rp = []
+        for s, e, ki, m in entries:
+            qb, kb = f0[b, order[s:e]], f1[b, ki]
+            if grad:
+                r, c = checkpoint(_block_lse, qb, kb, m, temperature, use_reentrant=False)
+            else:
+                r, c = _block_lse(qb, kb, m, temperature)
+            rp.append(r)
+            col_idx.append(ki + b * S)
+            col_val.append(c)
+        lse_sorted = torch.cat(rp)
+        row_parts.append(lse_sorted[torch.argsort(order)])
+    lse_row = torch.stack(row_parts, 0)  # (B, L)
+    idx = torch.cat(col_idx)
+    val = torch.cat(col_val)
+    floor = NEG + math.log(max(1, L))
+    with torch.no_grad():
+        mx = torch.full((B * S,), floor, device=dev, dtype=val.dtype)
+        mx = mx.scatter_reduce(0, idx, val.detach(), reduce="amax", include_self=True)
+    tot = torch.exp(floor - mx) + torch.zeros_like(mx).scatter_add(0, idx, torch.exp(val - mx[idx]))
+    lse_col = (mx + torch.log(tot)).view(B, S)
+
+    with torch.no_grad():
+        row_max = torch.empty(B, L, device=dev, dtype=lse_row.dtype)
+        row_arg = torch.empty(B, L, device=dev, dtype=torch.long)
+        col_max = torch.full((B, S), NEG, device=dev, dtype=lse_row.dtype)
+        col_arg = torch.zeros(B, S, device=dev, dtype=torch.long)
+        lr, lc = lse_row.detach(), lse_col.detach()
+        for b, (order, entries) in enumerate(plan):
+            for s, e, ki, m in entries:
+                qi = order[s:e]
+                sim = _similarity(f0[b, qi].detach(), f1[b, ki].detach(), temperature)
+                logm = 2 * sim - lr[b, qi, None] - lc[b, None, ki]
+                if m is not None:
+                    logm = logm.masked_fill(~m, NEG)
+                rm, ra = logm.max(1)
+                row_max[b, qi] = rm
+                row_arg[b, qi] = ki[ra]
+                cm, ca = logm.max(0)
+                better = cm > col_max[b, ki]
+                col_max[b, ki] = torch.where(better, cm, col_max[b, ki])
+                col_arg[b, ki] = torch.where(better, qi[ca], col_arg[b, ki])
+        # Rows whose band lies in no key (possible only with every key padded) keep NEG.
+    return lse_row, lse_col, row_max, row_arg, col_max, col_arg
 
 
 def mutual_nearest(result: BandMatchResult, threshold: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
