@@ -179,6 +179,24 @@ def test_failed_import_restores_the_database(scene, sift_db, gt_raw, tmp_path, m
     assert len(_backups(db)) == 1
 
 
+def test_database_without_features_needs_no_flag(scene, gt_raw, tmp_path):
+    """A database of `sem-sfm database` (images and cameras only) is filled without a backup."""
+    from sem_sfm.database import create_database
+
+    db = create_database(scene["images"], tmp_path / "new.db")
+    layout, digest = read_database_layout(db), non_feature_digest(db)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in zip(scene["names"], scene["names"][1:])))
+    match_into_database(db, scene["images"], tmp_path / "work", pairs_path=pairs, raw_matches_path=gt_raw)
+    assert not _backups(db)
+    assert read_database_layout(db) == layout and non_feature_digest(db) == digest
+    _check_db_holds(db, tmp_path / "work")
+    assert {frozenset(p) for p in read_matches(db)} == {frozenset(p) for p in read_pairs(pairs)}
+    # a second run finds features now and needs the flag
+    with pytest.raises(SemSfmError, match="replace-features"):
+        match_into_database(db, scene["images"], tmp_path / "work", pairs_path=pairs, raw_matches_path=gt_raw)
+
+
 def _synthetic_model(root: Path) -> Path:
     pycolmap.set_random_seed(3)
     opts = pycolmap.SyntheticDatasetOptions()
