@@ -7,6 +7,11 @@ the matched points are mapped back to ORIGINAL-image pixels with the pixel-CENTR
 
     x_orig = (x_resized + 0.5) * (W_orig / W_resized) - 0.5      (same for y with heights)
 
+EXIF orientation: SEM is fed the EXIF-upright image (``exif_upright``), but every coordinate is
+written in the frame of the pixels as STORED in the file, which is the frame COLMAP uses for
+its cameras and keypoints (COLMAP ignores the orientation tag); the rotation/flip between the
+two is found by comparing both decodes.
+
 The result of each pair (``keypoints0 (K,2)``, ``keypoints1 (K,2)``, ``scores (K,)`` = SEM's
 confidence) is written to ``matches_raw.h5`` as soon as its batch is done, through
 :mod:`sem_sfm.h5io` (each group staged and moved atomically), so an interrupted run loses at most
@@ -59,6 +64,7 @@ class MatchConfig:
     min_confidence: float = 0.0  # drop matches below this confidence (SEM already applies its own 0.2)
     mixed_precision: bool = False  # CUDA only: run the network under fp16 autocast
     num_threads: int = 0  # CPU threads for torch (0 = torch's default)
+    exif_upright: bool = True  # feed SEM the EXIF-upright image (coordinates still written in the stored frame)
 
 
 PRESETS = Presets(
@@ -169,12 +175,76 @@ def to_original(points: np.ndarray, size_resized: tuple[int, int], size_orig: tu
     return out
 
 
-class _ImageCache:
-    """Gray images resized for SEM, ``(1, h, w)`` float32 tensors in [0, 1], least recently used kept."""
+_ORIENTATIONS = (  # the 8 EXIF orientations as numpy transforms of the stored (raw) pixel array
+    lambda a: a,
+    lambda a: a[:, ::-1],
+    lambda a: a[::-1, ::-1],
+    lambda a: a[::-1, :],
+    lambda a: a.T,
+    lambda a: np.rot90(a, -1),
+    lambda a: a.T[::-1, ::-1],
+    lambda a: np.rot90(a, 1),
+)
 
-    def __init__(self, image_path: Path, resize_max: int, capacity: int = 64):
+
+def decode_gray(path: Path, apply_orientation: bool) -> np.ndarray:
+    """Gray uint8 pixels of an image, with or without its EXIF orientation applied.
+
+    Converted like :func:`sem_sfm.images.read_image` (16 bit scaled, alpha dropped, BGR->gray);
+    an undecodable file raises :class:`SemSfmError` naming it.
+    """
+    import cv2
+
+    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+    if not apply_orientation:
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
+    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
+    img = cv2.imdecode(data, flags) if data is not None and data.size else None
+    if img is None:
+        raise SemSfmError(f"cannot read image {path}: missing, empty or not a decodable image")
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) / 257.0).round().astype(np.uint8)
+    elif img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(img)
+
+
+def upright_to_stored(stored: np.ndarray, upright: np.ndarray, what: str = "image") -> np.ndarray:
+    """Affine ``A (2,3)`` mapping pixel-centre coordinates of the EXIF-upright image (what SEM
+    sees) to those of the image as stored in the file, the frame COLMAP uses for cameras and
+    keypoints. The orientation is found by comparing the two decodes (no EXIF parsing needed).
+    """
+    ident = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    if stored.shape == upright.shape and np.array_equal(stored, upright):
+        return ident
+    h, w = upright.shape[:2]
+    rh, rw = stored.shape[:2]
+    ys, xs = np.mgrid[0:rh, 0:rw]
+    for f in _ORIENTATIONS[1:]:
+        cand = f(stored)
+        if cand.shape == upright.shape and np.array_equal(cand, upright):
+            gx, gy = f(xs), f(ys)  # stored coordinates of every upright pixel
+            p00 = np.array([gx[0, 0], gy[0, 0]], float)
+            p10 = np.array([gx[0, 1], gy[0, 1]], float) if w > 1 else p00 + [1, 0]
+            p01 = np.array([gx[1, 0], gy[1, 0]], float) if h > 1 else p00 + [0, 1]
+            return np.stack([p10 - p00, p01 - p00, p00], axis=1)
+    raise SemSfmError(f"match: cannot relate the EXIF-oriented {what} to its stored pixels")
+
+
+class _ImageCache:
+    """Gray images resized for SEM, ``(1, h, w)`` float32 tensors in [0, 1], least recently used kept.
+
+    Items: ``(tensor, (W, H) upright original size, (w, h) resized size, A (2,3) upright->stored)``.
+    """
+
+    def __init__(self, image_path: Path, resize_max: int, capacity: int = 64, upright: bool = True):
         self.image_path = image_path
         self.resize_max = resize_max
+        self.upright = upright
         self.capacity = capacity
         self.items: OrderedDict[str, tuple] = OrderedDict()
 
@@ -182,22 +252,32 @@ class _ImageCache:
         import cv2
         import torch
 
-        from .images import read_image
-
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
-        img = read_image(self.image_path / name, grayscale=True)
+        path = self.image_path / name
+        stored = decode_gray(path, apply_orientation=False)
+        if self.upright:
+            img = decode_gray(path, apply_orientation=True)
+            to_stored = upright_to_stored(stored, img, str(path))
+        else:
+            img, to_stored = stored, np.array([[1.0, 0, 0], [0, 1.0, 0]])
         h, w = img.shape
         rw, rh = resized_size(w, h, self.resize_max)
         if (rw, rh) != (w, h):
             img = cv2.resize(img, (rw, rh), interpolation=cv2.INTER_AREA)
         t = torch.from_numpy(img.astype(np.float32) / 255.0)[None]
-        item = (t, (w, h), (rw, rh))
+        item = (t, (w, h), (rw, rh), to_stored)
         self.items[name] = item
         if len(self.items) > self.capacity:
             self.items.popitem(last=False)
         return item
+
+
+def _apply(a: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    if np.array_equal(a, [[1, 0, 0], [0, 1, 0]]):
+        return pts
+    return (pts.astype(np.float64) @ a[:, :2].T + a[:, 2]).astype(np.float32)
 
 
 def _record_json(record: dict) -> str:
@@ -286,7 +366,7 @@ def run_match(
     if conf.num_threads > 0:
         torch.set_num_threads(conf.num_threads)
     model = load_model(conf, device)
-    cache = _ImageCache(image_path, conf.resize_max)
+    cache = _ImageCache(image_path, conf.resize_max, upright=conf.exif_upright)
 
     # group pairs of equal resized sizes so that they can share a batch (order kept otherwise)
     def size_of(name):
@@ -302,14 +382,16 @@ def run_match(
     t0 = time.time()
     attrs = {"config": _record_json(record)}
     use_amp = conf.mixed_precision and device.startswith("cuda")
+    from .safety import OomFallback
+
+    guard = OomFallback(model, device)
     bar = tqdm(total=len(pairs), initial=len(done), unit="pair", desc="match", disable=not progress,
                dynamic_ncols=True)
     try:
         for batch in batches:
-            im0 = torch.stack([cache.get(a)[0] for a, _ in batch]).to(device)  # (B, 1, h0, w0)
-            im1 = torch.stack([cache.get(b)[0] for _, b in batch]).to(device)  # (B, 1, h1, w1)
-            with torch.inference_mode(), torch.autocast(device.split(":")[0], enabled=use_amp):
-                out = model({"image0": im0, "image1": im1})
+            im0 = torch.stack([cache.get(a)[0] for a, _ in batch])  # (B, 1, h0, w0)
+            im1 = torch.stack([cache.get(b)[0] for _, b in batch])  # (B, 1, h1, w1)
+            out = guard(im0, im1, use_amp)  # to the device; out of memory: smaller batches, then the CPU
             for k, v in out.get("fallbacks", {}).items():
                 fallbacks[k] = fallbacks.get(k, 0) + int(v)
             kp0 = out["keypoints0"].float().cpu().numpy()
@@ -321,10 +403,10 @@ def run_match(
                     sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence))
                     if conf.max_matches > 0 and len(sel) > conf.max_matches:
                         sel = sel[np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]]
-                    _, o0, r0 = cache.get(n0)
-                    _, o1, r1 = cache.get(n1)
-                    k0 = to_original(kp0[sel], r0, o0)
-                    k1 = to_original(kp1[sel], r1, o1)
+                    _, o0, r0, a0 = cache.get(n0)
+                    _, o1, r1, a1 = cache.get(n1)
+                    k0 = _apply(a0, to_original(kp0[sel], r0, o0))
+                    k1 = _apply(a1, to_original(kp1[sel], r1, o1))
                     h5io.write_raw_matches(f, n0, n1, k0, k1, conf_[sel].astype(np.float32), attrs)
                     n_matches += len(sel)
             bar.update(len(batch))
@@ -342,6 +424,7 @@ def run_match(
         "seconds_this_run": round(elapsed, 3),
         "pairs_per_second": round(len(todo) / elapsed, 4) if elapsed > 0 else None,
         "fallbacks_this_run": fallbacks,
+        "out_of_memory_fallbacks": guard.events,  # batch splits / moves to the CPU (sem_sfm.safety)
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(

@@ -207,3 +207,55 @@ def test_retrieval_prefers_views_of_the_same_scene(tmp_path):
         np.testing.assert_array_equal(desc, again)
     # registered as a pairs mode of sem_sfm.pairs (`sem-sfm pairs --mode retrieval --overlap K`)
     assert "retrieval" in pairs_modes()
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_orientation_maps_back_to_the_stored_frame(tmp_path, orientation):
+    """SEM sees the EXIF-upright image; keypoints are written in the stored frame that COLMAP
+    uses. Every upright pixel must map to the stored pixel holding the same value."""
+    from PIL import Image
+
+    from sem_sfm.match import _apply, decode_gray, upright_to_stored
+
+    rng = np.random.default_rng(orientation)
+    raw = cv2.GaussianBlur((rng.random((40, 64, 3)) * 255).astype(np.uint8), (0, 0), 1.5)
+    im = Image.fromarray(raw)  # colour: OpenCV applies EXIF orientation to colour JPEGs
+    ex = im.getexif()
+    ex[0x0112] = orientation
+    path = tmp_path / "x.jpg"
+    im.save(path, exif=ex.tobytes(), quality=95)
+    up = decode_gray(path, apply_orientation=True)
+    stored = decode_gray(path, apply_orientation=False)
+    assert stored.shape == (40, 64)
+    assert up.shape == ((64, 40) if orientation >= 5 else (40, 64))
+    if orientation > 1:
+        assert not np.array_equal(up, stored)  # a real re-orientation
+    a = upright_to_stored(stored, up)
+    vs, us = np.mgrid[0 : up.shape[0], 0 : up.shape[1]]
+    pts = np.stack([us.ravel(), vs.ravel()], 1).astype(np.float32)
+    q = np.rint(_apply(a, pts)).astype(int)
+    assert (q[:, 0] >= 0).all() and (q[:, 0] < 64).all() and (q[:, 1] >= 0).all() and (q[:, 1] < 40).all()
+    np.testing.assert_array_equal(stored[q[:, 1], q[:, 0]], up[vs.ravel(), us.ravel()])
+
+
+def test_match_writes_stored_frame_for_exif_rotated_image(tmp_path):
+    """A pair with an EXIF-rotated (orientation 6) JPEG: keypoints land inside the stored frame."""
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur((rng.random((96, 160, 3)) * 255).astype(np.uint8), (0, 0), 2.0)
+    Image.fromarray(tex).save(tmp_path / "a.jpg", quality=95)
+    im = Image.fromarray(np.ascontiguousarray(np.rot90(tex, 1)))  # stored sideways (160 x 96 -> 96 wide)
+    ex = im.getexif()
+    ex[0x0112] = 6  # displayed rotated 90 degrees clockwise = upright like a.jpg
+    im.save(tmp_path / "b.jpg", exif=ex.tobytes(), quality=95)
+    pp = tmp_path / "pairs.txt"
+    write_pairs(pp, [("b.jpg", "a.jpg")])
+    out = run_match(tmp_path, pp, tmp_path / "m.h5", _conf(resize_max=0), progress=False)
+    k0, k1, _ = h5io.read_raw_matches(out, "b.jpg", "a.jpg")
+    assert len(k0) > 0  # deterministic (seeded) weights give a few matches here
+    # SEM's image-0 points are upright coarse-cell centres (8i, 8j); upright (u, v) is stored at
+    # (x, y) = (v, 159 - u) for this rotation
+    np.testing.assert_allclose(k0[:, 0] % 8, 0, atol=1e-3)
+    np.testing.assert_allclose((159 - k0[:, 1]) % 8, 0, atol=1e-3)
+    assert (k0[:, 0] < 96).all() and (k0[:, 1] < 160).all() and (k0 >= 0).all()
