@@ -179,6 +179,22 @@ def test_fundamental_fallback_reasons():
     assert r.reason.item() == FallbackReason.TOO_FEW_INLIERS
 
 
+def test_fundamental_from_coarse_grid_matches():
+    """The model's use: matches snapped to 1/8-grid cell centres (+-4 px), threshold 8 px."""
+    rng = np.random.default_rng(21)
+    snap = lambda p: np.floor(p / 8) * 8 + 3.5  # noqa: E731
+    reasons = []
+    for planar in (False, True):
+        p0, p1, c0, c1, _, F_gt = _render(rng, 800, planar=planar)
+        res = estimate_fundamental(_t(snap(p0)[None]), _t(snap(p1)[None]), None, None, threshold=8.0,
+                                   num_hypotheses=128, generator=torch.Generator().manual_seed(0))
+        reasons.append(res.reason.item())
+        if not planar:
+            e = sampson_distance(res.F.double(), _t(c0[None], torch.float64), _t(c1[None], torch.float64))[0]
+            assert e.mean() < 2.0, e.mean()
+    assert reasons == [FallbackReason.OK, FallbackReason.DEGENERATE]
+
+
 def test_scale_fundamental_to_grid():
     rng = np.random.default_rng(2)
     p0, p1, *_ = _render(rng, 40)

@@ -11,10 +11,17 @@ Units: ``coords``, ``F`` and ``half_width`` must share one coordinate system. SE
 rule 1); use :func:`sem_sfm.model.fundamental.scale_fundamental` to move ``F`` between
 pixels and grid cells.
 
-Memory: a dense (B, L, S) mask at 832x832 (10,816 tokens) is 117 MB of bools per pair and
-a dense fp32 matrix 468 MB. :class:`EpipolarBand` therefore stores only the lines and the
-key coordinates and builds the mask one chunk of queries at a time; :class:`EpipolarAttention`
-and :func:`band_match` consume either a dense boolean mask or an :class:`EpipolarBand`.
+Memory and compute: a dense (B, L, S) mask at 832x832 (10,816 tokens) is 117 MB of bools
+per pair and a dense fp32 matrix 468 MB. :class:`EpipolarBand` stores only the lines and the
+key coordinates. Its block-sparse plan (:meth:`EpipolarBand.blocks`) orders each pair's
+queries by the angle of their epipolar line in the pencil through the epipole (better than
+2-D tiles: consecutive queries have nearly the same band), cuts them into blocks of
+``block_size`` queries, and finds each block's key union analytically (wedge test), so
+attention and matching compute only (block x union) entries, ~1.3x the band itself (about
+23% of L x S at 832, 37% at 640x480 for s0 = 10) and never more than one block in memory.
+:class:`EpipolarAttention` and :func:`band_match` consume a dense boolean mask, an
+:class:`EpipolarBand` (block-sparse, or chunks of queries over all keys with
+``block_size = 0``) or None (global).
 
 Fallbacks (design rule 3): a query whose band is empty (its line misses the image) attends to
 and is matched against all keys, never NaN; a pair whose ``F`` is not usable (``ok`` False)

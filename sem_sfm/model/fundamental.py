@@ -63,7 +63,12 @@ class FundamentalConfig:
     # DEGENERATE when the second-smallest eigenvalue of the (normalised, weighted) inlier
     # system is so small that a second, independent F fits the inliers with an RMS algebraic
     # residual below degenerate_ratio * threshold (in normalised units): planes, lines.
-    degenerate_ratio: float = 1.0
+    # Measured on rendered 640x480 pairs with noise ~ threshold / 2 (uniform +-4 px at 8 px,
+    # i.e. 1/8-grid quantisation): a plane gives 0.29, depth range 10-12 m 0.33, 8-12 m 0.55,
+    # 4-12 m 1.1-1.5. Detects exact and near planes; a plane plus a few outliers that happen
+    # to pass the threshold is not detected (harmless for the band: every F of the planar
+    # family F = [e']x H keeps the plane's matches on their epipolar lines).
+    degenerate_ratio: float = 0.4
 
 
 class FundamentalResult(NamedTuple):
