@@ -196,6 +196,19 @@ def _sqlite_copy(src: Path, dst: Path) -> None:
                 c.close()
 
 
+def restore_database(backup: Path, database_path: Path) -> None:
+    """Put ``backup`` back in place of ``database_path`` (atomically; stale -wal/-shm removed)."""
+    tmp = database_path.with_name(database_path.name + ".restore-tmp")
+    if tmp.exists():
+        tmp.unlink()
+    _sqlite_copy(backup, tmp)
+    for suffix in ("-wal", "-shm", "-journal"):  # would be replayed onto the restored file
+        side = database_path.with_name(database_path.name + suffix)
+        if side.exists():
+            side.unlink()
+    os.replace(tmp, database_path)
+
+
 def feature_counts(database_path: str | os.PathLike) -> dict[str, int]:
     """Rows of the feature tables of a database: images with keypoints / descriptors, matched and
     verified pairs (read with SQLite directly, read-only)."""
@@ -444,8 +457,7 @@ def match_into_database(
         import_features(database_path, features_h5, matches_h5, pairs_file)
     except BaseException:
         if backup is not None:
-            _sqlite_copy(backup, database_path.with_name(database_path.name + ".restore-tmp"))
-            os.replace(database_path.with_name(database_path.name + ".restore-tmp"), database_path)
+            restore_database(backup, database_path)
             logger.error("workflow: import failed; %s restored from %s", database_path, backup)
         raise
     timings["import"] = time.perf_counter() - t
