@@ -328,3 +328,48 @@ def test_sift_reconstructs_demo_and_struggles_on_hard(tmp_path):
             res[name] = {"num_registered": 0, "auc": {"5": 0.0}}
     assert res["demo"]["num_registered"] == 16 and res["demo"]["auc"]["5"] >= 80
     assert res["hard"]["num_registered"] < 16 or res["hard"]["auc"]["5"] < 50
+
+
+def test_photo_textures_from_a_folder(tmp_path):
+    """Surfaces textured from a folder of photos (here: pure red and pure blue 'photos')."""
+    import cv2
+
+    from sem_sfm.scenes.generate import make_scene
+
+    for i, bgr in enumerate([(0, 0, 255), (255, 0, 0)]):
+        img = np.zeros((90, 120, 3), np.uint8)
+        img[:] = bgr
+        cv2.imwrite(str(tmp_path / f"p{i}.png"), img)
+    layout = make_scene("room", np.random.default_rng(5), photo_share=1.0)
+    kinds = {p.material.texture[0] for p in layout.scene.primitives}
+    assert kinds == {"photo"}
+    bank = TextureBank(photo_folder=tmp_path, size=64)
+    K = intrinsics(SIZE, 60.0)
+    rng = np.random.default_rng(0)
+    T = look_at(layout.sample_eye(rng), layout.sample_target(rng))
+    image, depth = render(layout.scene, bank, K, T, SIZE)
+    assert (depth > 0).all()
+    assert image[..., 1].max() == 0  # no green anywhere: every colour comes from the photos
+    assert image[..., 0].max() > 50 and image[..., 2].max() > 50  # both photos are used
+
+
+def test_camera_paths_look_where_they_should():
+    from sem_sfm.scenes import camera_center, orbit, random_wide_baseline, walk
+
+    K = intrinsics((640, 480), 60.0)
+    for T in orbit((1, 2, 0), 4.0, 1.5, 8, target=(1, 2, 0.5)):
+        x = K @ (T[:3, :3] @ np.array([1, 2, 0.5]) + T[:3, 3])
+        np.testing.assert_allclose(x[:2] / x[2], K[:2, 2], atol=1e-9)  # target at the principal point
+        assert abs(np.linalg.norm(camera_center(T)[:2] - [1, 2]) - 4.0) < 1e-9
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        assert (T[:3, :3] @ np.array([0, 0, 1.0]))[1] < 0  # world up is image up (y down)
+    poses = walk([(0, 0), (10, 0), (10, 5)], 11, eye_height=1.6)
+    centres = np.array([camera_center(T) for T in poses])
+    np.testing.assert_allclose(centres[:, 2], 1.6, atol=1e-9)
+    np.testing.assert_allclose(centres[0], [0, 0, 1.6], atol=1e-9)
+    np.testing.assert_allclose(centres[-1], [10, 5, 1.6], atol=1e-9)
+    assert (poses[0][2, :3] @ np.array([1.0, 0, 0])) > 0.99  # first camera looks along the first segment
+    rng = np.random.default_rng(0)
+    wide = random_wide_baseline(rng, (-5, -5, 1), (5, 5, 2), (0, 0, 1), 6)
+    c = np.array([camera_center(T) for T in wide])
+    assert (c >= [-5, -5, 1]).all() and (c <= [5, 5, 2]).all() and np.ptp(c[:, 0]) > 2

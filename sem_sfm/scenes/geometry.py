@@ -336,18 +336,13 @@ def raycast(scene: Scene, K: np.ndarray, R: np.ndarray, t: np.ndarray, us: np.nd
 
 
 def _update(sub, ok, k, winv, s, t, sh, c, inv, prim, S, T, shade, cosm):
-    inv_s, prim_s, S_s, T_s, sh_s, c_s = (a[sub] for a in (inv, prim, S, T, shade, cosm))
-    shape = ok.shape
-
-    def full(x):
-        return np.broadcast_to(x, shape)[ok]
-
-    inv_s[ok] = full(winv)
-    prim_s[ok] = k
-    S_s[ok] = full(s)
-    T_s[ok] = full(t)
-    sh_s[ok] = full(sh)
-    c_s[ok] = full(c)
+    """Write the new nearest hits (mask ``ok`` over the sub-window ``sub``) into the full maps."""
+    np.copyto(inv[sub], winv, where=ok)
+    np.copyto(prim[sub], np.int32(k), where=ok)
+    np.copyto(S[sub], s, where=ok)
+    np.copyto(T[sub], t, where=ok)
+    np.copyto(shade[sub], sh, where=ok, casting="unsafe")
+    np.copyto(cosm[sub], c, where=ok, casting="unsafe")
 
 
 # ----------------------------------------------------------------------------- builders

@@ -9,6 +9,7 @@ untouched apart from quantisation (used where pixels of two views must agree exa
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,6 +113,15 @@ def shade_pixels(scene: Scene, bank: TextureBank, hits, K: np.ndarray, us: np.nd
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _radius2(w: int, h: int) -> np.ndarray:
+    """Squared distance to the image centre, 1 at the corners, ``(h, w)`` float32."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((x - (w - 1) / 2) ** 2 + (y - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    r2.setflags(write=False)
+    return r2
+
+
 def apply_effects(color: np.ndarray, fx: CameraEffects) -> np.ndarray:
     """Camera pipeline on linear colour ``(H, W, 3)`` float32 -> ``(H, W, 3)`` uint8."""
     import cv2
@@ -119,9 +129,7 @@ def apply_effects(color: np.ndarray, fx: CameraEffects) -> np.ndarray:
     img = color * np.float32(fx.exposure)
     h, w = img.shape[:2]
     if fx.vignetting > 0:
-        y, x = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((x - (w - 1) / 2) ** 2 + (y - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
-        img *= (1.0 - fx.vignetting * r2)[..., None]
+        img *= (1.0 - np.float32(fx.vignetting) * _radius2(w, h))[..., None]
     if fx.blur_sigma >= 0.3:
         img = cv2.GaussianBlur(img, (0, 0), fx.blur_sigma, borderType=cv2.BORDER_REFLECT)
     img = np.clip(img, 0.0, 1.0)
