@@ -84,8 +84,7 @@ def compute_descriptors(
     import torch
     from tqdm import tqdm
 
-    from .images import read_image
-    from .match import MatchConfig, load_model, resolve_device
+    from .match import MatchConfig, decode_gray, load_model, resolve_device
 
     conf = conf or RetrievalConfig()
     if conf.levels not in ("32", "32+8"):
@@ -120,7 +119,7 @@ def compute_descriptors(
             hook = backbone.layer5.register_forward_hook(lambda m, i, o: deep.__setitem__("x", o))
         try:
             for n in tqdm(todo, desc="retrieval", unit="img", disable=not progress):
-                img = read_image(image_path / n, grayscale=True)
+                img = decode_gray(image_path / n, apply_orientation=True)  # upright, as SEM matches it
                 w, h = _size32(img.shape[1], img.shape[0], conf.resize_max)
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
                 x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None].to(device)
