@@ -49,7 +49,7 @@ from .errors import NothingReconstructed, SemSfmError
 logger = logging.getLogger(__name__)
 
 VERIFICATIONS = ("poses", "ransac")
-_OWNED = ("database.db", "sparse", "config.json")
+_OWNED = ("database.db", "database.db.verify.json", "sparse", "config.json")
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ def verify_with_poses(database_path: Path, model, conf: TriangulateConfig) -> di
                 m = np.asarray(db.read_matches(i, j)).reshape(-1, 2)
                 stats["pairs"] += 1
                 stats["matches"] += len(m)
-                if not len(m):
+                if not len(m) or not (model.image(i).has_pose and model.image(j).has_pose):
                     continue
                 E, F, rel = known_pose_geometry(model, i, j)
                 d = epipolar_distances(F, keypoints(i)[m[:, 0]], keypoints(j)[m[:, 1]])
