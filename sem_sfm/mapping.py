@@ -185,6 +185,41 @@ def _write_pycolmap_pairs(pairs: list[tuple[str, str]], path: Path) -> None:
 # ----------------------------------------------------------------------------- verify
 
 
+def _verify_pairs_python(database_path: Path, pairs: list[tuple[str, str]], opts) -> int:
+    """Verify the listed pairs with ``pycolmap.estimate_two_view_geometry``; returns pairs written.
+
+    What ``pycolmap.verify_matches`` does, without its pairs file (which cannot hold names with
+    white space): pairs without matches and pairs already verified are left alone; each result
+    is committed as it is written, so an interrupted run keeps what it verified.
+    """
+    import numpy as np
+    import pycolmap
+    from tqdm import tqdm
+
+    n = 0
+    with open_database(database_path) as db:
+        images = {im.name: im for im in db.read_all_images()}
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        keypoints: dict[int, np.ndarray] = {}
+
+        def kp(image_id: int) -> np.ndarray:
+            if image_id not in keypoints:
+                keypoints[image_id] = np.asarray(db.read_keypoints(image_id))[:, :2].astype(np.float64)
+            return keypoints[image_id]
+
+        for a, b in tqdm(pairs, desc="verify", unit="pair", disable=len(pairs) < 50):
+            ia, ib = images[a], images[b]
+            i, j = int(ia.image_id), int(ib.image_id)
+            if not db.exists_matches(i, j) or db.exists_two_view_geometry(i, j):
+                continue
+            m = np.asarray(db.read_matches(i, j), dtype=np.uint32).reshape(-1, 2)
+            tvg = pycolmap.estimate_two_view_geometry(cams[ia.camera_id], kp(i), cams[ib.camera_id], kp(j),
+                                                      np.ascontiguousarray(m), opts)
+            db.write_two_view_geometry(i, j, tvg)
+            n += 1
+    return n
+
+
 def _count_verified(database_path: Path, min_num_inliers: int) -> tuple[int, int]:
     """(pairs with at least ``min_num_inliers`` inliers, pairs with a two-view geometry row)."""
     import sqlite3
@@ -250,6 +285,10 @@ def verify(database_path: str | Path, pairs_path: str | Path | None = None,
         vopts.num_threads = conf.num_threads
         pycolmap.geometric_verification(str(database_path), verifier_options=vopts,
                                         two_view_geometry_options=opts)
+    elif any(c.isspace() for a, b in pairs for c in a + b):
+        # COLMAP's pairs-file reader splits names on white space: verify these pairs one by one
+        # through the Python API instead (same estimator and options, single-threaded).
+        _verify_pairs_python(database_path, pairs, opts)
     else:
         with tempfile.TemporaryDirectory(prefix="sem_sfm_verify_") as tmp:
             plist = Path(tmp) / "pairs.txt"
@@ -334,6 +373,13 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     if num_verified == 0:
         raise SemSfmError(f"database {database_path} has no verified pairs: run "
                           f"'sem-sfm verify --database_path {database_path}' first")
+    n_ok, n_checked = _count_verified(database_path, conf.min_num_matches)
+    if n_ok == 0:
+        raise NothingReconstructed(
+            f"nothing to reconstruct from {database_path}: none of the {n_checked} pairs checked by "
+            f"geometric verification has "
+            f"{conf.min_num_matches} or more inlier matches (the images do not overlap, or no match "
+            f"survived geometric verification)")
     models_dir = output_path / "models"
     sparse_dir = output_path / "sparse"
     for d in (models_dir, sparse_dir):
@@ -397,7 +443,9 @@ def _read_record(output_path: Path) -> dict | None:
 def _foreign_entries(output_path: Path, keep: set[str]) -> list[str]:
     if not output_path.exists():
         return []
-    return sorted(p.name for p in output_path.iterdir() if p.name not in keep)
+    from .safety import is_lock_file
+
+    return sorted(p.name for p in output_path.iterdir() if p.name not in keep and not is_lock_file(p.name))
 
 
 def prepare_output(output_path: Path, key: str, stage: str, overwrite: bool,
@@ -461,6 +509,14 @@ def run_mapping(database_path: str | Path, image_path: str | Path, output_path: 
         raise SemSfmError(f"database {database_path} does not exist")
     if not image_path.is_dir():
         raise SemSfmError(f"image folder {image_path} does not exist")
+    from .safety import output_lock
+
+    with output_lock(output_path, "sem-sfm map"):
+        return _run_mapping(database_path, image_path, output_path, conf, overwrite)
+
+
+def _run_mapping(database_path: Path, image_path: Path, output_path: Path, conf: MapConfig,
+                 overwrite: bool) -> Path:
     fp = database_fingerprint(database_path)
     key = config_hash({"config": to_dict(conf), "database": fp,
                        "image_path": str(image_path.resolve())})

@@ -184,7 +184,9 @@ def _check_output(output_path: Path, overwrite: bool) -> None:
         raise SemSfmError(f"output path {output_path} exists and is not a folder")
     if not output_path.exists():
         return
-    entries = [p.name for p in output_path.iterdir()]
+    from .safety import is_lock_file
+
+    entries = [p.name for p in output_path.iterdir() if not is_lock_file(p.name)]
     if overwrite:
         for name in OWNED:
             p = output_path / name
@@ -217,21 +219,33 @@ def reconstruct(
     Raises :class:`NothingReconstructed` if SEM's matches give no model (after the earlier stages
     are saved, so a re-run with other settings reuses them).
     """
-    from . import database as D
-    from . import mapping as M
-    from .evaluate import evaluate_model
-    from .images import list_images
-    from .match import run_match, stage_record
-    from .tracks import read_track_summary, run_tracks
+    from .images import list_images, scan_images
+    from .safety import output_lock
 
     conf = conf or ReconstructConfig()
     image_path, output_path = Path(image_path), Path(output_path)
     names = list_images(image_path)
     if len(names) < 2:
-        raise SemSfmError(f"reconstruct: {image_path} holds {len(names)} image; at least 2 are needed")
+        from .images import skipped_note
+
+        raise SemSfmError(f"reconstruct: {image_path} holds {len(names)} usable image; at least 2 are needed"
+                          + skipped_note(image_path))
     if reference_path is not None and not Path(reference_path).exists():
         raise SemSfmError(f"reference model {reference_path} does not exist")
-    _check_output(output_path, overwrite)
+    with output_lock(output_path, "sem-sfm reconstruct"):  # one run per output folder (sem_sfm.safety)
+        _check_output(output_path, overwrite)
+        return _reconstruct(image_path, output_path, names, scan_images(image_path).summary(), conf,
+                            reference_path, with_sift)
+
+
+def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_scan: dict,
+                 conf: ReconstructConfig, reference_path, with_sift: bool) -> dict:
+    from . import database as D
+    from . import mapping as M
+    from .evaluate import evaluate_model
+    from .match import run_match, stage_record
+    from .tracks import read_track_summary, run_tracks
+
     output_path.mkdir(parents=True, exist_ok=True)
     st = _Stages(output_path, conf)
     t_all = time.perf_counter()
@@ -289,6 +303,9 @@ def reconstruct(
     # (not the database file itself: opening it with pycolmap touches it)
     st.run("database", db_key, do_database, lambda r: r, watch=(D.config_path_for(db_path),))
     # ---- verify ---------------------------------------------------------------------------------
+    if not (tinfo.get("tracks") or {}).get("tracks"):  # every pair failed: say so, not "no matches in the database"
+        raise NothingReconstructed(f"reconstruct: SEM found no usable match in any of the {n_pairs} pairs of "
+                                   f"{image_path}: nothing to reconstruct (do the images overlap?)")
     verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
 
     def do_verify(reuse):
@@ -342,6 +359,7 @@ def reconstruct(
     st.data["stage_table"] = [[n, round(s, 3), d] for n, s, d in st.rows]
     st.data["total_seconds"] = round(time.perf_counter() - t_all, 3)
     st.data["pairs_mode"] = mode
+    st.data["images"] = image_scan  # usable count, skipped files with reasons (sem_sfm.images)
     st.data["num_pairs"] = n_pairs
     st.save()
     if metrics:
@@ -432,6 +450,14 @@ def conf_from_args(args) -> ReconstructConfig:
     return PRESETS.get_conf(args.preset, {k: v for k, v in over.items() if v})
 
 
+def _print_skipped(images: dict) -> None:
+    skipped = images.get("skipped") or []
+    if skipped:
+        print(f"\nskipped {len(skipped)} file(s) of the image folder:")
+        for s in skipped:
+            print(f"  {s['name']}: {s['reason']}")
+
+
 def _cli(args) -> int:
     conf = conf_from_args(args)
     try:
@@ -440,8 +466,9 @@ def _cli(args) -> int:
     except NothingReconstructed:
         summary = Path(args.output_path) / SUMMARY
         if summary.is_file():
-            rows = json.loads(summary.read_text()).get("stage_table") or []
-            print(format_stage_table(rows))
+            data = json.loads(summary.read_text())
+            print(format_stage_table(data.get("stage_table") or []))
+            _print_skipped(data.get("images") or {})
         raise
     print("stages:")
     print(format_stage_table(info["stage_table"]))
@@ -449,6 +476,7 @@ def _cli(args) -> int:
     if info.get("table"):
         print()
         print(info["table"])
+    _print_skipped(info.get("images") or {})
     print(f"\nmodel: {info['model_path']}")
     return 0
 

@@ -178,6 +178,21 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
     elif conf.matching == "pairs":
         raise SemSfmError("SIFT matching 'pairs' needs a pairs file (--pairs_path)")
     _check(conf)
+    if len(names) < 2:
+        from .images import skipped_note
+
+        raise SemSfmError(f"SIFT: {image_path} holds {len(names)} usable image; at least 2 are needed"
+                          + skipped_note(image_path))
+    from .safety import output_lock
+
+    with output_lock(output_path, "sem-sfm sift"):
+        return _run_sift(image_path, output_path, pairs_path, pairs, names, conf, overwrite)
+
+
+def _run_sift(image_path: Path, output_path: Path, pairs_path, pairs, names: list[str], conf: SiftConfig,
+              overwrite: bool) -> Path:
+    import pycolmap
+
     key = config_hash({"config": to_dict(conf), "images": names, "pairs": pairs,
                        "image_path": str(image_path.resolve())})
     state = prepare_output(output_path, key, "sift", overwrite, _SIFT_OWNED, keep=set())
@@ -190,6 +205,9 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
     record = dict(stage="sift", key=key, image_path=str(image_path),
                   pairs_path=str(pairs_path) if pairs_path else None, num_images=len(names),
                   pycolmap_version=pycolmap.__version__)
+    from .images import scan_images
+
+    record["skipped_images"] = scan_images(image_path).summary()["skipped"]  # what list_images left out
     write_config_json(output_path / "config.json", conf, complete=False, **record)
     if state == "resume":
         logger.info("resuming the unfinished SIFT run in %s", output_path)
@@ -225,6 +243,16 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
         popts.block_size = conf.exhaustive_block_size
         pycolmap.match_exhaustive(str(database_path), matching_options=mopts, pairing_options=popts,
                                   verification_options=vopts, device=device)
+    elif any(c.isspace() for a, b in pairs for c in a + b):
+        # COLMAP's pairs-file reader splits names on white space: match every pair, then keep
+        # only the listed ones (slower for few pairs, same result).
+        logger.warning("image names with white space: SIFT matches all pairs and keeps the %d listed",
+                       len(pairs))
+        popts = pycolmap.ExhaustivePairingOptions()
+        popts.block_size = conf.exhaustive_block_size
+        pycolmap.match_exhaustive(str(database_path), matching_options=mopts, pairing_options=popts,
+                                  verification_options=vopts, device=device)
+        _keep_only_pairs(database_path, pairs)
     else:
         plist = output_path / "pairs.txt"
         plist.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
@@ -249,6 +277,24 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
     logger.info("SIFT pipeline done in %.1f s: %s", timings["total"],
                 ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "total"))
     return sparse
+
+
+def _keep_only_pairs(database_path: Path, pairs) -> None:
+    """Delete the matches (and two-view geometries) of every pair not in ``pairs``."""
+    import pycolmap
+
+    with open_database(database_path) as db:
+        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+        wanted = {pycolmap.image_pair_to_pair_id(ids[a], ids[b]) for a, b in pairs}
+        pair_ids, _ = db.read_num_matches()
+        with pycolmap.DatabaseTransaction(db):
+            for pid in pair_ids:
+                if pid in wanted:
+                    continue
+                i, j = pycolmap.pair_id_to_image_pair(pid)
+                db.delete_matches(i, j)
+                if db.exists_two_view_geometry(i, j):
+                    db.delete_two_view_geometry(i, j)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -289,5 +335,12 @@ def _cli(args) -> int:
         over.setdefault("map", {})["mapper"] = args.mapper
     conf = SIFT_PRESETS.get_conf(args.preset, over)
     out = run_sift(args.image_path, args.output_path, args.pairs_path, conf, overwrite=args.overwrite)
+    from .images import scan_images
+
+    skipped = scan_images(args.image_path).skipped
+    if skipped:
+        print(f"skipped {len(skipped)} file(s) of the image folder:")
+        for name, reason in skipped:
+            print(f"  {name}: {reason}")
     print(out)
     return 0

@@ -271,9 +271,16 @@ def test_cli_database_bad_input(tmp_path, capsys):
     assert rc != 0 and len(err.strip().splitlines()) == 1 and "no image" in err
     img = make_images(tmp_path / "images", ["good.png"])
     (img / "fake.jpg").write_text("this is not a jpeg")
+    # a non-image with an image extension is skipped with a warning (sem_sfm.images rules) ...
+    rc, err = run_cli(capsys, ["database", "--image_path", img, "--database_path", db])
+    assert rc == 0, err
+    assert sorted(D.image_ids(db)) == ["good.png"]
+    db.unlink()
+    # ... and a folder with nothing else is an error naming it
+    (img / "good.png").unlink()
     rc, err = run_cli(capsys, ["database", "--image_path", img, "--database_path", db])
     assert rc != 0 and len(err.strip().splitlines()) == 1
-    assert "fake.jpg" in err and "not a decodable image" in err
+    assert "fake.jpg" in err and "no usable image" in err and "not an image" in err
     assert not db.exists()
     rc, err = run_cli(capsys, ["database", "--image_path", tmp_path / "empty", "--database_path", db,
                                "--camera_params", "1,2,x"])
