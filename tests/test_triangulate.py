@@ -159,3 +159,21 @@ def test_bad_inputs(scene, sift_db, tmp_path, capsys):
                    "--image_path", str(scene["images"]), "--output_path", str(tmp_path / "o4"),
                    "--max_epipolar_error", "-1"])
     assert rc == 2 and "positive" in capsys.readouterr().err
+
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury_templeSparseRing"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REAL / "gt" / "colmap_text" / "images.txt").is_file(), reason="shared data absent")
+def test_triangulate_real_images_with_their_ground_truth_poses(tmp_path):
+    """Middlebury templeSparseRing (16 real photos, calibrated poses): SIFT matches triangulated
+    with the published poses reproject well (about 35 s on one core)."""
+    db = sift_database({"images": REAL / "images"}, tmp_path / "sift.db", match=True)
+    out = triangulate_model(db, REAL / "gt" / "colmap_text", REAL / "images", tmp_path / "tri",
+                            TriangulateConfig(num_threads=1))
+    rec = pycolmap.Reconstruction(str(out))
+    print("templeSparseRing:", rec.num_points3D(), "points, reprojection error", rec.compute_mean_reprojection_error())
+    assert rec.num_reg_images() == 16
+    assert rec.num_points3D() > 500
+    assert rec.compute_mean_reprojection_error() < 1.5
