@@ -328,9 +328,6 @@ def run_match(
     ``<output_path stem>.json`` beside it: the configuration, per-run timing (pairs/s) and SEM's
     fallback counts.
     """
-    import torch
-    from tqdm import tqdm
-
     from . import h5io
     from .images import list_images
     from .pairs import read_pairs
@@ -361,6 +358,9 @@ def run_match(
         return output_path
     if done:
         logger.info("match: resuming, %d of %d pairs already done", len(done), len(pairs))
+
+    import torch  # only now: a finished cache is checked without loading torch
+    from tqdm import tqdm
 
     device = resolve_device(conf.device)
     if conf.num_threads > 0:

@@ -124,7 +124,10 @@ class _Stages:
         result = fn(reuse)
         sec = time.perf_counter() - t0
         cached = bool(watch) and all(b is not None and b == _mtime(p) for b, p in zip(before, watch))
-        self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3), "cached": cached}
+        # compute_seconds: the time of the run that actually computed this stage's output
+        compute = prev.get("compute_seconds", sec) if (cached and reuse) else sec
+        self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3), "cached": cached,
+                                     "compute_seconds": round(compute, 3)}
         self.save()
         text = detail(result) if detail else ""
         self.rows.append((name, sec, ("(cached) " if cached else "") + str(text)))
@@ -302,11 +305,11 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
 
     # (not the database file itself: opening it with pycolmap touches it)
     st.run("database", db_key, do_database, lambda r: r, watch=(D.config_path_for(db_path),))
-    # ---- verify ---------------------------------------------------------------------------------
-    if not (tinfo.get("tracks") or {}).get("tracks"):  # every pair failed: say so, not "no matches in the database"
-        raise NothingReconstructed(f"reconstruct: SEM found no usable match in any of the {n_pairs} pairs of "
-                                   f"{image_path}: nothing to reconstruct (do the images overlap?)")
+    # ---- verify + map (a failure here still lets SIFT run for the comparison) ----------------------
     verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
+    sem_dir = output_path / "sem"
+    map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
+    error: NothingReconstructed | None = None
 
     def do_verify(reuse):
         if reuse and M.verify_record_path(db_path).is_file():
@@ -315,16 +318,14 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         rec = json.loads(M.verify_record_path(db_path).read_text())
         return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
 
-    st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
-    # ---- map ------------------------------------------------------------------------------------
-    sem_dir = output_path / "sem"
-    map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
-    error: NothingReconstructed | None = None
-
     def do_map(reuse):
         return M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=not reuse and sem_dir.exists())
 
     try:
+        if not (tinfo.get("tracks") or {}).get("tracks"):  # every pair failed: say so, not "no matches in the database"
+            raise NothingReconstructed(f"reconstruct: SEM found no usable match in any of the {n_pairs} pairs of "
+                                       f"{image_path}: nothing to reconstruct (do the images overlap?)")
+        st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
         st.run("map", map_key, do_map, lambda r: str(r), watch=(sem_dir / "config.json",))
     except NothingReconstructed as e:
         error = e
@@ -354,6 +355,13 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
                         watch=(sift_dir / "config.json",))
         if sparse is not None:
             metrics["SIFT"] = evaluate_model(sift_dir, reference_path)
+    if "SEM" in metrics:  # SEM's own stage times (as computed, also when reused from the cache)
+        tm = {k: st.data["stages"][k]["compute_seconds"] for k in ("pairs", "match", "tracks", "database",
+                                                                   "verify", "map") if k in st.data["stages"]}
+        tm["total"] = sum(tm.values())
+        metrics["SEM"]["timings"] = tm
+    if error is not None:  # SEM's column of the comparison: nothing registered
+        metrics = {"SEM": _failed_metrics(len(names), reference_path, metrics.get("SIFT")), **metrics}
     st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}
     st.data["model_path"] = str(sem_dir / "sparse" / "0") if error is None else None
     st.data["stage_table"] = [[n, round(s, 3), d] for n, s, d in st.rows]
@@ -361,7 +369,6 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     st.data["pairs_mode"] = mode
     st.data["images"] = image_scan  # usable count, skipped files with reasons (sem_sfm.images)
     st.data["num_pairs"] = n_pairs
-    st.save()
     if metrics:
         from .evaluate import format_table
 
@@ -369,9 +376,24 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         table = format_table([metrics[k] for k in labels], labels=labels)
         atomic_write_text(output_path / "comparison.txt", table + "\n")
         st.data["table"] = table
+    else:
+        st.data.pop("table", None)
+    st.data["error"] = str(error) if error is not None else None
+    st.save()
     if error is not None:
         raise error
     return st.data
+
+
+def _failed_metrics(num_images: int, reference_path, other: dict | None) -> dict:
+    """Metrics of a run that reconstructed nothing (every ground-truth pair counts as failed)."""
+    m: dict[str, Any] = {"num_registered": 0, "num_images": num_images, "num_points3D": 0,
+                         "mean_track_length": 0.0, "mean_reprojection_error": None, "failed": True}
+    if reference_path is not None and other and other.get("auc"):
+        m["auc"] = {k: 0.0 for k in other["auc"]}
+        m["num_images"] = other.get("num_images", num_images)
+        m["median_error"] = float("inf")
+    return m
 
 
 def _read(pairs_path: Path, names):
@@ -467,7 +489,11 @@ def _cli(args) -> int:
         summary = Path(args.output_path) / SUMMARY
         if summary.is_file():
             data = json.loads(summary.read_text())
+            print("stages:")
             print(format_stage_table(data.get("stage_table") or []))
+            if data.get("table"):
+                print()
+                print(data["table"])
             _print_skipped(data.get("images") or {})
         raise
     print("stages:")
