@@ -370,6 +370,10 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
         num_verified = db.num_verified_image_pairs()
     if num_images == 0:
         raise SemSfmError(f"database {database_path} holds no images")
+    if num_verified == 0 and verify_record_path(database_path).is_file():
+        raise NothingReconstructed(
+            f"nothing to reconstruct from {database_path}: geometric verification ran and no image "
+            f"pair passed it (the images do not overlap, or there were no matches)")
     if num_verified == 0:
         raise SemSfmError(f"database {database_path} has no verified pairs: run "
                           f"'sem-sfm verify --database_path {database_path}' first")
@@ -465,6 +469,12 @@ def prepare_output(output_path: Path, key: str, stage: str, overwrite: bool,
             return "cached"
         return "resume"
     foreign = _foreign_entries(output_path, keep)
+    if (foreign and not overwrite and rec and rec.get("stage") == stage and not rec.get("complete")
+            and not _is_model(output_path / "sparse" / "0") and set(foreign) <= set(owned)):
+        # An unfinished (failed or killed) run of this stage with other inputs: nothing of value
+        # to keep, and only this stage's own files are there; start afresh.
+        logger.info("replacing the unfinished %s output in %s", stage, output_path)
+        overwrite, foreign = True, []
     if foreign and not overwrite:
         raise SemSfmError(
             f"output folder {output_path} is not empty ({', '.join(foreign[:3])}"

@@ -26,17 +26,41 @@ from sem_sfm.images import image_size, list_images, read_image, scan_images
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _sqlite_content(p: Path) -> str | None:
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+        try:
+            return hashlib.sha1("\n".join(con.iterdump()).encode()).hexdigest()
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return None
+
+
 def snapshot(*folders: Path) -> dict[str, str]:
-    """{path: sha1 of the bytes, or '-> target' for a link} of everything under the folders."""
+    """{path: sha1 of the bytes, or '-> target' for a link} of everything under the folders (or files).
+
+    A COLMAP database (SQLite) is compared by its content (``iterdump``): pycolmap bumps the
+    header's change counter whenever it opens one, even to read it.
+    """
     out = {}
     for folder in folders:
-        for dirpath, dirnames, filenames in os.walk(folder):
+        walk = os.walk(folder) if Path(folder).is_dir() else [(str(Path(folder).parent), [], [Path(folder).name])]
+        for dirpath, dirnames, filenames in walk:
             for n in dirnames + filenames:
                 p = Path(dirpath) / n
+                if n.endswith(("-wal", "-shm")):  # SQLite's transient side files of an open database
+                    continue
                 if p.is_symlink():
                     out[str(p)] = "-> " + os.readlink(p)
                 elif p.is_file():
-                    out[str(p)] = hashlib.sha1(p.read_bytes()).hexdigest()
+                    data = p.read_bytes()
+                    if data[:16] == b"SQLite format 3\x00" and (content := _sqlite_content(p)) is not None:
+                        out[str(p)] = "sqlite " + content
+                    else:
+                        out[str(p)] = hashlib.sha1(data).hexdigest()
     return out
 
 
