@@ -24,10 +24,19 @@ from ..errors import SemSfmError
 DEPTH_UNIT_M = 0.001  # one unit of the uint16 depth PNGs, in metres
 
 
-def _sample_inverse_depth(depth: np.ndarray, pts: np.ndarray, rel_tol: float):
+EDGE_RATIO = 0.25  # neighbouring inverse depths differing by more than this share are a depth edge
+TWIST_TOL = 1e-3  # relative tolerance of the planarity test of a 2x2 block of inverse depths
+
+
+def _sample_inverse_depth(depth: np.ndarray, pts: np.ndarray):
     """Depth at sub-pixel points ``pts (N, 2)`` (pixel-centre coordinates) by bilinear interpolation of
-    inverse depth (exact on planes). Where the contributing neighbours disagree by more than
-    ``rel_tol`` (a depth edge) the nearest pixel's depth is used. Returns ``(N,)`` depth, 0 = none."""
+    inverse depth, which is exact on planes (inverse depth is affine in the pixel coordinates there).
+
+    The 2x2 block around a point is interpolated when it is planar: all contributing pixels have a
+    surface, their inverse depths differ by at most :data:`EDGE_RATIO`, and (for a full block) its
+    twist ``inv00 + inv11 - inv01 - inv10`` is below :data:`TWIST_TOL` of the mean. Otherwise (depth
+    edges, creases, silhouettes) the nearest pixel's depth is used. Returns ``(N,)`` depth, 0 = none.
+    """
     H, W = depth.shape
     x, y = pts[:, 0], pts[:, 1]
     inside = (x >= -0.5) & (x <= W - 0.5) & (y >= -0.5) & (y <= H - 0.5) & np.isfinite(x) & np.isfinite(y)
@@ -45,8 +54,12 @@ def _sample_inverse_depth(depth: np.ndarray, pts: np.ndarray, rel_tol: float):
     inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
     valid_all = np.all((d > 0) | ~used, axis=1)
     big = np.where(used, inv, -np.inf).max(1)
-    small = np.where(used, np.where(d > 0, inv, 0.0), np.inf).min(1)
-    smooth = valid_all & (big <= small * (1.0 + rel_tol))
+    small = np.where(used, inv, np.inf).min(1)
+    ratio_ok = big <= small * (1.0 + EDGE_RATIO)
+    full = used.all(1)
+    twist = np.abs(inv[:, 0] + inv[:, 3] - inv[:, 1] - inv[:, 2])
+    twist_ok = ~full | (twist <= TWIST_TOL * inv.mean(1))
+    smooth = valid_all & ratio_ok & twist_ok
     inv_interp = (wgt * inv).sum(1)
     nn = depth[np.rint(yc).astype(np.int64), np.rint(xc).astype(np.int64)].astype(np.float64)
     z = np.where(smooth, 1.0 / np.where(smooth, inv_interp, 1.0), nn)
@@ -57,7 +70,8 @@ def correspond(points0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, K0: 
                T_0to1: np.ndarray, rel_tol: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Where points of view 0 appear in view 1, occlusion aware.
 
-    Unproject ``points0`` with ``depth0`` (bilinear in inverse depth, exact on planes), transform with
+    Unproject ``points0`` with ``depth0`` (bilinear in inverse depth, exact on planes; nearest pixel at
+    depth edges and creases), transform with
     ``T_0to1`` (cam1_from_cam0: ``X1 = R X0 + t``), project with ``K1``; a point is valid when it has
     depth in view 0, lands inside view 1 in front of the camera, and view 1's depth there agrees
     with the transformed depth within ``rel_tol`` (relative). Otherwise it is occluded or out of view.
@@ -71,7 +85,7 @@ def correspond(points0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, K0: 
     """
     pts = np.asarray(points0, np.float64).reshape(-1, 2)
     T = np.asarray(T_0to1, np.float64)
-    z0 = _sample_inverse_depth(np.asarray(depth0), pts, rel_tol)
+    z0 = _sample_inverse_depth(np.asarray(depth0), pts)
     has = z0 > 0
     ray = np.linalg.solve(np.asarray(K0, np.float64), np.concatenate([pts, np.ones((len(pts), 1))], 1).T).T
     X0 = ray * z0[:, None]
@@ -80,7 +94,7 @@ def correspond(points0: np.ndarray, depth0: np.ndarray, depth1: np.ndarray, K0: 
     front = has & (z1 > 1e-6)
     proj = X1 @ np.asarray(K1, np.float64).T
     p1 = proj[:, :2] / np.where(front, proj[:, 2], 1.0)[:, None]
-    d1 = _sample_inverse_depth(np.asarray(depth1), np.where(front[:, None], p1, -1e9), rel_tol)
+    d1 = _sample_inverse_depth(np.asarray(depth1), np.where(front[:, None], p1, -1e9))
     valid = front & (d1 > 0) & (np.abs(d1 - z1) <= rel_tol * d1)
     p1 = np.where(valid[:, None], p1, np.nan)
     return p1, valid

@@ -50,13 +50,15 @@ class SamplerConfig:
 
     kinds: tuple[str, ...] = SCENE_KINDS  # scene generators to draw from (uniformly)
     hfov: tuple[float, float] = (45.0, 80.0)  # horizontal field of view range, degrees
+    hfov_ratio: float = 0.2  # view 1's field of view is view 0's times exp(U(-r, r)), within hfov
     effects: EffectsConfig = EffectsConfig()  # per-view camera effects ranges
     render: RenderConfig = RenderConfig()  # texture filtering
     overlap_step: int = 8  # pixel step of the overlap estimate
     min_valid: float = 0.6  # share of view-0 pixels that must see a surface
     min_depth: float = 0.4  # metres: the nearest surface in view 0's centre region must be this far
-    near_share: float = 0.5  # probability that view 1 is placed near view 0 (else anywhere)
-    max_tries: int = 60  # view-1 draws per view 0 before drawing a new view 0
+    near_share: float = 0.75  # probability that view 1 is placed near view 0 (else anywhere in the scene)
+    near_baseline: tuple[float, float] = (0.02, 0.5)  # near: baseline / distance to the looked-at point (log-uniform)
+    max_tries: int = 20  # view-1 draws per view 0 before drawing a new view 0
     max_scenes: int = 8  # scenes drawn before giving up on the overlap range
     texture_variants: int = 8  # textures per procedural kind (tint, scale, rotation vary per surface)
     photo_share: float = 0.0  # share of surfaces textured from photos (needs photo_folder)
@@ -122,8 +124,11 @@ def sample_pair(seed_or_rng, size: tuple[int, int] = (640, 480), overlap: tuple[
         k = kind if kind != "random" else conf.kinds[int(rng.integers(0, len(conf.kinds)))]
         layout = make_scene(k, rng, conf.texture_variants, conf.photo_share if conf.photo_folder else 0.0)
         scene = layout.scene
-        K0 = random_intrinsics(rng, size, conf.hfov)
-        K1 = random_intrinsics(rng, size, conf.hfov)
+        # similar fields of view (a much wider view 1 could never reach a high two-way overlap)
+        f0 = float(rng.uniform(*conf.hfov))
+        f1 = float(np.clip(f0 * np.exp(rng.uniform(-conf.hfov_ratio, conf.hfov_ratio)), *conf.hfov))
+        K0 = random_intrinsics(rng, size, (f0, f0))
+        K1 = random_intrinsics(rng, size, (f1, f1))
         for _ in range(6):  # view 0 candidates
             eye0 = layout.sample_eye(rng)
             T0 = look_at(eye0, layout.sample_target(rng), roll=np.radians(rng.normal(0, 3)))
@@ -135,14 +140,20 @@ def sample_pair(seed_or_rng, size: tuple[int, int] = (640, 480), overlap: tuple[
             if (centre > 0).any() and centre[centre > 0].min() < conf.min_depth:
                 continue
             ys, xs = np.nonzero(d0 > 0)
+            central = (np.abs(xs - w / 2) < w / 3) & (np.abs(ys - h / 2) < h / 3)
+            if central.sum() > 10:
+                ys, xs = ys[central], xs[central]
+            cy, cx = np.unravel_index(np.argmin((xs - w / 2) ** 2 + (ys - h / 2) ** 2), (1, len(xs)))
             for _ in range(conf.max_tries):
-                j = int(rng.integers(0, len(xs)))  # look at a surface point seen by view 0
+                # look at a surface point seen by view 0: its most central one, or one of its central part
+                j = int(cx) if rng.random() < 0.5 else int(rng.integers(0, len(xs)))
                 ray = np.linalg.solve(K0, np.array([xs[j] * step, ys[j] * step, 1.0]))
                 Xc = ray * d0[ys[j], xs[j]]
                 Xw = T0[:3, :3].T @ (Xc - T0[:3, 3])
                 if rng.random() < conf.near_share:
                     dist = np.linalg.norm(Xw - eye0)
-                    eye1 = eye0 + rng.normal(0, 1, 3) * dist * float(np.exp(rng.uniform(np.log(0.03), np.log(0.6))))
+                    scale = float(np.exp(rng.uniform(np.log(conf.near_baseline[0]), np.log(conf.near_baseline[1]))))
+                    eye1 = eye0 + rng.normal(0, 1, 3) * dist * scale
                     eye1 = np.clip(eye1, np.minimum(layout.eye_lo, eye0), np.maximum(layout.eye_hi, eye0)) \
                         if layout.ring_center is None else eye1
                     eye1[2] = max(eye1[2], 0.3)
@@ -150,7 +161,7 @@ def sample_pair(seed_or_rng, size: tuple[int, int] = (640, 480), overlap: tuple[
                     eye1 = layout.sample_eye(rng)
                 if np.linalg.norm(eye1 - Xw) < 0.5:
                     continue
-                T1 = look_at(eye1, Xw + rng.normal(0, 0.3, 3), roll=np.radians(rng.normal(0, 3)))
+                T1 = look_at(eye1, Xw + rng.normal(0, 0.05, 3) * np.linalg.norm(Xw - eye1), roll=np.radians(rng.normal(0, 3)))
                 d1 = render_depth(scene, K1, T1, size, step)
                 T01 = relative_pose(T0, T1)
                 ov = min(pair_overlap(d0, d1, K0, K1, T01, step))
