@@ -414,7 +414,8 @@ def test_attention_all_empty_rows_finite_and_global():
     torch.testing.assert_close(out, glob, atol=1e-5, rtol=1e-5)
 
 
-def test_gradients_reach_every_parameter():
+@pytest.mark.parametrize("ckpt", [False, True])
+def test_gradients_reach_every_parameter(ckpt):
     torch.manual_seed(2)
     rng = np.random.default_rng(8)
     F, cells = _random_band(rng, 1, 10, 8, 2.0)
@@ -422,7 +423,7 @@ def test_gradients_reach_every_parameter():
     band.block_size = 16  # several blocks -> checkpointed block-sparse path
     C, NA = 32, 4
     fusion = StructuredFusion(C, num_anchors=NA)
-    attn = EpipolarAttention(C, nhead=8, chunk_size=16)  # several chunks -> checkpointed path
+    attn = EpipolarAttention(C, nhead=8, chunk_size=16, checkpoint_chunks=ckpt)
     feat0 = torch.randn(1, 80, C, requires_grad=True)
     feat1 = torch.randn(1, 80, C, requires_grad=True)
     anchors = cells[:, torch.tensor([3, 17, 40, 77])]

@@ -361,11 +361,14 @@ class EpipolarAttention(nn.Module):
         d_model: feature width C.
         nhead: heads (C must be divisible by it).
         chunk_size: queries per chunk; ``None`` picks it from a 64 MB budget per chunk.
-        checkpoint_chunks: under autograd, recompute each chunk in backward (bounds memory on
-            backends that would store attention probabilities, e.g. CPU/math).
+        checkpoint_chunks: under autograd, recompute each chunk/block in backward. Off by
+            default: the fused SDPA kernels used here (CPU flash, CUDA flash/mem-efficient,
+            boolean masks included) store only the output and a log-sum-exp per row, so
+            checkpointing costs ~40% more time for nothing (measured on CPU). Turn it on
+            where SDPA falls back to its math kernel, which stores the probabilities.
     """
 
-    def __init__(self, d_model: int, nhead: int = 8, chunk_size: Optional[int] = None, checkpoint_chunks: bool = True):
+    def __init__(self, d_model: int, nhead: int = 8, chunk_size: Optional[int] = None, checkpoint_chunks: bool = False):
         super().__init__()
         if d_model % nhead:
             raise ValueError(f"d_model {d_model} not divisible by nhead {nhead}")
@@ -518,7 +521,9 @@ def band_match(
 ) -> BandMatchResult:
     """Memory-lean banded dual-softmax matching: what the model needs, without a dense L x S.
 
-    Two passes over chunks of ``chunk_size`` queries: (1) the row and column log-sum-exps
+    Two passes over chunks of ``chunk_size`` queries (or, for an :class:`EpipolarBand` with
+    ``block_size > 0``, over the blocks of its block-sparse plan, computing only
+    (block x key-union) similarities): (1) the row and column log-sum-exps
     (checkpointed per chunk under autograd, so backward recomputes instead of storing), and
     (2, no gradient) row/column maxima and arg-maxima of log M for mutual nearest neighbours.
     Ground-truth entries are gathered directly: ``log M(i, j) = 2 s(i, j) - lse_row(i) -

@@ -81,11 +81,10 @@ def select_anchors(
             d = (p - p[bi, nxt][:, None]).norm(dim=-1)
             mind = torch.where(valid, torch.minimum(mind, d), mind)
             mind[bi, nxt] = -1.0
-        # Remove the slots picked after the valid ones ran out.
     taken = valid.gather(1, idx)  # (B, k)
     if not training:
-        # FPS repeats nothing while valid points remain; a slot is valid only if it is
-        # one of the first n_valid picks.
+        # FPS repeats nothing while valid points remain; once they run out it picks
+        # leftovers: a slot is valid only if it is one of the first n_valid picks.
         n_valid = valid.sum(1, keepdim=True)
         taken = taken & (torch.arange(k, device=dev)[None] < n_valid)
     a0 = torch.where(taken[..., None], pts0[bi[:, None], idx], torch.zeros_like(pts0[:, :1]))
