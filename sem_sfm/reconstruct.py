@@ -255,9 +255,12 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
 
     # ---- pairs ------------------------------------------------------------------------------
     pairs_path = output_path / "pairs.txt"
-    pairs_key = config_hash({"pairs": to_dict(conf.pairs), "images": names,
-                             "match_model": stage_record(conf.match)["model"]
-                             if conf.pairs.mode in ("auto", "retrieval") else None})
+    resolved = conf.pairs.mode
+    if resolved == "auto":
+        resolved = "exhaustive" if len(names) <= conf.pairs.exhaustive_max_images else "retrieval"
+    pairs_key = config_hash({"pairs": to_dict(conf.pairs), "images": names, "resolved": resolved,
+                             # retrieval pairs depend on the weights; other modes do not
+                             "match_model": stage_record(conf.match)["model"] if resolved == "retrieval" else None})
 
     def do_pairs(reuse):
         mode, pairs = _compute_pairs(image_path, output_path, names, conf)
@@ -319,7 +322,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
 
     def do_map(reuse):
-        return M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=not reuse and sem_dir.exists())
+        return _own_output(lambda ow: M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=ow))
 
     try:
         if not (tinfo.get("tracks") or {}).get("tracks"):  # every pair failed: say so, not "no matches in the database"
@@ -345,8 +348,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
 
         def do_sift(reuse):
             try:
-                return run_sift(image_path, sift_dir, pairs_path, conf.sift,
-                                overwrite=not reuse and sift_dir.exists())
+                return _own_output(lambda ow: run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=ow))
             except NothingReconstructed as e:
                 logger.warning("SIFT reconstructed nothing: %s", e)
                 return None
@@ -383,6 +385,21 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     if error is not None:
         raise error
     return st.data
+
+
+def _own_output(fn):
+    """Run a stage that caches itself in a sub-folder of OUTPUT_PATH: reuse its cache when it
+    matches (``overwrite=False``); a sub-folder holding another configuration's output is ours
+    to replace (``overwrite=True``), never anything outside it."""
+    try:
+        return fn(False)
+    except NothingReconstructed:
+        raise
+    except SemSfmError as e:
+        if "--overwrite" not in str(e):
+            raise
+        logger.info("replacing a stale output: %s", e)
+        return fn(True)
 
 
 def _failed_metrics(num_images: int, reference_path, other: dict | None) -> dict:
