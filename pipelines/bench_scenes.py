@@ -44,7 +44,7 @@ def _worker(args):
 
 
 def render_times(size, n, seed0):
-    """Median seconds to render one full image of a random scene (its textures already cached)."""
+    """Median (wall, CPU) seconds to render one full image of a random scene (its textures already cached)."""
     import numpy as np
 
     from sem_sfm.scenes import render
@@ -54,17 +54,18 @@ def render_times(size, n, seed0):
 
     conf = SamplerConfig()
     bank = _bank(conf)
-    times = []
+    times, cpu = [], []
     for i in range(n):
         rng = np.random.default_rng(seed0 + i)
         layout = make_scene(("room", "street", "objects")[i % 3], rng, conf.texture_variants)
         K = random_intrinsics(rng, size)
         T = look_at(layout.sample_eye(rng), layout.sample_target(rng))
         render(layout.scene, bank, K, T, size)  # warm this scene's textures
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         render(layout.scene, bank, K, T, size)
         times.append(time.perf_counter() - t)
-    return float(np.median(times))
+        cpu.append(time.process_time() - c)
+    return float(np.median(times)), float(np.median(cpu))
 
 
 def main(argv=None) -> int:
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     for spec in args.sizes:
         W, H = (int(v) for v in spec.split("x"))
         size = (W, H)
-        rt = render_times(size, 9, base)
+        rt, rt_cpu = render_times(size, 9, base)
         single, single_cpu = _worker((base, args.pairs, args.warmup, size))
         per_worker = args.pairs
         jobs = [(base + 10_000 * (k + 1), per_worker, args.warmup, size) for k in range(args.workers)]
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t
         # each worker's timed share excludes its warm-up: pairs / max(timed seconds)
         multi = args.workers * per_worker / max(w for w, _ in secs)
-        print(f"{W}x{H}: render {rt * 1000:.0f} ms/image (median, textures cached); "
+        print(f"{W}x{H}: render {rt * 1000:.0f} ms/image wall, {rt_cpu * 1000:.0f} ms CPU (median, textures cached); "
               f"sampler {args.pairs / single:.2f} pairs/s in 1 process, {multi:.2f} pairs/s with "
               f"{args.workers} workers (pool wall {wall:.1f} s incl. warm-up); CPU {single_cpu / args.pairs:.2f} s/pair "
               f"[{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}]")
