@@ -67,7 +67,9 @@ class TracksConfig:
     # scenes with exact dense matches, 2 px gave better poses than 4 or 8 px (see tests/test_reconstruct.py)
     cell_size: float = 2.0
     position: str = "weighted"  # sub-pixel position of a keypoint: "weighted" (score-weighted mean) | "best"
-    max_keypoints: int = 8192  # cap of keypoints per image, best by accumulated match score (0 = no cap)
+    # cap of keypoints per image, best by accumulated match score (0 = no cap); on a rendered scene
+    # the cap of 8192 cost accuracy (AUC@1 98.3 vs 99.2 uncapped), so it is off by default
+    max_keypoints: int = 0
     max_error: float = 3.0  # re-assign matches of dropped keypoints to a kept one within this many pixels
     min_score: float = 0.0  # ignore raw matches whose confidence is below this
     max_rounds: int = 64  # safety limit on the vectorised rounds of the greedy one-to-one step
@@ -83,6 +85,8 @@ PRESETS = Presets(
         "fine": {"cell_size": 1.0, "max_error": 2.0},
         # coarse cells as for an 8-px coarse grid: longest tracks, up to ~4 px position error
         "coarse": {"cell_size": 8.0, "max_error": 6.0},
+        # bounded memory for large scenes: at most 8192 keypoints per image
+        "capped": {"max_keypoints": 8192},
     },
 )
 
