@@ -357,13 +357,13 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
                         watch=(sift_dir / "config.json",))
         if sparse is not None:
             metrics["SIFT"] = evaluate_model(sift_dir, reference_path)
+    if error is not None:  # SEM's column of the comparison: nothing registered
+        metrics = {"SEM": _failed_metrics(len(names), reference_path, metrics.get("SIFT")), **metrics}
     if "SEM" in metrics:  # SEM's own stage times (as computed, also when reused from the cache)
         tm = {k: st.data["stages"][k]["compute_seconds"] for k in ("pairs", "match", "tracks", "database",
                                                                    "verify", "map") if k in st.data["stages"]}
         tm["total"] = sum(tm.values())
         metrics["SEM"]["timings"] = tm
-    if error is not None:  # SEM's column of the comparison: nothing registered
-        metrics = {"SEM": _failed_metrics(len(names), reference_path, metrics.get("SIFT")), **metrics}
     st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}
     st.data["model_path"] = str(sem_dir / "sparse" / "0") if error is None else None
     st.data["stage_table"] = [[n, round(s, 3), d] for n, s, d in st.rows]
