@@ -147,6 +147,10 @@ def test_fundamental_is_batched_and_deterministic():
     for b, (p0, p1, c0, c1, ti, F_gt) in enumerate(pairs):
         e = sampson_distance(r1.F[b : b + 1].double(), _t(c0[None], torch.float64), _t(c1[None], torch.float64))[0]
         assert e.numpy()[ti].mean() < 0.5
+    # Zero weights everywhere behave as no weights.
+    r0 = estimate_fundamental(P0, P1, torch.zeros(3, 200), valid, threshold=1.0, num_hypotheses=64,
+                              generator=torch.Generator().manual_seed(5))
+    assert r0.ok.all()
 
 
 def test_fundamental_fallback_reasons():

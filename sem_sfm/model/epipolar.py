@@ -314,7 +314,7 @@ class EpipolarBand:
         uniq, inv = torch.unique(batch_index * L + query_index, return_inverse=True)
         bq = torch.div(uniq, L, rounding_mode="floor")
         qq = uniq % L
-        cs = chunk_size or max(1, (64 << 20) // (4 * S))
+        cs = chunk_size or max(1, (16 << 20) // (4 * S))
         # For each unique GT row, the filled band row; then look the GT keys up in it.
         order = torch.argsort(inv)
         inv_sorted = inv[order]

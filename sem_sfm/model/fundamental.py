@@ -220,7 +220,9 @@ def estimate_fundamental(
     valid = valid.to(torch.bool) & torch.isfinite(pts0).all(-1) & torch.isfinite(pts1).all(-1)
     if weights is None:
         weights = torch.ones(B, N, device=dev)
-    w = torch.nan_to_num(weights.to(torch.float64), nan=0.0).clamp_min(0.0) * valid
+    w = torch.nan_to_num(weights.to(torch.float64), nan=0.0, posinf=0.0).clamp_min(0.0) * valid
+    # A pair whose valid matches all weigh 0 is treated as unweighted.
+    w = torch.where(w.sum(1, keepdim=True) > 0, w, valid.to(torch.float64))
     n_valid = valid.sum(1)  # (B,)
     reason = torch.zeros(B, dtype=torch.long, device=dev)
     too_few = n_valid < max(min_points, 8)
