@@ -13,9 +13,12 @@ band from a synthetic relative pose (half-width s0 cells), this measures for one
 
 Times are the best of ``--repeats`` calls after one warm-up: wall-clock and process CPU time
 (on a shared machine the CPU time is the steadier figure; with ``--threads 1`` they agree when
-the machine is idle). Each case runs in its own subprocess so that peak memory is its own: on CPU the figure is the
-growth of the peak resident set (ru_maxrss) over the resident set just before the timed
-call; on CUDA it is ``torch.cuda.max_memory_allocated`` over the allocation before the call.
+the machine is idle). Each case runs in its own subprocess so that peak memory is its own:
+on CPU the figure is the growth of the peak resident set (ru_maxrss) over the resident set
+just before the first call (the subprocess runs with ``MALLOC_MMAP_THRESHOLD_=65536`` so that
+freed tensors leave the resident set and the peak measures live memory, not glibc heap
+fragmentation); on CUDA it is ``torch.cuda.max_memory_allocated`` over the allocation before
+the first call. Inputs (features, band lines) are allocated before and not counted.
 With ``--backward`` the timed call includes a backward pass (training).
 
 Usage::
@@ -172,7 +175,8 @@ def main(argv=None):
     for size in args.sizes:
         for case in args.cases:
             cmd = [sys.executable, os.path.abspath(__file__), "--_one", case, size] + passthrough
-            p = subprocess.run(cmd, capture_output=True, text=True)
+            env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}  # see the module docstring
+            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if p.returncode != 0:
                 print(f"{size:>8} {'':>7} {'':>6} {'':>6} {case:>12}   FAILED: {p.stderr.strip().splitlines()[-1:]}")
                 continue

@@ -311,24 +311,23 @@ class EpipolarBand:
         if G == 0:
             return out
         L, S = self.lines.shape[1], self.keys.shape[1]
-        uniq, inv = torch.unique(batch_index * L + query_index, return_inverse=True)
-        bq = torch.div(uniq, L, rounding_mode="floor")
-        qq = uniq % L
         cs = chunk_size or max(1, (16 << 20) // (4 * S))
-        # For each unique GT row, the filled band row; then look the GT keys up in it.
-        order = torch.argsort(inv)
-        inv_sorted = inv[order]
-        keys_sorted = key_index[order]
-        start = 0
-        for u0 in range(0, len(uniq), cs):
-            u1 = min(len(uniq), u0 + cs)
-            b = bq[u0:u1]
-            d = (self.lines[b, qq[u0:u1]][:, None, :] * self.keys[b]).sum(-1).abs()  # (u, S)
-            rows = self._finish((d <= self.half_width)[:, None, :], batch=b)[:, 0]  # (u, S)
-            end = int(torch.searchsorted(inv_sorted, torch.tensor(u1, device=inv.device)))
-            sel = slice(start, end)
-            out[order[sel]] = rows[inv_sorted[sel] - u0, keys_sorted[sel]]
-            start = end
+        for b in torch.unique(batch_index).tolist():
+            sel = torch.nonzero(batch_index == b).flatten()
+            # The filled band rows of this pair's unique GT queries, a chunk at a time.
+            uq, inv = torch.unique(query_index[sel], return_inverse=True)
+            order = torch.argsort(inv)
+            inv_sorted = inv[order]
+            bt = torch.tensor([b], device=out.device)
+            start = 0
+            for u0 in range(0, len(uq), cs):
+                u1 = min(len(uq), u0 + cs)
+                d = (self.lines[b, uq[u0:u1]] @ self.keys[b].T).abs()  # (u, S)
+                rows = self._finish((d <= self.half_width)[None], batch=bt)[0]  # (u, S)
+                end = int(torch.searchsorted(inv_sorted, torch.tensor(u1, device=inv.device)))
+                g = sel[order[start:end]]
+                out[g] = rows[inv_sorted[start:end] - u0, key_index[g]]
+                start = end
         return out
 
 
