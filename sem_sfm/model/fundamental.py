@@ -11,8 +11,10 @@ batched call, deterministically given a random generator. This module is that es
    ``torch.linalg.eigh``), rank 2 enforced by SVD, de-normalised.
 4. Every hypothesis scored on all valid matches with the MSAC cost (truncated squared
    Sampson distance, weighted); the best hypothesis per pair wins.
-5. Local optimisation: a weighted 8-point refit on the inliers (``refit_iterations`` times),
-   kept only where it lowers the cost.
+5. Local optimisation: a weighted 8-point refit on the inliers, each residual divided by its
+   Sampson denominator under the current F (iteratively reweighted least squares, so the
+   refit minimises the Sampson error), ``refit_iterations`` times, kept where it lowers the
+   cost.
 6. Fallback checks, reported per pair in ``reason`` (see :class:`FallbackReason`).
 
 Conventions: points are ``(x, y)`` pixel coordinates (any consistent origin; SEM uses the
