@@ -295,3 +295,67 @@ def test_fine_windows_and_expectation():
     mean, std = spatial_expectation(uni)
     assert torch.allclose(mean, torch.zeros(1, 2), atol=1e-6)
     assert float(std) == pytest.approx(2 * math.sqrt((1 + 0.25 + 0 + 0.25 + 1) / 5), rel=1e-4)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("max_entries,block", [(1 << 26, 1 << 21), (1 << 26, 200), (700, 200)])
+def test_fast_band_match_equals_band_match(masked, max_entries, block):
+    """The inference matcher gives band_match's results (incl. underflowing rows/columns)."""
+    from sem_sfm.model.epipolar import band_log_dual_softmax, band_match
+    from sem_sfm.model.sem import fast_band_match
+
+    torch.manual_seed(0)
+    f0, f1 = torch.randn(2, 50, 16) * 3, torch.randn(2, 40, 16) * 3
+    f0[0, 7] *= 40  # one very peaked row: other rows underflow against the block maximum
+    mask = (torch.rand(2, 50, 40) < 0.3) if masked else None
+    if masked:
+        mask[1, 3] = False  # an empty row: filled (global) by both
+    gt = (torch.tensor([0, 1, 1]), torch.tensor([7, 3, 10]), torch.tensor([5, 6, 39]))
+    ref = band_match(f0, f1, mask, 0.1, gt=gt)
+    got = fast_band_match(f0, f1, mask, 0.1, gt=gt, max_entries=max_entries, block_entries=block)
+    dense = band_log_dual_softmax(f0, f1, mask, 0.1)
+    assert torch.allclose(got.row_max, dense.max(2).values, atol=1e-3, rtol=1e-5)
+    for name in ("row_max", "col_max", "lse_row", "lse_col", "gt_log_m"):
+        assert torch.allclose(getattr(got, name), getattr(ref, name), atol=1e-3, rtol=1e-5), name
+    assert torch.equal(got.row_argmax, ref.row_argmax)
+    # mutual nearest neighbours by value agree with band_match's arg-max test
+    mutual_ref = ref.col_argmax.gather(1, ref.row_argmax) == torch.arange(50)[None]
+    assert torch.equal(SEM._mutual(got), mutual_ref) and torch.equal(SEM._mutual(ref), mutual_ref)
+
+
+def test_backbone_folded_batchnorm_equals_train_path():
+    """The eval-mode BatchNorm folding gives the same features as the unfused modules."""
+    from sem_sfm.model.backbone import ResNetFPN_32_8_2
+
+    torch.manual_seed(0)
+    bb = ResNetFPN_32_8_2(8, (8, 16, 16, 16, 16))
+    bb.train()
+    x = torch.rand(2, 1, 64, 96)
+    with torch.no_grad():
+        bb(x)  # non-trivial running statistics
+        bb.eval()
+        fused = bb(x)
+        for m in bb.modules():  # reference: modules in eval mode without folding
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.forward = lambda t, m=m: torch.nn.functional.batch_norm(
+                    t, m.running_mean, m.running_var, m.weight, m.bias, False, 0.0, m.eps)
+                m.training = True  # makes conv_bn take the unfused path
+        ref = bb(x)
+    assert fused[0].shape == (2, 16, 2, 3) and fused[1].shape == (2, 16, 8, 12) and fused[2].shape == (2, 8, 32, 48)
+    for a, b in zip(fused, ref):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_dense_band_equals_epipolar_band():
+    from sem_sfm.model.epipolar import EpipolarBand
+    from sem_sfm.model.sem import _dense_band, _grid
+
+    torch.manual_seed(0)
+    xy0 = _grid(6, 8, 8, "cpu")[None].repeat(2, 1, 1)
+    xy1 = _grid(5, 9, 8, "cpu")[None].repeat(2, 1, 1)
+    F = torch.randn(2, 3, 3)
+    F[1] = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 100.0]])  # line y1 = y0 + 100: misses
+    ok = torch.tensor([True, False])
+    for okk in (ok, torch.ones(2, dtype=torch.bool)):
+        ref = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, okk).dense()
+        assert torch.equal(_dense_band(F, xy0, xy1, 9.0, okk), ref)

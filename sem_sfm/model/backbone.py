@@ -28,6 +28,18 @@ def conv3x3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
     return nn.Conv2d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False)
 
 
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``; in eval mode as one convolution with the BatchNorm folded in (fewer passes)."""
+    if bn.training or not isinstance(bn, nn.BatchNorm2d) or bn.running_var is None:
+        return bn(conv(x))
+    s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)  # (C,)
+    w = conv.weight * s[:, None, None, None]
+    b = bn.bias - bn.running_mean * s
+    if conv.bias is not None:
+        b = b + conv.bias * s
+    return F.conv2d(x, w, b, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 class BasicBlock(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int = 1):
         super().__init__()
@@ -41,10 +53,10 @@ class BasicBlock(nn.Module):
             self.downsample = nn.Sequential(conv1x1(cin, cout, stride), nn.BatchNorm2d(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.relu(self.bn1(self.conv1(x)))
-        y = self.bn2(self.conv2(y))
+        y = self.relu(conv_bn(self.conv1, self.bn1, x))
+        y = conv_bn(self.conv2, self.bn2, y)
         if self.downsample is not None:
-            x = self.downsample(x)
+            x = conv_bn(self.downsample[0], self.downsample[1], x)
         return self.relu(x + y)
 
 
@@ -54,6 +66,10 @@ def _stage(cin: int, cout: int, stride: int) -> nn.Sequential:
 
 def _head(c: int, cout: int) -> nn.Sequential:
     return nn.Sequential(conv3x3(c, c), nn.BatchNorm2d(c), nn.LeakyReLU(), conv3x3(c, cout))
+
+
+def _run_head(head: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    return head[3](head[2](conv_bn(head[0], head[1], x)))
 
 
 def _up2(x: torch.Tensor) -> torch.Tensor:
@@ -92,15 +108,15 @@ class ResNetFPN_32_8_2(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x ``(B, 1, H, W)``, H and W multiples of 32 -> (f32, f8, f2)."""
-        x0 = self.relu(self.bn1(self.conv1(x)))
+        x0 = self.relu(conv_bn(self.conv1, self.bn1, x))
         x1 = self.layer1(x0)
         x2 = self.layer2(x1)
         x3 = self.layer3(x2)
         x4 = self.layer4(x3)
         x5 = self.layer5(x4)
         f32 = self.layer5_outconv(x5)
-        f16 = self.layer4_outconv2(self.layer4_outconv(x4) + _up2(f32))
-        f8 = self.layer3_outconv2(self.layer3_outconv(x3) + _up2(f16))
-        f4 = self.layer2_outconv2(self.layer2_outconv(x2) + _up2(f8))
-        f2 = self.layer1_outconv2(self.layer1_outconv(x1) + _up2(f4))
+        f16 = _run_head(self.layer4_outconv2, self.layer4_outconv(x4) + _up2(f32))
+        f8 = _run_head(self.layer3_outconv2, self.layer3_outconv(x3) + _up2(f16))
+        f4 = _run_head(self.layer2_outconv2, self.layer2_outconv(x2) + _up2(f8))
+        f2 = _run_head(self.layer1_outconv2, self.layer1_outconv(x1) + _up2(f4))
         return f32, f8, f2

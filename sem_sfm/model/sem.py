@@ -38,7 +38,16 @@ from torch import nn
 
 from .backbone import ResNetFPN_32_8_2
 from .config import SEMConfig, get_config
-from .epipolar import EpipolarAttention, EpipolarBand, band_log_dual_softmax, band_match
+from .epipolar import (
+    NEG,
+    BandMatchResult,
+    EpipolarAttention,
+    EpipolarBand,
+    band_log_dual_softmax,
+    band_match,
+    epipolar_lines,
+    fill_empty_rows,
+)
 from .fundamental import estimate_fundamental
 from .structured import StructuredFusion, select_anchors, structured_features
 from .fine import FineRefinement
@@ -47,6 +56,8 @@ from .transformer import EncoderLayer, SelfCrossBlock
 
 #: log-probabilities gathered at ground-truth matches are clamped here (LoFTR clamps M at 1e-6)
 LOG_PROB_FLOOR = math.log(1e-6)
+#: at inference, band masks with at most this many (B * L * S) entries are built densely once
+DENSE_MASK_MAX_ENTRIES = 1 << 30
 #: names of the fallback counters in ``out["fallbacks"]`` (codes of fundamental.FallbackReason)
 FALLBACK_NAMES = ("ok", "too_few_confident", "too_few_inliers", "low_inlier_ratio", "degenerate")
 
@@ -116,6 +127,118 @@ def _inner_cells(hw_in: tuple[int, int], hw_c: tuple[int, int], border: int, dev
     ys, xs = torch.meshgrid(torch.arange(hw_c[0], device=device), torch.arange(hw_c[1], device=device), indexing="ij")
     ok = (ys >= border) & (ys < hv - border) & (xs >= border) & (xs < wv - border)
     return ok.reshape(-1)
+
+
+@torch.no_grad()
+def _dense_band(F: torch.Tensor, xy0: torch.Tensor, xy1: torch.Tensor, half_width: float,
+                ok: torch.Tensor) -> torch.Tensor:
+    """The filled band mask ``(B, L, S)`` bool of ``EpipolarBand.from_fundamental(...).dense()``,
+    built with fewer passes (in-place ops): key j within ``half_width`` of query i's line, empty
+    rows and pairs without F (``ok`` False) all True."""
+    lines = epipolar_lines(torch.nan_to_num(F.to(xy0.dtype)), xy0)  # (B, L, 3)
+    keys = torch.cat([xy1, torch.ones_like(xy1[..., :1])], dim=-1)  # (B, S, 3)
+    m = torch.bmm(lines, keys.transpose(1, 2)).abs_() <= half_width
+    m |= ~m.any(dim=-1, keepdim=True)
+    if not bool(ok.all()):
+        m[~ok] = True
+    return m
+
+
+def _lse(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``logsumexp`` along ``dim`` without denormals: terms more than 80 below the maximum count as
+    ``e^-80`` (relative error at most n * e^-80); much faster on CPUs than ``torch.logsumexp``."""
+    m = x.amax(dim=dim, keepdim=True)
+    return (x - m).clamp_min_(-80.0).exp_().sum(dim).log_().add_(m.squeeze(dim))
+
+
+@torch.no_grad()
+def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask: torch.Tensor | None, temperature: float,
+                    gt=None, max_entries: int = 1 << 27, block_entries: int = 1 << 21) -> BandMatchResult:
+    """Inference version of :func:`sem_sfm.model.epipolar.band_match` (no gradient, same results).
+
+    ``log M = 2 s - lse_row - lse_col`` with ``s = <f0, f1> / (C temperature)``, masked entries
+    :data:`~sem_sfm.model.epipolar.NEG` (``mask`` (B, L, S) bool; empty rows are filled = global).
+
+    Speed on CPUs (where this is the costliest part of SEM): each entry is exponentiated once,
+    against its row maximum ``m_i`` (exact row log-sum-exps); the same exponentials, weighted by
+    ``exp(m_i - G)`` (``G`` the running maximum of the pair), give the column sums in one batched
+    mat-vec. Exponents are clamped at -80 (no slow denormals; relative error <= n e^-80). Columns
+    whose log-sum falls below ``G - 60`` (float32 may have lost their entries) are recomputed
+    exactly. The similarity is kept when it has at most ``max_entries`` entries, else recomputed in
+    the second pass; temporaries are blocks of ``block_entries``.
+
+    ``col_argmax`` is not computed (filled with -1): mutual nearest neighbours are tested with
+    values, ``row_max[i] >= col_max[row_argmax[i]]`` (what :meth:`SEM._mutual` does).
+    """
+    B, L, C = f0.shape
+    S = f1.shape[1]
+    dev, dt = f0.device, f0.dtype
+    scale = 1.0 / (C * temperature)
+    f1t = f1.transpose(1, 2)
+    inv = None
+    if mask is not None:
+        inv = ~fill_empty_rows(mask)
+    cs = max(1, min(L, max_entries // max(1, B * S)))  # rows per similarity block
+    rb = max(1, block_entries // max(1, B * S))  # rows per exponential block
+    stored = cs >= L
+
+    def sim(a: int, e: int) -> torch.Tensor:
+        x = torch.matmul(f0[:, a:e], f1t).mul_(scale)  # (B, e - a, S)
+        if inv is not None:
+            x.masked_fill_(inv[:, a:e], NEG)
+        return x
+
+    lse_row = torch.empty(B, L, device=dev, dtype=dt)
+    col_sum = torch.zeros(B, 1, S, device=dev, dtype=dt)  # sum_i exp(s_ij - G)
+    G = torch.full((B, 1, 1), -float("inf"), device=dev, dtype=dt)
+    kept = None
+    for a in range(0, L, cs):
+        e = min(L, a + cs)
+        x = sim(a, e)
+        if stored:
+            kept = x
+        for r in range(0, e - a, rb):
+            xs = x[:, r:r + rb]
+            m = xs.amax(dim=2, keepdim=True)  # (B, r, 1)
+            ex = (xs - m).clamp_min_(-80.0).exp_()
+            lse_row[:, a + r:a + r + xs.shape[1]] = ex.sum(2).log_().add_(m[..., 0])
+            g_new = torch.maximum(G, m.amax(dim=1, keepdim=True))
+            col_sum.mul_((G - g_new).clamp_min_(-80.0).exp_())
+            w = (m - g_new).clamp_min_(-80.0).exp_().transpose(1, 2)  # (B, 1, r)
+            col_sum.baddbmm_(w, ex)
+            G = g_new
+            del ex
+        del x
+    lse_col = col_sum[:, 0].log_().add_(G[:, 0])  # (B, S)
+    bad = lse_col <= G[:, 0] - 60.0
+    if bool(bad.any()):  # exact log-sum-exp of the columns that may have underflowed
+        exact = torch.full((B, S), -float("inf"), device=dev, dtype=dt)
+        for a in range(0, L, cs):
+            x = kept if kept is not None else sim(a, min(L, a + cs))
+            exact = torch.logaddexp(exact, _lse(x, 1))
+        lse_col = torch.where(bad, exact, lse_col)
+    row_max = torch.empty(B, L, device=dev, dtype=dt)
+    row_arg = torch.empty(B, L, device=dev, dtype=torch.long)
+    col_max = torch.full((B, S), -float("inf"), device=dev, dtype=dt)
+    for a in range(0, L, cs):
+        e = min(L, a + cs)
+        x = kept if kept is not None else sim(a, e)
+        logm = x.mul_(2).sub_(lse_row[:, a:e, None]).sub_(lse_col[:, None, :])
+        if inv is not None:
+            logm.masked_fill_(inv[:, a:e], NEG)
+        row_max[:, a:e], row_arg[:, a:e] = logm.max(2)
+        col_max = torch.maximum(col_max, logm.amax(1))
+        del x, logm
+    kept = None
+    col_arg = torch.full((B, S), -1, device=dev, dtype=torch.long)
+    gt_log_m = None
+    if gt is not None:
+        b, i, j = gt
+        sij = (f0[b, i] * f1[b, j]).sum(-1) * scale
+        gt_log_m = 2 * sij - lse_row[b, i] - lse_col[b, j]
+        if inv is not None:
+            gt_log_m = torch.where(inv[b, i, j], torch.full_like(gt_log_m, NEG), gt_log_m)
+    return BandMatchResult(row_max, row_arg, col_max, col_arg, lse_row, lse_col, gt_log_m)
 
 
 class SEM(nn.Module):
@@ -233,6 +356,9 @@ class SEM(nn.Module):
             gen.manual_seed(0)
 
         # ---- backbone (one pass if both images have the same size) ----
+        _rf = torch.profiler.record_function
+        prof_bb = _rf("sem.backbone")
+        prof_bb.__enter__()
         if x0.shape == x1.shape:
             g, c, f = self.backbone(torch.cat([x0, x1], dim=0))
             (g0, g1), (c0, c1), (f2_0, f2_1) = g.split(B), c.split(B), f.split(B)
@@ -241,6 +367,7 @@ class SEM(nn.Module):
             g1, c1, f2_1 = self.backbone(x1)
         g0, g1 = _to_tokens(self.pos32(g0)), _to_tokens(self.pos32(g1))  # (B, Lg, Cg)
         c0, c1 = _to_tokens(self.pos8(c0)), _to_tokens(self.pos8(c1))  # (B, L, C), (B, S, C)
+        prof_bb.__exit__(None, None, None)
 
         # ---- validity masks of the padded grids and cell locations ----
         v0 = _valid_cells(hw0, hw0_c, 8, dev)[None].expand(B, -1)  # (B, L)
@@ -256,15 +383,17 @@ class SEM(nn.Module):
         xy1 = _grid(*hw1_c, 8, dev)[None].expand(B, -1, -1)  # (B, S, 2)
 
         # ---- multi-level interaction ----
-        g0, g1 = self.init_global(g0, g1, mg0, mg1)
-        c0, c1 = self.init_local(c0, c1, m0, m1)
-        g0, g1, c0, c1 = self._fuse(self.init_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
+        with _rf("sem.multilevel"):
+            g0, g1 = self.init_global(g0, g1, mg0, mg1)
+            c0, c1 = self.init_local(c0, c1, m0, m1)
+            g0, g1, c0, c1 = self._fuse(self.init_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
 
         gt = self._gt_tensor(data.get("gt_matches"), dev)
         gt_idx = tuple(gt.unbind(1)) if gt is not None else None
         want_mats = bool(data.get("return_log_matrices"))
         # M_0: dense dual softmax (padding masked when present); band_match never forms L x S
-        mres = band_match(c0, c1, pad_mask, conf.temperature, gt=gt_idx)
+        with _rf("sem.matching"):
+            mres = self._match(c0, c1, pad_mask, gt_idx)
         log_mats = [band_log_dual_softmax(c0, c1, pad_mask, conf.temperature)] if want_mats else None
         gt_lp = [mres.gt_log_m.clamp_min(LOG_PROB_FLOOR)] if gt is not None else None
 
@@ -284,6 +413,8 @@ class SEM(nn.Module):
         for t in range(T):
             blk = self._block(t)
             # -- confident pairs of M_{t-1}, anchors, structured features, F (no gradient) --
+            prof_geo = _rf("sem.geometry")
+            prof_geo.__enter__()
             with torch.no_grad():
                 p0, p1, pc, pv = self._confident(mres, xy0, xy1, v0, v1)
                 n_conf[t] = pv.sum(1)
@@ -314,27 +445,48 @@ class SEM(nn.Module):
                     # lazy bands (lines + keys); fallback pairs (ok False) see every key
                     band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok)
                     band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok)
-                    band_share[t] = band01.key_share()[ok].mean()
+                    lazy01 = band01
+                    # dense boolean masks when padding must be excluded, or at inference when they are
+                    # small enough: built once, reused by attention and matching (faster on CPU)
+                    dense = pad_mask is not None or (
+                        not self._grad(c0) and B * c0.shape[1] * c1.shape[1] <= DENSE_MASK_MAX_ENTRIES
+                    )
+                    if dense:
+                        band01 = _dense_band(Ft, xy0, xy1, half_width, ok)
+                        band10 = _dense_band(Ft.transpose(1, 2), xy1, xy0, half_width, ok)
+                        if pad_mask is not None:
+                            band01 = fill_empty_rows(band01 & pad_mask)
+                            band10 = fill_empty_rows(band10 & pad_mask.transpose(1, 2))
+                        n_keys = (v0.sum(1) * v1.sum(1)).float()  # (B,) real (query, key) pairs
+                        inside = (band01 & v0[:, :, None]).sum((1, 2)).float() if pad_mask is not None \
+                            else band01.sum((1, 2)).float()
+                        band_share[t] = (inside / n_keys)[ok].mean()
+                    else:
+                        band_share[t] = lazy01.key_share()[ok].mean()
                     if gt is not None:
                         gb, gi, gj = gt_idx
                         sel = ok[gb]
                         if bool(sel.any()):
-                            band_recall[t] = band01.contains(gi[sel], gj[sel], gb[sel]).float().mean()
-                    if pad_mask is not None:  # padding present: dense masks that also exclude it
-                        band01 = band01.dense() & pad_mask
-                        band10 = band10.dense() & pad_mask.transpose(1, 2)
+                            if dense:
+                                hit = band01[gb[sel], gi[sel], gj[sel]]
+                            else:
+                                hit = lazy01.contains(gi[sel], gj[sel], gb[sel])
+                            band_recall[t] = hit.float().mean()
 
+            prof_geo.__exit__(None, None, None)
             # -- structured feature fusion, global layers at 1/32 --
-            c0 = blk.structured(c0, r0)
-            c1 = blk.structured(c1, r1)
-            g0, g1 = blk.global_layer(g0, g1, mg0, mg1)
-            # -- epipolar attention at 1/8 (fallback pairs: global) --
-            c0, c1 = self._cross(blk, c0, c1, band01, band10, ok, m0, m1, pad_mask)
-            if blk.scale_fusion is not None:
-                g0, g1, c0, c1 = self._fuse(blk.scale_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
+            with _rf("sem.attention"):
+                c0 = blk.structured(c0, r0)
+                c1 = blk.structured(c1, r1)
+                g0, g1 = blk.global_layer(g0, g1, mg0, mg1)
+                # -- epipolar attention at 1/8 (fallback pairs: global) --
+                c0, c1 = self._cross(blk, c0, c1, band01, band10, ok, m0, m1, pad_mask)
+                if blk.scale_fusion is not None:
+                    g0, g1, c0, c1 = self._fuse(blk.scale_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
             # -- epipolar matching: dual softmax inside the band (global for fallback pairs) --
             match_mask = band01 if band01 is not None else pad_mask
-            mres = band_match(c0, c1, match_mask, conf.temperature, gt=gt_idx)
+            with _rf("sem.matching"):
+                mres = self._match(c0, c1, match_mask, gt_idx)
             if want_mats:
                 log_mats.append(band_log_dual_softmax(c0, c1, match_mask, conf.temperature))
             if gt_lp is not None:
@@ -357,7 +509,8 @@ class SEM(nn.Module):
             fine_b = torch.cat([b_ids, gt_f[:, 0]])
             fine_i = torch.cat([i_ids, gt_f[:, 1]])
             fine_j = torch.cat([j_ids, gt_f[:, 2]])
-        offsets, std = self.fine(f2_0, f2_1, c0, c1, fine_b, fine_i, fine_j)
+        with _rf("sem.fine"):
+            offsets, std = self.fine(f2_0, f2_1, c0, c1, fine_b, fine_i, fine_j)
 
         w0c, w1c = hw0_c[1], hw1_c[1]
         kp0 = torch.stack([i_ids % w0c, i_ids // w0c], dim=-1).float() * 8.0
@@ -432,6 +585,25 @@ class SEM(nn.Module):
             n1 = torch.where(ok[:, None, None], n1, lin(c1, n0, m1, m0))
         return n0, n1
 
+    @staticmethod
+    def _grad(x: torch.Tensor) -> bool:
+        return torch.is_grad_enabled() and x.requires_grad
+
+    def _match(self, c0, c1, mask, gt_idx):
+        """Banded dual-softmax matching: ``epipolar.band_match`` under autograd (lean, checkpointed),
+        :func:`fast_band_match` (same results, one exp per entry) at inference."""
+        if self._grad(c0) or self._grad(c1):
+            return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
+        if isinstance(mask, EpipolarBand):
+            return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
+        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
+
+    @staticmethod
+    def _mutual(mres) -> torch.Tensor:
+        """(B, L) bool: query i's best key j = row_argmax[i] has i as its best query (by value:
+        ``row_max[i] == col_max[j]``, the same entry of log M; LoFTR's ``conf == max`` test)."""
+        return mres.row_max >= torch.gather(mres.col_max, 1, mres.row_argmax)
+
     def _confident(self, mres, xy0, xy1, v0, v1):
         """Mutual-NN matches of ``M`` with conf > sigma_h, the most confident ``max_fundamental_points``.
 
@@ -440,8 +612,7 @@ class SEM(nn.Module):
         conf = self.conf
         row_max, row_arg = mres.row_max, mres.row_argmax  # (B, L)
         L = row_max.shape[1]
-        mutual = torch.gather(mres.col_argmax, 1, row_arg) == torch.arange(L, device=row_max.device)[None]
-        good = mutual & (row_max > math.log(conf.sigma_h)) & v0 & torch.gather(v1, 1, row_arg)
+        good = self._mutual(mres) & (row_max > math.log(conf.sigma_h)) & v0 & torch.gather(v1, 1, row_arg)
         score = torch.where(good, row_max, torch.full_like(row_max, -float("inf")))
         top, idx = score.topk(min(L, conf.max_fundamental_points), dim=1)  # (B, N)
         valid = torch.isfinite(top)
@@ -460,9 +631,7 @@ class SEM(nn.Module):
         in0 = _inner_cells(hw0, hw0_c, conf.border_rm, dev)  # (L,)
         in1 = _inner_cells(hw1, hw1_c, conf.border_rm, dev)  # (S,)
         row_max, row_arg = mres.row_max, mres.row_argmax
-        L = row_max.shape[1]
-        mutual = torch.gather(mres.col_argmax, 1, row_arg) == torch.arange(L, device=dev)[None]
-        good = mutual & (row_max > math.log(conf.coarse_threshold)) & in0[None] & in1[row_arg]
+        good = self._mutual(mres) & (row_max > math.log(conf.coarse_threshold)) & in0[None] & in1[row_arg]
         b_ids, i_ids = torch.nonzero(good, as_tuple=True)
         j_ids = row_arg[b_ids, i_ids]
         return b_ids, i_ids, j_ids, row_max[b_ids, i_ids].exp()
