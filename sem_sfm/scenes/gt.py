@@ -14,7 +14,6 @@ COLMAP's pixel origin is the pixel corner, so the written principal points are t
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np

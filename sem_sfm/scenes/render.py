@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Cylinder, Planar, Scene, Sphere, raycast
+from .geometry import Scene, raycast
 from .textures import TextureBank
 
 
@@ -174,5 +174,5 @@ def render_depth(scene: Scene, K: np.ndarray, cam_from_world: np.ndarray, size: 
 
 __all__ = [
     "CameraEffects", "EffectsConfig", "RenderConfig", "render", "render_depth", "sample_effects",
-    "apply_effects", "shade_pixels", "Planar", "Sphere", "Cylinder",
+    "apply_effects", "shade_pixels",
 ]
