@@ -1,11 +1,12 @@
 """Regenerate the rendered sample scenes (bit for bit from their seeds).
 
-    python pipelines/make_sample_scenes.py                       # all scenes into sample_scenes/
+    python pipelines/make_sample_scenes.py --overwrite           # all scenes into sample_scenes/
     python pipelines/make_sample_scenes.py --scenes demo --output_path /tmp/scenes
     python pipelines/make_sample_scenes.py --check               # regenerate into a temp dir, compare hashes
 
 Each scene folder gets ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and ``gt/scene.json``; the
-hand-written ``README.md`` beside them is left alone. ``--check`` exits non-zero if any file differs.
+hand-written ``README.md`` beside them is left alone; an existing scene is replaced only with
+``--overwrite``. ``--check`` exits non-zero if any file differs.
 """
 
 from __future__ import annotations
@@ -51,9 +52,15 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     ap.add_argument("--output_path", default=str(REPO / "sample_scenes"), help="folder holding one folder per scene")
     ap.add_argument("--check", action="store_true", help="regenerate into a temporary folder and compare with output_path")
+    ap.add_argument("--overwrite", action="store_true", help="replace scenes that already exist in output_path")
     args = ap.parse_args(argv)
     out = Path(args.output_path)
     if not args.check:
+        existing = [n for n in args.scenes if any((out / n / sub).exists() for sub in GENERATED)]
+        if existing and not args.overwrite:
+            print(f"error: {', '.join(str(out / n) for n in existing)} already holds a scene: pass --overwrite "
+                  "to replace it", file=sys.stderr)
+            return 2
         for name in args.scenes:
             path = regenerate(name, out / name)
             size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
