@@ -213,8 +213,14 @@ def reconstruct(
     reference_path: str | Path | None = None,
     with_sift: bool = False,
     overwrite: bool = False,
+    raw_matches_path: str | Path | None = None,
 ) -> dict:
     """Run pairs -> match -> tracks -> database -> verify -> map -> evaluate (-> SIFT) into ``output_path``.
+
+    ``raw_matches_path``: dense matches already computed, in ``matches_raw.h5`` layout (an
+    earlier ``sem-sfm match``, or any other dense matcher written with
+    :func:`sem_sfm.h5io.write_raw_matches`); SEM is then not run and the pairs of that file that
+    are in the pairs list are merged.
 
     Returns the summary dict also written to ``output_path/reconstruct.json``: ``stages``
     (key, seconds), ``metrics`` (``{"SEM": evaluate_model dict, "SIFT": ...}``), ``model_path``
@@ -238,11 +244,11 @@ def reconstruct(
     with output_lock(output_path, "sem-sfm reconstruct"):  # one run per output folder (sem_sfm.safety)
         _check_output(output_path, overwrite)
         return _reconstruct(image_path, output_path, names, scan_images(image_path).summary(), conf,
-                            reference_path, with_sift)
+                            reference_path, with_sift, raw_matches_path)
 
 
 def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_scan: dict,
-                 conf: ReconstructConfig, reference_path, with_sift: bool) -> dict:
+                 conf: ReconstructConfig, reference_path, with_sift: bool, raw_matches_path=None) -> dict:
     from . import database as D
     from . import mapping as M
     from .evaluate import evaluate_model
@@ -271,17 +277,28 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
                               lambda r: f"{r[1]} {r[0]} pairs of {len(names)} images", watch=(pairs_path,))
     # ---- match (resumable; run_match decides what is left to do) ------------------------------
     raw_path = output_path / "matches_raw.h5"
+    if raw_matches_path is None:
 
-    def do_match(reuse):
-        run_match(image_path, pairs_path, raw_path, conf.match)
-        info_path = raw_path.with_suffix(".json")
-        return json.loads(info_path.read_text()) if info_path.is_file() else {}
+        def do_match(reuse):
+            run_match(image_path, pairs_path, raw_path, conf.match)
+            info_path = raw_path.with_suffix(".json")
+            return json.loads(info_path.read_text()) if info_path.is_file() else {}
 
-    match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key})
-    minfo = st.run("match", match_key, do_match,
-                   lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
-                             f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)", watch=(raw_path,))
-    del minfo
+        match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key})
+        st.run("match", match_key, do_match,
+               lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
+                         f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)", watch=(raw_path,))
+    else:
+        from .tracks import _source_signature
+        from . import h5io
+
+        raw_path = Path(raw_matches_path)
+        if not raw_path.is_file():
+            raise SemSfmError(f"reconstruct: raw matches file {raw_path} does not exist")
+        sig = _source_signature(raw_path, h5io.list_raw_pairs(raw_path))
+        match_key = config_hash({"external": sig, "pairs": pairs_key})
+        st.run("match", match_key, lambda reuse: len(sig["pairs"]),
+               lambda r: f"given: {raw_path} ({r} pairs), SEM not run")
     # ---- tracks -------------------------------------------------------------------------------
     tracks_dir = output_path / "tracks"
 
@@ -458,6 +475,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
     p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
+    p.add_argument("--raw_matches", type=Path, help="use these dense matches (matches_raw.h5 layout) instead of "
+                   "running SEM")
     p.add_argument("--with-sift", dest="with_sift", action="store_true",
                    help="also run COLMAP's SIFT pipeline on the same pairs and print the comparison")
     p.add_argument("--overwrite", action="store_true", help="recompute everything in OUTPUT_PATH")
@@ -501,7 +520,7 @@ def _cli(args) -> int:
     conf = conf_from_args(args)
     try:
         info = reconstruct(args.image_path, args.output_path, conf, args.reference_model,
-                           with_sift=args.with_sift, overwrite=args.overwrite)
+                           with_sift=args.with_sift, overwrite=args.overwrite, raw_matches_path=args.raw_matches)
     except NothingReconstructed:
         summary = Path(args.output_path) / SUMMARY
         if summary.is_file():

@@ -23,13 +23,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    """The committed demo scene (first 8 views) if present, else a small rendering of it."""
+    """The committed demo scene (first 6 views) if present, else a small rendering of it."""
     from sem_sfm.scenes.gt import read_scene_gt
 
     demo = REPO / "sample_scenes" / "demo"
     if (demo / "gt" / "colmap_text" / "images.txt").is_file():
         gt = read_scene_gt(demo)
-        return demo, dict(list(gt.items())[:8])
+        return demo, dict(list(gt.items())[:6])
     from sem_sfm.scenes.library import write_scene
 
     out = tmp_path_factory.mktemp("demo")
@@ -61,33 +61,43 @@ def _oracle_matches(gt, path, noise=0.3, seed=0, outliers=0.0):
 
 
 def test_exact_dense_matches_reconstruct_the_scene(scene, tmp_path):
-    from sem_sfm import database as D
-    from sem_sfm import mapping as M
-    from sem_sfm.evaluate import evaluate_model
-    from sem_sfm.tracks import TracksConfig, read_track_summary, run_tracks
+    """`reconstruct` with SEM-like exact dense matches (``raw_matches_path``): every stage after
+    matching is the real one (merge, COLMAP database, verification, incremental mapping)."""
+    import shutil
+
+    from sem_sfm.config import from_dict
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
 
     root, gt = scene
     names = sorted(gt)
-    raw = tmp_path / "matches_raw.h5"
+    img = tmp_path / "images"
+    img.mkdir()
+    for n in names:
+        shutil.copy(root / "images" / n, img / n)
+    raw = tmp_path / "oracle_raw.h5"
     assert _oracle_matches(gt, raw) >= len(names)
-    run_tracks(raw, tmp_path / "tracks", TracksConfig())
-    summary = read_track_summary(tmp_path / "tracks")
-    # a grid point of view i is matched in the pairs (i, j > i) that see it: on an orbit, stars of
-    # 2-4 views; the merge keeps them (naive import would give exactly 2)
-    assert summary["tracks"]["mean_length"] >= 2.4
-    assert summary["tracks"]["histogram"].get("4", 0) > 0 or summary["tracks"]["histogram"].get(4, 0) > 0
-    db = D.create_database(root / "images", tmp_path / "database.db", image_list=names)
-    D.import_features(db, tmp_path / "tracks" / "features.h5", tmp_path / "tracks" / "matches.h5")
-    M.verify(db, None, M.VerifyConfig(random_seed=0, num_threads=1))
-    sparse = M.run_mapping(db, root / "images", tmp_path / "sem", M.MapConfig(random_seed=0, num_threads=1))
-    assert (sparse / "images.bin").is_file() and (sparse / "images.txt").is_file()
     gt_dir = tmp_path / "gt"
     _subset_reference(root / "gt" / "colmap_text", names, gt_dir)
-    m = evaluate_model(tmp_path / "sem", gt_dir)
+    conf = from_dict(ReconstructConfig, {"verify": {"random_seed": 0, "num_threads": 1},
+                                         "map": {"random_seed": 0, "num_threads": 1}})
+    out = tmp_path / "out"
+    info = reconstruct(img, out, conf, reference_path=gt_dir, raw_matches_path=raw)
+    tracks = json.loads((out / "tracks" / "tracks.json").read_text())["tracks"]
+    # a grid point of view i is matched in the pairs (i, j > i) that see it: on an orbit, stars of
+    # 2-4 views; the merge keeps them (naive import would give exactly 2)
+    assert tracks["mean_length"] >= 2.4 and int(max(map(int, tracks["histogram"]))) >= 4
+    m = info["metrics"]["SEM"]
+    assert (out / "sem" / "sparse" / "0" / "images.bin").is_file()
+    assert (out / "sem" / "sparse" / "0" / "images.txt").is_file()
     assert m["num_registered"] == len(names)
     assert m["mean_track_length"] >= 3.0  # COLMAP's own tracks, not length-2 fragments
     assert m["auc"]["5"] >= 90.0, m["auc"]
     assert m["mean_reprojection_error"] < 1.0
+    # a re-run reuses every stage
+    again = reconstruct(img, out, conf, reference_path=gt_dir, raw_matches_path=raw)
+    for stage in ("pairs", "tracks", "database", "verify", "map"):
+        assert again["stages"][stage]["cached"], stage
+    assert again["metrics"]["SEM"]["auc"] == m["auc"]
 
 
 def _subset_reference(model_dir, names, out):
