@@ -373,3 +373,35 @@ def test_camera_paths_look_where_they_should():
     wide = random_wide_baseline(rng, (-5, -5, 1), (5, 5, 2), (0, 0, 1), 6)
     c = np.array([camera_center(T) for T in wide])
     assert (c >= [-5, -5, 1]).all() and (c <= [5, 5, 2]).all() and np.ptp(c[:, 0]) > 2
+
+
+def test_camera_effects_change_pixels_not_geometry(bank):
+    sc = _wall_scene(kind="plain", ambient=1.0)
+    K = intrinsics((160, 120), 60.0)
+    T = look_at((0, -1, 1.5), (0, 3, 1.5))
+    plain, d0 = render(sc, bank, K, T, (160, 120), CameraEffects.none())
+    dark, d1 = render(sc, bank, K, T, (160, 120), CameraEffects(exposure=0.5, vignetting=0.5))
+    noisy, d2 = render(sc, bank, K, T, (160, 120), CameraEffects(noise_sigma=0.05, noise_seed=3, blur_sigma=1.0))
+    assert np.array_equal(d0, d1) and np.array_equal(d0, d2)
+    p, d = plain.astype(float), dark.astype(float)
+    assert abs(d[55:65, 75:85].mean() / p[55:65, 75:85].mean() - 0.5) < 0.03  # exposure at the centre
+    assert d[:5, :5].mean() / p[:5, :5].mean() < 0.3  # vignetting darkens the corners further
+    assert 5 < np.abs(noisy.astype(float) - p).mean() < 20  # about 0.05 * 255 * 0.8 of noise
+
+
+def test_bad_inputs_raise_user_errors(tmp_path):
+    from sem_sfm.errors import SemSfmError
+    from sem_sfm.scenes.library import write_scene
+
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "keep.txt").write_text("user data")
+    with pytest.raises(SemSfmError, match="overwrite"):
+        write_scene("demo", tmp_path / "busy")
+    assert (tmp_path / "busy" / "keep.txt").read_text() == "user data"
+    with pytest.raises(SemSfmError, match="unknown scene"):
+        write_scene("nope", tmp_path / "x")
+    with pytest.raises(SemSfmError, match="images.txt"):
+        read_scene_gt(tmp_path / "busy")
+    with pytest.raises(SemSfmError, match="16-bit"):
+        (tmp_path / "d.png").write_bytes(b"")
+        read_depth_png(tmp_path / "d.png")
