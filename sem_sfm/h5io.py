@@ -46,6 +46,26 @@ from .errors import SemSfmError
 PARTIAL = "__partial__"  # staging group for in-progress writes; never a valid image name
 
 
+def _reader(fn):
+    """Readers turn any failure caused by the file's content (a corrupt or foreign file: HDF5
+    errors, odd shapes or dtypes) into :class:`SemSfmError` naming the file."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(path, *args, **kwargs):
+        try:
+            return fn(path, *args, **kwargs)
+        except SemSfmError:
+            raise
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError) as e:
+            name = path.filename if isinstance(path, h5py.File) else path
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise SemSfmError(f"h5 file {name} is corrupt or not in the expected layout ({msg}); "
+                              "delete it to recompute") from None
+
+    return wrapper
+
+
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     """hloc's key of a pair: ``name0`` and ``name1`` with ``/`` replaced by ``-``, joined by ``separator``."""
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
@@ -126,6 +146,7 @@ def _set_file_attrs(f: h5py.File, attrs: Mapping[str, Any] | None) -> None:
         f.attrs[k] = v
 
 
+@_reader
 def read_attrs(path) -> dict[str, Any]:
     """File-level attributes; JSON strings (such as ``config``) are decoded."""
     with _use(path, "r") as f:
@@ -237,6 +258,7 @@ def write_features(
         _write_group(f, name, data, {"name": name})
 
 
+@_reader
 def has_features(path, name: str) -> bool:
     """Whether ``features.h5`` holds complete keypoints of ``name`` (False if the file is missing)."""
     if not isinstance(path, h5py.File) and not Path(path).is_file():
@@ -246,6 +268,7 @@ def has_features(path, name: str) -> bool:
         return isinstance(g, h5py.Group) and isinstance(g.get("keypoints"), h5py.Dataset)
 
 
+@_reader
 def read_features(path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """``(keypoints (N, 2) float32, scores (N,) float32)`` of image ``name``.
 
@@ -265,6 +288,7 @@ def read_features(path, name: str) -> tuple[np.ndarray, np.ndarray]:
         return kp, sc
 
 
+@_reader
 def list_features(path) -> list[str]:
     """Sorted image names that have keypoints in ``features.h5`` (the ``name`` attribute, else the key)."""
     with _use(path, "r") as f:
@@ -347,6 +371,7 @@ def write_matches(
         )
 
 
+@_reader
 def has_matches(path, name0: str, name1: str) -> bool:
     """Whether the pair (either order) is in ``matches.h5`` (False if the file is missing)."""
     if not isinstance(path, h5py.File) and not Path(path).is_file():
@@ -362,6 +387,7 @@ def _read_pair_group(f: h5py.File, name0: str, name1: str) -> tuple[h5py.Group, 
     return f[found[0]], found[1]
 
 
+@_reader
 def read_matches(
     path, name0: str, name1: str, num_keypoints0: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -393,6 +419,7 @@ def read_matches(
     return out_m, out_s
 
 
+@_reader
 def read_match_indices(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """``(matches (M, 2) int64 [index in name0, index in name1], scores (M,) float32)``, either stored order."""
     with _use(path, "r") as f:
@@ -438,6 +465,7 @@ def _resolve_key(key: str, by_flat: dict[str, str] | None) -> tuple[str, str] | 
     return cands[0] if len(cands) == 1 else None
 
 
+@_reader
 def list_matches_pairs(path, image_names=None) -> list[tuple[str, str]]:
     """Pairs ``(name0, name1)`` in ``matches.h5``, in stored orientation, sorted by key.
 
@@ -493,11 +521,13 @@ def write_raw_matches(
         )
 
 
+@_reader
 def has_raw_matches(path, name0: str, name1: str) -> bool:
     """Whether the pair (either order) is complete in ``matches_raw.h5`` (False if the file is missing)."""
     return has_matches(path, name0, name1)
 
 
+@_reader
 def read_raw_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(kp0 (K, 2), kp1 (K, 2), scores (K,))`` float32 with ``kp0`` in ``name0``, whichever order was stored."""
     with _use(path, "r") as f:
@@ -511,6 +541,7 @@ def read_raw_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarr
     return (k1, k0, sc) if rev else (k0, k1, sc)
 
 
+@_reader
 def list_raw_pairs(path, image_names=None) -> list[tuple[str, str]]:
     """Pairs ``(name0, name1)`` in ``matches_raw.h5`` in stored orientation, sorted by key."""
     by_flat = None if image_names is None else {n.replace("/", "-"): n for n in image_names}

@@ -75,7 +75,7 @@ def pid_alive(pid: int) -> bool:
         return False
     except PermissionError:  # exists, owned by someone else
         return True
-    except OSError:
+    except (OSError, OverflowError):
         return False
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
@@ -109,7 +109,7 @@ def read_lock(path: str | os.PathLike) -> dict | None:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         return None
-    except OSError:
+    except (OSError, UnicodeDecodeError):
         return {}
     try:
         d = json.loads(text)
