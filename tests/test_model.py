@@ -359,3 +359,23 @@ def test_dense_band_equals_epipolar_band():
     for okk in (ok, torch.ones(2, dtype=torch.bool)):
         ref = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, okk).dense()
         assert torch.equal(_dense_band(F, xy0, xy1, 9.0, okk), ref)
+
+
+def test_match_pair_cli(tmp_path, caplog):
+    """``sem-sfm match-pair`` writes a PNG (random weights: warns), refuses to overwrite."""
+    import cv2
+
+    from sem_sfm.cli import main
+
+    img = (_texture(120, 160, 41)[0, 0].numpy() * 255).astype(np.uint8)
+    p0, p1 = tmp_path / "a.png", tmp_path / "b.png"
+    cv2.imwrite(str(p0), img)
+    cv2.imwrite(str(p1), np.roll(img, 8, axis=1))
+    out = tmp_path / "m.png"
+    rc = main(["match-pair", str(p0), str(p1), "--output_path", str(out), "--show-bands", "--device", "cpu"])
+    assert rc == 0
+    assert "RANDOMLY INITIALISED" in caplog.text
+    pic = cv2.imread(str(out))
+    assert pic is not None and pic.shape[1] == 320 and pic.shape[0] >= 120
+    assert main(["match-pair", str(p0), str(p1), "--output_path", str(out)]) == 2  # exists: refused
+    assert main(["match-pair", str(p0), str(tmp_path / "missing.png"), "--output_path", str(tmp_path / "x.png")]) == 2
