@@ -55,6 +55,17 @@ def make_images(dst: Path, n: int = 6) -> Path:
     return dst
 
 
+CODE: Path | None = None  # frozen copy of the package the commands run (see --no-freeze)
+
+
+def freeze_code(work: Path) -> Path:
+    """Copy the package once, so that edits to the working tree during the test cannot change
+    the results between the baseline and the re-runs."""
+    dst = work / "code"
+    shutil.copytree(REPO / "sem_sfm", dst / "sem_sfm", ignore=shutil.ignore_patterns("__pycache__"))
+    return dst
+
+
 def command(kind: str, image_path: Path, out: Path, extra: list[str]) -> list[str]:
     exe = [sys.executable, "-m", "sem_sfm"]
     if kind == "reconstruct":
@@ -105,7 +116,10 @@ def stage_at_kill(out: Path) -> str:
 def run(cmd: list[str], log: Path, kill_after: float | None = None) -> tuple[int, float]:
     t0 = time.perf_counter()
     with open(log, "ab") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
+        env = dict(os.environ)
+        if CODE is not None:
+            env["PYTHONPATH"] = str(CODE) + os.pathsep + env.get("PYTHONPATH", "")
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=CODE or REPO, env=env)
         if kill_after is None:
             rc = proc.wait()
         else:
@@ -125,14 +139,19 @@ def main(argv=None) -> int:
     ap.add_argument("--image_path", type=Path, default=None)
     ap.add_argument("--work", type=Path, default=Path("/tmp/sem_sfm_kill_test"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-freeze", dest="freeze", action="store_false",
+                    help="run the working tree's package instead of a copy taken at the start")
     ap.add_argument("extra", nargs="*", help="arguments passed to the command (after --)")
     args = ap.parse_args(argv)
+    global CODE
     extra = args.extra or (["--with-sift", "--num_threads", "1"] if args.command == "reconstruct"
                            else ["--num_threads", "1"])
     if args.work.exists():
         shutil.rmtree(args.work)
     args.work.mkdir(parents=True)
     images = args.image_path or make_images(args.work / "images")
+    if args.freeze:
+        CODE = freeze_code(args.work)
     rng = random.Random(args.seed)
 
     base = args.work / "baseline"
