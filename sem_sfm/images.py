@@ -245,7 +245,18 @@ def _probe(path: Path) -> tuple[str | None, tuple[int, int] | None, int]:
     return res
 
 
+_DIGEST_CACHE: dict[tuple, str] = {}
+
+
 def _digest(path: Path) -> str:
+    st = path.stat()
+    key = (os.path.realpath(path), st.st_size, st.st_mtime_ns)
+    if key not in _DIGEST_CACHE:
+        _DIGEST_CACHE[key] = _digest_bytes(path)
+    return _DIGEST_CACHE[key]
+
+
+def _digest_bytes(path: Path) -> str:
     h = hashlib.sha1()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
