@@ -7,7 +7,7 @@
    images of every model it writes (SEM ``sem/sparse/0``, SIFT ``sift/sparse/0`` or
    ``sparse/0``), and for ``reconstruct`` the pairs file and every pair's dense matches.
 2. Each of ``--runs`` runs starts the same command into ``WORK/run_<i>``, kills it with
-   ``kill -9`` at a moment drawn uniformly in (2 %, 98 %) of the baseline's wall time, then
+   ``kill -9`` at a moment drawn uniformly in (2 %, 90 %) of the baseline's wall time, then
    re-runs it to the end (no ``--overwrite``) and compares with the baseline: same exit code,
    same registered images, and for ``reconstruct`` the same pairs and dense matches (bit for
    bit). It also reports which stage was running when the kill came (``reconstruct.json``).
@@ -163,13 +163,14 @@ def main(argv=None) -> int:
     print(f"baseline: exit {rc0} in {t_base:.1f} s; registered: "
           + ", ".join(f"{k} {len(v) if v is not None else 'none'}" for k, v in ref.items()))
     print(f"{'run':>3}  {'kill at':>8}  {'stage':<10} {'re-run':>6}  {'same images':<11} {'same matches':<12} {'resume s':>8}")
-    n_same = 0
+    n_same = n_killed = 0
     for i in range(args.runs):
         out = args.work / f"run_{i}"
         log = args.work / f"run_{i}.log"
-        t_kill = rng.uniform(0.02, 0.98) * t_base
+        t_kill = rng.uniform(0.02, 0.9) * t_base
         rc_k, _ = run(command(args.command, images, out, extra), log, kill_after=t_kill)
         stage = stage_at_kill(out) if rc_k == -9 else f"done({rc_k})"
+        n_killed += rc_k == -9
         rc1, t1 = run(command(args.command, images, out, extra), log)
         same_images = rc1 == rc0 and registered(out) == ref
         if args.command == "reconstruct":
@@ -183,7 +184,7 @@ def main(argv=None) -> int:
         if not ok:
             print(f"     differs: exit {rc1} vs {rc0}; registered {registered(out)} vs {ref}; log {log}")
     print(f"{n_same}/{args.runs} runs finished with the same registered images as an uninterrupted run"
-          f" ({args.command}, kill -9 at random moments)")
+          f" ({args.command}, kill -9 at random moments; {n_killed} of the {args.runs} were killed before they ended)")
     return 0 if n_same == args.runs else 1
 
 
