@@ -46,7 +46,7 @@ SUMMARY = "reconstruct.json"
 # What this command writes in OUTPUT_PATH (and removes with --overwrite); nothing else is touched.
 OWNED = (
     "pairs.txt", "pairs.txt.config.json", "global_descriptors.h5", "matches_raw.h5", "matches_raw.json",
-    "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db-journal",
+    "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db.import.json", "database.db-journal",
     "database.db-wal", "database.db-shm", "sem", "sift", "comparison.txt", SUMMARY,
 )
 
@@ -161,7 +161,8 @@ def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: 
         from .retrieval import RetrievalConfig, pairs_retrieval
 
         rconf = RetrievalConfig(num_neighbours=pc.num_neighbours, device=conf.match.device,
-                                checkpoint=conf.match.checkpoint, preset=conf.match.preset)
+                                checkpoint=conf.match.checkpoint, preset=conf.match.preset,
+                                num_threads=conf.match.num_threads)
         pairs = pairs_retrieval(image_path, names, rconf, cache_path=output_path / "global_descriptors.h5")
     else:
         if not pc.pairs_path:

@@ -44,6 +44,7 @@ class RetrievalConfig:
     device: str = "auto"  # auto | cpu | cuda
     checkpoint: str = ""  # SEM checkpoint; "" = the shipped weights (else random, with a warning)
     preset: str = "cpu"  # SEM preset used when no checkpoint exists
+    num_threads: int = 0  # CPU threads for torch (0 = torch's default)
 
 
 PRESETS = Presets(RetrievalConfig, {"default": {}, "wide": {"num_neighbours": 20}})
@@ -64,6 +65,7 @@ def _record(conf: RetrievalConfig) -> dict:
 
     d = to_dict(conf)
     d.pop("device")
+    d.pop("num_threads")
     ident = model_identity(MatchConfig(checkpoint=conf.checkpoint, preset=conf.preset))
     return {"format": "sem_sfm.retrieval/1", "retrieval": d, "model": ident}
 
@@ -111,6 +113,8 @@ def compute_descriptors(
     todo = [n for n in names if n not in cached]
     if todo:
         device = resolve_device(conf.device)
+        if conf.num_threads > 0:
+            torch.set_num_threads(conf.num_threads)
         model = load_model(MatchConfig(checkpoint=conf.checkpoint, preset=conf.preset), device)
         backbone = model.backbone
         deep = {}
