@@ -242,9 +242,9 @@ def test_config_strict_and_presets():
         get_config("gpu")
     with pytest.raises(ConfigError):
         get_config("cpu", {"nhead": 5})
-    shared = SEM(get_config("cpu", {"share_iteration_weights": True}))
+    shared = SEM(get_config("cpu", {"share_iteration_weights": True, "num_iterations": 3}))
     assert len(shared.iterations) == 1
-    n_sep = sum(p.numel() for p in SEM.from_preset("cpu").parameters())
+    n_sep = sum(p.numel() for p in SEM.from_preset("cpu", {"num_iterations": 3}).parameters())
     assert sum(p.numel() for p in shared.parameters()) < n_sep
 
 

@@ -89,11 +89,13 @@ SEM_PRESETS = Presets(
     SEMConfig,
     {
         "paper": {},
+        # cpu: narrower backbone (its 1/2-resolution stages dominate on CPUs), 96-d coarse tokens and
+        # one epipolar iteration (M_0 global, M_1 in the band): each matching pass costs O(L*S)
         "cpu": {
-            "initial_dim": 32,
-            "block_dims": [32, 64, 96, 128, 128],
+            "initial_dim": 24,
+            "block_dims": [24, 48, 96, 128, 128],
             "nhead": 4,
-            "num_iterations": 2,
+            "num_iterations": 1,
             "num_anchors": 32,
             "fundamental_hypotheses": 128,
             "max_fundamental_points": 1024,

@@ -1,0 +1,306 @@
+#!/usr/bin/env python
+"""Benchmark SEM: seconds per pair and peak memory, against LoFTR's architecture as the yardstick.
+
+What it measures (each configuration in a fresh subprocess, so peak memory is its own):
+* SEM ``cpu`` and ``paper`` presets at 640x480 and 832x832, two paths:
+  - ``fallback``: no usable fundamental matrix (what random weights do: too few confident
+    matches), so every iteration runs global (linear) attention and dense matching;
+  - ``band``: a fundamental matrix from a synthetic relative pose passed as ``data["F"]``, so every
+    iteration runs epipolar attention and banded matching (what a trained model runs); its
+    ``band_share`` (keys per query inside the band) is printed.
+* kornia's ``LoFTR`` with random weights (``pretrained=None``): same inputs, same process setup.
+* The epipolar stage of ``paper`` at 832x832 alone (one iteration's attention both ways + matching on
+  random 256-d tokens): SEM's inference path (dense band masks, fast banded matcher), SEM's training
+  path (lazy bands, chunked ``band_match``) and dense matching (global softmax attention with its
+  probability matrix, LoFTR's dense dual-softmax confidence matrix), each with its peak memory.
+
+Timing: median of ``--repeats`` forward passes after ``--warmup`` passes, ``torch.inference_mode``.
+Memory: CPU = peak resident set size of the subprocess minus its size before the first forward
+(``ru_maxrss``); CUDA = ``torch.cuda.max_memory_allocated``. Random weights throughout (timing
+does not depend on training, except through which path runs: hence the two paths).
+
+Usage::
+
+    python pipelines/bench_model.py                      # everything on CPU, 2 threads
+    python pipelines/bench_model.py --device cuda        # on a GPU (when one is available)
+    python pipelines/bench_model.py --sizes 640x480 --presets cpu --paths band
+
+LoFTR needs ``pip install kornia`` (benchmark only, not a dependency of sem_sfm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _peak_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def synthetic_fundamental(w: int, h: int):
+    """F (x1^T F x0 = 0, pixel-centre pixels) of a plausible pose: 12 deg yaw, 4 deg pitch, sideways move."""
+    import numpy as np
+
+    f = 1.1 * max(w, h)
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    a, b = math.radians(12), math.radians(4)
+    Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+    R = Rx @ Ry
+    t = np.array([1.0, 0.15, 0.25])
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ tx @ R @ Ki
+    return F / np.linalg.norm(F)
+
+
+def _texture(w: int, h: int, seed: int):
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def worker(spec: dict) -> dict:
+    """Run one measurement (in its own process) and return its figures."""
+    import torch
+
+    torch.set_num_threads(spec["threads"])
+    dev = torch.device(spec["device"])
+    w, h = spec["size"]
+    cuda = dev.type == "cuda"
+
+    def sync():
+        if cuda:
+            torch.cuda.synchronize()
+
+    if spec["kind"] == "epistage":
+        return _epistage(spec, dev)
+    img0 = torch.from_numpy(_texture(w, h, 0))[None, None].to(dev)
+    img1 = torch.from_numpy(_texture(w, h, 1))[None, None].to(dev)
+    data = {"image0": img0, "image1": img1}
+    torch.manual_seed(0)
+    if spec["kind"] == "loftr":
+        from kornia.feature import LoFTR
+
+        model = LoFTR(pretrained=None).eval().to(dev)
+    else:
+        sys.path.insert(0, str(ROOT))
+        from sem_sfm.model import SEM
+
+        model = SEM.from_preset(spec["preset"]).eval().to(dev)
+        if spec["path"] == "band":
+            data["F"] = torch.tensor(synthetic_fundamental(w, h), dtype=torch.float32, device=dev)[None]
+    n_params = sum(p.numel() for p in model.parameters())
+    rss0 = _rss_bytes()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(dev)
+    times, out = [], None
+    with torch.inference_mode():
+        for r in range(spec["warmup"] + spec["repeats"]):
+            sync()
+            t0 = time.perf_counter()
+            out = model(data)
+            sync()
+            if r >= spec["warmup"]:
+                times.append(time.perf_counter() - t0)
+    res = {
+        "seconds": statistics.median(times),
+        "all_seconds": times,
+        "params_M": n_params / 1e6,
+        "peak_mem_MB": (torch.cuda.max_memory_allocated(dev) if cuda else _peak_bytes() - rss0) / 2**20,
+        "matches": int(out["keypoints0"].shape[0]),
+    }
+    if spec["kind"] == "sem":
+        res["band_share"] = [round(float(x), 4) for x in out["band_share"]]
+        res["fallbacks"] = out["fallbacks"]
+    return res
+
+
+def _epistage(spec: dict, dev) -> dict:
+    """Memory/time of one iteration's epipolar attention (both ways) + matching vs dense equivalents."""
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    from sem_sfm.model.epipolar import EpipolarAttention, EpipolarBand, band_match
+    from sem_sfm.model.sem import _dense_band, _grid, fast_band_match
+
+    w, h = spec["size"]
+    C, H = 256, 8
+    hc, wc = h // 8, w // 8
+    L = hc * wc
+    torch.manual_seed(0)
+    f0 = torch.nn.functional.layer_norm(torch.randn(1, L, C, device=dev), (C,))
+    f1 = torch.nn.functional.layer_norm(torch.randn(1, L, C, device=dev), (C,))
+    xy = _grid(hc, wc, 8, dev)[None]
+    F = torch.tensor(synthetic_fundamental(w, h), dtype=torch.float32, device=dev)[None]
+    ok = torch.ones(1, dtype=torch.bool, device=dev)
+    att = EpipolarAttention(C, H).eval().to(dev)
+    variant = spec["variant"]
+    cuda = dev.type == "cuda"
+    rss0 = _rss_bytes()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(dev)
+
+    def run():
+        if variant == "sem_inference":
+            b01 = _dense_band(F, xy, xy, 80.0, ok)
+            b10 = _dense_band(F.transpose(1, 2), xy, xy, 80.0, ok)
+            n0 = att(f0, f1, b01)
+            n1 = att(f1, n0, b10)
+            r = fast_band_match(n0, n1, b01, 0.1)
+            return float(b01.float().mean()), r
+        if variant == "sem_lean":
+            b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
+            b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
+            n0 = att(f0, f1, b01)
+            n1 = att(f1, n0, b10)
+            return None, band_match(n0, n1, b01, 0.1)
+        # dense: global softmax attention with its probability matrix + LoFTR's confidence matrix
+        # (one head at a time: the least memory a materialised dense attention needs)
+        def dense_att(x, src):
+            q = att.q_proj(x).view(1, L, H, C // H).transpose(1, 2)
+            k = att.k_proj(src).view(1, L, H, C // H).transpose(1, 2)
+            v = att.v_proj(src).view(1, L, H, C // H).transpose(1, 2)
+            heads = []
+            for hh in range(H):
+                a = torch.softmax(q[:, hh] @ k[:, hh].transpose(-1, -2) / math.sqrt(C // H), dim=-1)  # (1, L, S)
+                heads.append(a @ v[:, hh])
+                del a
+            msg = torch.stack(heads, 1).transpose(1, 2).reshape(1, L, C)
+            msg = att.norm1(att.merge(msg))
+            return x + att.norm2(att.mlp(torch.cat([x, msg], -1)))
+
+        n0 = dense_att(f0, f1)
+        n1 = dense_att(f1, n0)
+        sim = n0 @ n1.transpose(1, 2) / C / 0.1
+        conf = torch.softmax(sim, 1) * torch.softmax(sim, 2)  # (1, L, S)
+        return None, conf.max(2)
+
+    times = []
+    with torch.inference_mode():
+        for r in range(spec["warmup"] + spec["repeats"]):
+            if cuda:
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            share, _ = run()
+            if cuda:
+                torch.cuda.synchronize()
+            if r >= spec["warmup"]:
+                times.append(time.perf_counter() - t0)
+    return {
+        "seconds": statistics.median(times),
+        "peak_mem_MB": (torch.cuda.max_memory_allocated(dev) if cuda else _peak_bytes() - rss0) / 2**20,
+        "tokens": L,
+        "band_share": share,
+    }
+
+
+def _spawn(spec: dict, timeout: float) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_worker", json.dumps(spec)]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timeout after {timeout:.0f}s"}
+    if p.returncode != 0:
+        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1][:300]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", default="640x480,832x832", help="comma-separated WxH")
+    ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--paths", default="fallback,band", help="SEM paths: fallback, band")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | auto")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads per measurement")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--no-loftr", dest="loftr", action="store_false")
+    ap.add_argument("--no-epistage", dest="epistage", action="store_false")
+    ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
+    ap.add_argument("--json", type=Path, help="also write all results to this JSON file")
+    ap.add_argument("--_worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._worker:
+        print(json.dumps(worker(json.loads(args._worker))))
+        return 0
+    import torch
+
+    dev = args.device
+    if dev == "auto":
+        dev = "cuda" if torch.cuda.is_available() else "cpu"
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        print("CUDA requested but not available", file=sys.stderr)
+        return 2
+    name = torch.cuda.get_device_name(0) if dev.startswith("cuda") else f"CPU ({os.cpu_count()} cores visible)"
+    load = os.getloadavg()
+    print(f"# SEM benchmark on {dev}: {name}; torch {torch.__version__}; {args.threads} threads; "
+          f"load average at start {load[0]:.1f}; median of {args.repeats} after {args.warmup} warm-up")
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
+    base = {"device": dev, "threads": args.threads, "repeats": args.repeats, "warmup": args.warmup}
+    results = []
+    hdr = f"{'model':<22}{'size':>10}{'s/pair':>9}{'peak MB':>10}{'matches':>9}  notes"
+    print(hdr)
+    print("-" * len(hdr))
+    for size in sizes:
+        loftr_s = None
+        rows = []
+        if args.loftr:
+            r = _spawn({**base, "kind": "loftr", "size": size}, args.timeout)
+            rows.append(("LoFTR (kornia, random)", r))
+            loftr_s = r.get("seconds")
+        for preset in args.presets.split(","):
+            for path in args.paths.split(","):
+                r = _spawn({**base, "kind": "sem", "preset": preset, "path": path, "size": size}, args.timeout)
+                rows.append((f"SEM {preset} {path}", r))
+        for label, r in rows:
+            size_s = f"{size[0]}x{size[1]}"
+            if "error" in r:
+                print(f"{label:<22}{size_s:>10}  ERROR {r['error']}")
+            else:
+                notes = f"{r['params_M']:.1f}M params"
+                if loftr_s and not label.startswith("LoFTR"):
+                    notes += f"; {r['seconds'] / loftr_s:.2f}x LoFTR's time"
+                if r.get("band_share"):
+                    notes += f"; band share {r['band_share']}"
+                print(f"{label:<22}{size_s:>10}{r['seconds']:>9.2f}{r['peak_mem_MB']:>10.0f}{r['matches']:>9}  {notes}")
+            results.append({"model": label, "size": size, **r})
+            sys.stdout.flush()
+    if args.epistage:
+        size = (832, 832)
+        print(f"\n# epipolar stage of 'paper' at {size[0]}x{size[1]} (one iteration: attention both ways + matching)")
+        for variant in ("sem_inference", "sem_lean", "dense"):
+            r = _spawn({**base, "kind": "epistage", "variant": variant, "size": size}, args.timeout)
+            if "error" in r:
+                print(f"{variant:<16} ERROR {r['error']}")
+            else:
+                extra = f"; band share {r['band_share']:.3f}" if r.get("band_share") else ""
+                print(f"{variant:<16} {r['seconds']:8.2f} s {r['peak_mem_MB']:8.0f} MB peak  ({r['tokens']} tokens{extra})")
+            results.append({"model": f"epistage {variant}", "size": size, **r})
+            sys.stdout.flush()
+    if args.json:
+        args.json.write_text(json.dumps({"device": dev, "name": name, "results": results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
