@@ -170,6 +170,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask: torch.Tensor | Non
     ``col_argmax`` is not computed (filled with -1): mutual nearest neighbours are tested with
     values, ``row_max[i] >= col_max[row_argmax[i]]`` (what :meth:`SEM._mutual` does).
     """
+    f0, f1 = f0.float(), f1.float()  # fp16 (autocast) sums of exponentials would lose too much
     B, L, C = f0.shape
     S = f1.shape[1]
     dev, dt = f0.device, f0.dtype
