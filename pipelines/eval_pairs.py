@@ -43,12 +43,14 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 # ------------------------------------------------------------------------------------------ matchers
 class SEMMatcher:
-    name = "SEM"
+    is_sem = True
 
-    def __init__(self, checkpoint: str, resize: int, device: str = "cpu"):
+    def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM"):
         import torch
 
         from sem_sfm.model import SEM
+
+        self.name = name
 
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
         self.resize, self.device, self.torch = resize, device, torch
@@ -79,14 +81,24 @@ class SEMMatcher:
 
 class SIFTMatcher:
     name = "SIFT"
+    is_sem = False
 
     def __init__(self, max_size: int = 1600, ratio: float = 0.8):
         import pycolmap
 
         self.pycolmap, self.max_size, self.ratio = pycolmap, max_size, ratio
         self.sift = pycolmap.Sift()
+        self._cache: dict = {}
 
     def features(self, img: np.ndarray):
+        key = (img.__array_interface__["data"][0], img.shape)  # the pair sets reuse loaded images
+        if key not in self._cache:
+            if len(self._cache) > 32:
+                self._cache.clear()
+            self._cache[key] = self._features(img)
+        return self._cache[key]
+
+    def _features(self, img: np.ndarray):
         import cv2
 
         h, w = img.shape[:2]
@@ -207,7 +219,7 @@ def eval_pose(matchers, pairs, label, results, sem_kw=None):
     for pid, i0, i1, K0, K1, T, tex in pairs:
         for m in matchers:
             t0 = time.perf_counter()
-            kp0, kp1, conf = m(i0, i1, **(sem_kw or {})) if m.name == "SEM" else m(i0, i1)
+            kp0, kp1, conf = m(i0, i1, **(sem_kw or {})) if m.is_sem else m(i0, i1)
             dt = time.perf_counter() - t0
             err = relative_pose_error(kp0, kp1, K0, K1, T)
             rows[m.name].append({"pair": pid, "error": err, "matches": int(len(kp0)), "seconds": dt,
@@ -237,7 +249,7 @@ def eval_homography(matchers, pairs, results):
     for pid, i0, i1, H in pairs:
         for m in matchers:
             t0 = time.perf_counter()
-            kp0, kp1, conf = m(i0, i1, short_side=480) if m.name == "SEM" else m(i0, i1)
+            kp0, kp1, conf = m(i0, i1, short_side=480) if m.is_sem else m(i0, i1)
             dt = time.perf_counter() - t0
             err = homography_corner_error(kp0, kp1, H, i0.shape[:2], conf, 1000, 3.0)
             rows[m.name].append({"pair": pid, "error": err, "matches": int(len(kp0)), "seconds": dt})
@@ -251,12 +263,12 @@ def eval_homography(matchers, pairs, results):
 
 
 def format_table(results: dict) -> str:
-    lines = [f"{'set':40s} {'method':6s} {'pairs':>5s} {'AUC@a':>7s} {'AUC@b':>7s} {'AUC@c':>7s} {'matches':>8s} {'prec':>6s}"]
+    lines = [f"{'set':40s} {'method':9s} {'pairs':>5s} {'AUC@a':>7s} {'AUC@b':>7s} {'AUC@c':>7s} {'matches':>8s} {'prec':>6s}"]
     for sl, by in results.items():
         for name, r in by.items():
             keys = ["auc3", "auc5", "auc10"] if "auc3" in r else ["auc5", "auc10", "auc20"]
             prec = r.get("precision", float("nan"))
-            lines.append(f"{sl:40s} {name:6s} {r['pairs']:5d} " + " ".join(f"{r[k]:7.1f}" for k in keys)
+            lines.append(f"{sl:40s} {name:9s} {r['pairs']:5d} " + " ".join(f"{r[k]:7.1f}" for k in keys)
                          + f" {r['matches']:8.0f} {prec:6.2f}")
     lines.append("(pose sets: AUC@5/10/20 degrees; graffiti: AUC@3/5/10 px; prec = epipolar precision)")
     return "\n".join(lines)
@@ -264,10 +276,12 @@ def format_table(results: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="SEM checkpoint")
+    ap.add_argument("--checkpoint", required=True, action="append",
+                    help="SEM checkpoint (repeat to compare several; named SEM, SEM2, .. or LABEL=PATH)")
     ap.add_argument("--output_path", type=Path, default=None, help="folder for results.json")
     ap.add_argument("--sets", default="rendered,temple,fountain,graffiti")
-    ap.add_argument("--resize", type=int, default=640, help="SEM input: longest side (pose sets)")
+    ap.add_argument("--resize", type=int, default=320,
+                    help="SEM input: longest side (pose sets); 320 is about the scale the cpu presets train at")
     ap.add_argument("--rendered_pairs", type=int, default=24)
     ap.add_argument("--rendered_size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
     ap.add_argument("--rendered_cache", type=Path, default=Path("outputs/render_cache_test"))
@@ -280,7 +294,11 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
-    matchers = [SEMMatcher(args.checkpoint, args.resize, args.device), SIFTMatcher(args.sift_max_size)]
+    matchers = []
+    for k, c in enumerate(args.checkpoint):
+        label, path = c.split("=", 1) if "=" in c else (f"SEM{k + 1 if k else ''}", c)
+        matchers.append(SEMMatcher(path, args.resize, args.device, label))
+    matchers.append(SIFTMatcher(args.sift_max_size))
     results: dict = {}
     t0 = time.time()
     if "rendered" in sets:

@@ -32,15 +32,19 @@ def parse_set(items):
     return out
 
 
-def export(output_path: Path, dest: Path) -> Path:
-    """fp16 SEM checkpoint of the run's best (else last) weights."""
+def export(output_path: Path, dest: Path, model_overrides: dict | None = None, which: str = "best") -> Path:
+    """fp16 SEM checkpoint of the run's best (else last) weights.
+
+    ``model_overrides`` change inference-time fields of the SEM config (e.g. ``coarse_threshold``); the
+    weights must still fit (strict loading), so architecture fields cannot change here.
+    """
     import torch
 
     from sem_sfm.model import SEM
     from sem_sfm.model.checkpoint import read_checkpoint, save_checkpoint
 
     best = output_path / "best.pt"
-    if best.exists():
+    if which == "best" and best.exists():
         model = SEM.from_checkpoint(best)
         meta = read_checkpoint(best).get("meta", {})
     else:
@@ -51,6 +55,13 @@ def export(output_path: Path, dest: Path) -> Path:
         model = SEM(from_dict(SEMConfig, st["model_config"]))
         model.load_state_dict(st["model"], strict=True)
         meta = {"step": st["step"], "train_config": st["train_config"]}
+    if model_overrides:
+        from sem_sfm.config import replace
+
+        tuned = SEM(replace(model.conf, **model_overrides))
+        tuned.load_state_dict(model.state_dict(), strict=True)
+        model = tuned
+        meta = {**meta, "inference_overrides": dict(model_overrides)}
     return save_checkpoint(model, dest, meta=meta, half=True)
 
 
@@ -64,6 +75,11 @@ def main(argv=None) -> int:
     ap.add_argument("--overwrite", action="store_true", help="start over in an existing output_path")
     ap.add_argument("--export", type=Path, default=None, help="write the best weights here as fp16")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bar (logs only)")
+    ap.add_argument("--export_set", action="append", metavar="KEY=VALUE",
+                    help="inference-time SEM config override of the exported weights (e.g. coarse_threshold=0.01)")
+    ap.add_argument("--export_which", choices=["best", "last"], default="best",
+                    help="export best.pt (lowest validation NLL) or the last state")
+    ap.add_argument("--export_only", action="store_true", help="do not train; only export")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s", datefmt="%H:%M:%S")
 
@@ -72,11 +88,13 @@ def main(argv=None) -> int:
     from sem_sfm.training.trainer import train
 
     try:
-        last = train(args.preset, args.output_path, parse_set(args.set), device=args.device,
-                     overwrite=args.overwrite, steps=args.steps, progress=not args.no_progress)
-        print(f"state: {last}")
+        if not args.export_only:
+            last = train(args.preset, args.output_path, parse_set(args.set), device=args.device,
+                         overwrite=args.overwrite, steps=args.steps, progress=not args.no_progress)
+            print(f"state: {last}")
         if args.export:
-            print(f"exported: {export(args.output_path, args.export)}")
+            dest = export(args.output_path, args.export, parse_set(args.export_set), args.export_which)
+            print(f"exported: {dest}")
     except (SemSfmError, ConfigError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
