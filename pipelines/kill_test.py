@@ -105,6 +105,12 @@ def same_matches(a: dict | None, b: dict | None) -> bool:
 
 
 def stage_at_kill(out: Path) -> str:
+    if not (out / "reconstruct.json").exists() and (out / "config.json").exists():  # sift
+        if (out / "models").exists():
+            return "map"
+        if (out / "database.db.verify.json").exists():
+            return "verify+"
+        return "extract/match" if (out / "database.db").exists() else "start"
     try:
         st = json.loads((out / "reconstruct.json").read_text())["stages"]
     except (OSError, ValueError, KeyError):
