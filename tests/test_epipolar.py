@@ -407,6 +407,24 @@ def test_band_attention_equals_dense_reference(device):
     assert (out[0, 50:] - dense[0, 50:]).abs().max() > 1e-2
 
 
+@pytest.mark.parametrize("ckpt", [False, True])
+def test_band_attention_gradients_equal_reference(ckpt):
+    torch.manual_seed(5)
+    rng = np.random.default_rng(13)
+    F, cells = _random_band(rng, 2, 12, 10, 2.5)
+    band = EpipolarBand.from_fundamental(F, cells, cells, 2.5, ok=torch.tensor([True, False]))
+    band.block_size = 24
+    layer = EpipolarAttention(32, nhead=4, checkpoint_chunks=ckpt)
+    x = torch.randn(2, 120, 32, requires_grad=True)
+    src = torch.randn(2, 120, 32, requires_grad=True)
+    w = torch.randn(2, 120, 32)
+    g = torch.autograd.grad((layer(x, src, band) * w).sum(), [x, src] + list(layer.parameters()))
+    g_ref = torch.autograd.grad((_reference_attention(layer, x, src, band.dense()) * w).sum(),
+                                [x, src] + list(layer.parameters()))
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
 def test_attention_all_empty_rows_finite_and_global():
     torch.manual_seed(1)
     layer = EpipolarAttention(32, nhead=8).eval()

@@ -361,10 +361,13 @@ class EpipolarAttention(nn.Module):
         nhead: heads (C must be divisible by it).
         chunk_size: queries per chunk; ``None`` picks it from a 64 MB budget per chunk.
         checkpoint_chunks: under autograd, recompute each chunk/block in backward. Off by
-            default: the fused SDPA kernels used here (CPU flash, CUDA flash/mem-efficient,
-            boolean masks included) store only the output and a log-sum-exp per row, so
-            checkpointing costs ~40% more time for nothing (measured on CPU). Turn it on
-            where SDPA falls back to its math kernel, which stores the probabilities.
+            default (faster): the fused SDPA kernels (CPU flash, CUDA flash/mem-efficient,
+            boolean masks included) store no probabilities, but the block-sparse path keeps
+            its gathered keys/values for backward (each key sits in several blocks: ~500 MB
+            per pair and direction at 832 with C = 256, vs ~160 MB for dense attention).
+            On: each block gathers inside a checkpoint, so only q, k, v are kept (memory
+            like dense attention, slower backward). Also needed where SDPA falls back to its
+            math kernel, which stores the probabilities.
     """
 
     def __init__(self, d_model: int, nhead: int = 8, chunk_size: Optional[int] = None, checkpoint_chunks: bool = False):
@@ -418,18 +421,32 @@ class EpipolarAttention(nn.Module):
             # 4-D inputs: the fused CPU kernel needs a batch dimension (3-D falls back to math).
             return Fnn.scaled_dot_product_attention(qb[None], kb[None], vb[None], attn_mask=m)[0]
 
+        def gathered(qf, kf, vf, qi, ki, m):
+            return one(qf[:, qi], kf[:, ki], vf[:, ki], m)
+
         outs = []
         for b, (order, entries) in enumerate(band.blocks()):
+            if use_ckpt:
+                # Memory-lean training: each block gathers inside its checkpoint, so only the
+                # per-pair q, k, v are kept for backward (recomputed block by block).
+                parts = [
+                    checkpoint(gathered, q[b], k[b], v[b], order[s:e], ki, None if m is None else m[None, None],
+                               use_reentrant=False)
+                    for s, e, ki, m in entries
+                ]
+                outs.append(torch.cat(parts, dim=1)[:, torch.argsort(order)])
+                continue
+            # One gather per tensor and pair, then torch.split into blocks: the backward is one
+            # concatenation + one index_add instead of a full-size gradient per block. The
+            # gathered keys (each key in ~L/block x share blocks) stay saved for backward.
+            kcat = torch.cat([ki for _, _, ki, _ in entries])
+            sizes = [len(ki) for _, _, ki, _ in entries]
+            qs = torch.split(q[b][:, order], [e - s for s, e, _, _ in entries], dim=1)  # (H, Q, D) each
+            ks = torch.split(k[b][:, kcat], sizes, dim=1)  # (H, K, D) each
+            vs = torch.split(v[b][:, kcat], sizes, dim=1)
             parts = []
-            for s, e, ki, m in entries:
-                qb = q[b][:, order[s:e]]  # (H, Q, D)
-                kb = k[b][:, ki]  # (H, K, D)
-                vb = v[b][:, ki]
-                mm = None if m is None else m[None, None]
-                if use_ckpt:
-                    parts.append(checkpoint(one, qb, kb, vb, mm, use_reentrant=False))
-                else:
-                    parts.append(one(qb, kb, vb, mm))
+            for (s, e, ki, m), qb, kb, vb in zip(entries, qs, ks, vs):
+                parts.append(one(qb, kb, vb, None if m is None else m[None, None]))
             inv = torch.argsort(order)
             outs.append(torch.cat(parts, dim=1)[:, inv])
         return torch.stack(outs, 0)
@@ -618,8 +635,10 @@ def _match_blocks(f0, f1, band: EpipolarBand, temperature: float, grad: bool):
     row_parts, col_idx, col_val = [], [], []
     for b, (order, entries) in enumerate(plan):
         rp = []
-        for s, e, ki, m in entries:
-            qb, kb = f0[b, order[s:e]], f1[b, ki]
+        kcat = torch.cat([ki for _, _, ki, _ in entries])
+        qs = torch.split(f0[b, order], [e - s for s, e, _, _ in entries])  # (Q, C) each
+        ks = torch.split(f1[b, kcat], [len(ki) for _, _, ki, _ in entries])  # (K, C) each
+        for (s, e, ki, m), qb, kb in zip(entries, qs, ks):
             if grad:
                 r, c = checkpoint(_block_lse, qb, kb, m, temperature, use_reentrant=False)
             else:
