@@ -87,7 +87,7 @@ def run_case(case: str, size: str, args) -> dict:
     g = torch.Generator(device="cpu").manual_seed(0)
     x = torch.randn(1, L, args.dim, generator=g).to(dev)
     y = torch.randn(1, L, args.dim, generator=g).to(dev)
-    layer = EpipolarAttention(args.dim, args.heads).to(dev)
+    layer = EpipolarAttention(args.dim, args.heads, checkpoint_chunks=args.checkpoint).to(dev)
     if args.backward:
         x.requires_grad_(True)
         y.requires_grad_(True)
@@ -158,6 +158,8 @@ def main(argv=None):
                     help="queries per block of the block-sparse band plan (0: chunks over all keys)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backward", action="store_true", help="time forward + backward (training)")
+    ap.add_argument("--checkpoint", action="store_true",
+                    help="EpipolarAttention(checkpoint_chunks=True): lean-memory backward")
     ap.add_argument("--_one", nargs=2, metavar=("CASE", "SIZE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._one:
@@ -167,9 +169,9 @@ def main(argv=None):
         "--dim", str(args.dim), "--heads", str(args.heads), "--half-width", str(args.half_width),
         "--threads", str(args.threads), "--repeats", str(args.repeats), "--device", args.device,
         "--block-size", str(args.block_size),
-    ] + (["--backward"] if args.backward else [])
+    ] + (["--backward"] if args.backward else []) + (["--checkpoint"] if args.checkpoint else [])
     print(f"device={args.device} threads={args.threads} dim={args.dim} heads={args.heads} "
-          f"s0={args.half_width} cells backward={args.backward} block={args.block_size}")
+          f"s0={args.half_width} cells backward={args.backward} checkpoint={args.checkpoint} block={args.block_size}")
     print("band% = mean share of keys in a query's band; comp% = share of L x S the block plan computes")
     print(f"{'size':>8} {'tokens':>7} {'band%':>6} {'comp%':>6} {'case':>12} {'wall s':>8} {'cpu s':>8} {'peak MB':>9}")
     for size in args.sizes:
