@@ -67,9 +67,11 @@ class FundamentalConfig:
     # residual below degenerate_ratio * threshold (in normalised units): planes, lines.
     # Measured on rendered 640x480 pairs with noise ~ threshold / 2 (uniform +-4 px at 8 px,
     # i.e. 1/8-grid quantisation): a plane gives 0.29, depth range 10-12 m 0.33, 8-12 m 0.55,
-    # 4-12 m 1.1-1.5. Detects exact and near planes; a plane plus a few outliers that happen
-    # to pass the threshold is not detected (harmless for the band: every F of the planar
-    # family F = [e']x H keeps the plane's matches on their epipolar lines).
+    # 4-12 m 1.1-1.5. For a plane the ratio is about 1.2 * noise std / threshold, so planes are
+    # detected when the threshold is >= 3x the noise std (true of the 1/8-grid use: std 2.3 px,
+    # threshold 8 px), not when it is set tight (2x). A plane plus a few outliers that happen
+    # to pass the threshold is not detected either (harmless for the band: every F of the
+    # planar family F = [e']x H keeps the plane's matches on their epipolar lines).
     degenerate_ratio: float = 0.4
 
 
