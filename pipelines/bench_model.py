@@ -10,8 +10,8 @@ What it measures (each configuration in a fresh subprocess, so peak memory is it
     ``band_share`` (keys per query inside the band) is printed.
 * kornia's ``LoFTR`` with random weights (``pretrained=None``): same inputs, same process setup.
 * The epipolar stage of ``paper`` at 832x832 alone (one iteration's attention both ways + matching on
-  random 256-d tokens): SEM's inference path (dense band masks, fast banded matcher), SEM's training
-  path (lazy bands, chunked ``band_match``) and dense matching (global softmax attention with its
+  random 256-d tokens): SEM's inference path (block-sparse band attention, dense band mask + fast
+  banded matcher), SEM's training path (block-sparse attention and ``band_match``) and dense matching (global softmax attention with its
   probability matrix, LoFTR's dense dual-softmax confidence matrix), each with its peak memory.
 
 Timing: median of ``--repeats`` forward passes after ``--warmup`` passes, ``torch.inference_mode``.
@@ -161,13 +161,14 @@ def _epistage(spec: dict, dev) -> dict:
         torch.cuda.reset_peak_memory_stats(dev)
 
     def run():
-        if variant == "sem_inference":
-            b01 = _dense_band(F, xy, xy, 80.0, ok)
-            b10 = _dense_band(F.transpose(1, 2), xy, xy, 80.0, ok)
+        if variant == "sem_inference":  # what SEM.forward runs at inference
+            b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
+            b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
             n0 = att(f0, f1, b01)
             n1 = att(f1, n0, b10)
-            r = fast_band_match(n0, n1, b01, 0.1)
-            return float(b01.float().mean()), r
+            m01 = _dense_band(F, xy, xy, 80.0, ok)
+            r = fast_band_match(n0, n1, m01, 0.1)
+            return float(m01.sum()) / m01.numel(), r
         if variant == "sem_lean":
             b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
             b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
@@ -263,16 +264,17 @@ def main(argv=None) -> int:
     print("-" * len(hdr))
     for size in sizes:
         loftr_s = None
-        rows = []
+        jobs = []
         if args.loftr:
-            r = _spawn({**base, "kind": "loftr", "size": size}, args.timeout)
-            rows.append(("LoFTR (kornia, random)", r))
-            loftr_s = r.get("seconds")
+            jobs.append(("LoFTR (kornia, random)", {**base, "kind": "loftr", "size": size}))
         for preset in args.presets.split(","):
             for path in args.paths.split(","):
-                r = _spawn({**base, "kind": "sem", "preset": preset, "path": path, "size": size}, args.timeout)
-                rows.append((f"SEM {preset} {path}", r))
-        for label, r in rows:
+                jobs.append((f"SEM {preset} {path}", {**base, "kind": "sem", "preset": preset, "path": path,
+                                                       "size": size}))
+        for label, spec in jobs:
+            r = _spawn(spec, args.timeout)
+            if label.startswith("LoFTR"):
+                loftr_s = r.get("seconds")
             size_s = f"{size[0]}x{size[1]}"
             if "error" in r:
                 print(f"{label:<22}{size_s:>10}  ERROR {r['error']}")

@@ -356,9 +356,13 @@ def test_dense_band_equals_epipolar_band():
     F = torch.randn(2, 3, 3)
     F[1] = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 100.0]])  # line y1 = y0 + 100: misses
     ok = torch.tensor([True, False])
+    kv = torch.ones(2, 45, dtype=torch.bool)
+    kv[:, 40:] = False  # padding
     for okk in (ok, torch.ones(2, dtype=torch.bool)):
         ref = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, okk).dense()
         assert torch.equal(_dense_band(F, xy0, xy1, 9.0, okk), ref)
+        ref = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, okk, key_valid=kv).dense()
+        assert torch.equal(_dense_band(F, xy0, xy1, 9.0, okk, key_valid=kv), ref)
 
 
 def test_match_pair_cli(tmp_path, caplog):

@@ -131,16 +131,23 @@ def _inner_cells(hw_in: tuple[int, int], hw_c: tuple[int, int], border: int, dev
 
 @torch.no_grad()
 def _dense_band(F: torch.Tensor, xy0: torch.Tensor, xy1: torch.Tensor, half_width: float,
-                ok: torch.Tensor) -> torch.Tensor:
+                ok: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:
     """The filled band mask ``(B, L, S)`` bool of ``EpipolarBand.from_fundamental(...).dense()``,
-    built with fewer passes (in-place ops): key j within ``half_width`` of query i's line, empty
-    rows and pairs without F (``ok`` False) all True."""
+    built with fewer passes (in-place ops): key j within ``half_width`` of query i's line; empty
+    rows and pairs without F (``ok`` False) get every key; padded keys (``key_valid`` False) none."""
     lines = epipolar_lines(torch.nan_to_num(F.to(xy0.dtype)), xy0)  # (B, L, 3)
     keys = torch.cat([xy1, torch.ones_like(xy1[..., :1])], dim=-1)  # (B, S, 3)
     m = torch.bmm(lines, keys.transpose(1, 2)).abs_() <= half_width
-    m |= ~m.any(dim=-1, keepdim=True)
+    if key_valid is None:
+        m |= ~m.any(dim=-1, keepdim=True)
+        if not bool(ok.all()):
+            m[~ok] = True
+        return m
+    kv = key_valid[:, None, :].to(torch.bool)  # (B, 1, S)
+    m &= kv
+    m |= ~m.any(dim=-1, keepdim=True) & kv
     if not bool(ok.all()):
-        m[~ok] = True
+        m[~ok] = kv[~ok].expand(-1, m.shape[1], -1)
     return m
 
 
@@ -441,37 +448,35 @@ class SEM(nn.Module):
                 fb[t] = ~ok
                 Fs[t] = torch.where(ok[:, None, None], Ft, torch.zeros_like(Ft))
                 any_ok = bool(ok.any())
-                band01 = band10 = None
+                band01 = band10 = match_mask = None
                 if any_ok:
-                    # lazy bands (lines + keys); fallback pairs (ok False) see every key
-                    band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok)
-                    band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok)
-                    lazy01 = band01
-                    # dense boolean masks when padding must be excluded, or at inference when they are
-                    # small enough: built once, reused by attention and matching (faster on CPU)
-                    dense = pad_mask is not None or (
-                        not self._grad(c0) and B * c0.shape[1] * c1.shape[1] <= DENSE_MASK_MAX_ENTRIES
-                    )
+                    # lazy bands (lines + keys, block-sparse plans) for the attention; fallback pairs
+                    # (ok False) see every key, padded keys none
+                    kv0 = None if m0 is None else v0
+                    kv1 = None if m1 is None else v1
+                    band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok, key_valid=kv1)
+                    band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok,
+                                                           key_valid=kv0)
+                    match_mask = band01
+                    # at inference the matching takes a dense boolean mask when it is small enough
+                    # (with the fast matcher); under autograd band_match uses the lazy band
+                    dense = not self._grad(c0) and B * c0.shape[1] * c1.shape[1] <= DENSE_MASK_MAX_ENTRIES
                     if dense:
-                        band01 = _dense_band(Ft, xy0, xy1, half_width, ok)
-                        band10 = _dense_band(Ft.transpose(1, 2), xy1, xy0, half_width, ok)
-                        if pad_mask is not None:
-                            band01 = fill_empty_rows(band01 & pad_mask)
-                            band10 = fill_empty_rows(band10 & pad_mask.transpose(1, 2))
+                        match_mask = _dense_band(Ft, xy0, xy1, half_width, ok, key_valid=kv1)
                         n_keys = (v0.sum(1) * v1.sum(1)).float()  # (B,) real (query, key) pairs
-                        inside = (band01 & v0[:, :, None]).sum((1, 2)).float() if pad_mask is not None \
-                            else band01.sum((1, 2)).float()
+                        inside = (match_mask & v0[:, :, None]).sum((1, 2)).float() if m0 is not None \
+                            else match_mask.sum((1, 2)).float()
                         band_share[t] = (inside / n_keys)[ok].mean()
                     else:
-                        band_share[t] = lazy01.key_share()[ok].mean()
+                        band_share[t] = band01.key_share()[ok].mean()
                     if gt is not None:
                         gb, gi, gj = gt_idx
                         sel = ok[gb]
                         if bool(sel.any()):
                             if dense:
-                                hit = band01[gb[sel], gi[sel], gj[sel]]
+                                hit = match_mask[gb[sel], gi[sel], gj[sel]]
                             else:
-                                hit = lazy01.contains(gi[sel], gj[sel], gb[sel])
+                                hit = band01.contains(gi[sel], gj[sel], gb[sel])
                             band_recall[t] = hit.float().mean()
 
             prof_geo.__exit__(None, None, None)
@@ -485,7 +490,8 @@ class SEM(nn.Module):
                 if blk.scale_fusion is not None:
                     g0, g1, c0, c1 = self._fuse(blk.scale_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
             # -- epipolar matching: dual softmax inside the band (global for fallback pairs) --
-            match_mask = band01 if band01 is not None else pad_mask
+            if match_mask is None:
+                match_mask = pad_mask
             with _rf("sem.matching"):
                 mres = self._match(c0, c1, match_mask, gt_idx)
             if want_mats:
