@@ -383,3 +383,16 @@ def test_match_pair_cli(tmp_path, caplog):
     assert pic is not None and pic.shape[1] == 320 and pic.shape[0] >= 120
     assert main(["match-pair", str(p0), str(p1), "--output_path", str(out)]) == 2  # exists: refused
     assert main(["match-pair", str(p0), str(tmp_path / "missing.png"), "--output_path", str(tmp_path / "x.png")]) == 2
+
+
+def test_oracle_band_with_padding(model):
+    """Band path on sizes that need padding (lazy bands with key padding for attention, dense
+    masks for matching): padded cells never match, band share counts real cells only."""
+    x0, x1 = _texture(70, 101, 51), _texture(45, 130, 52)
+    with torch.no_grad():
+        out = model({"image0": x0, "image1": x1, "F": F_RECTIFIED[None]})
+    _check_output(out, 1, (70, 101), (45, 130))
+    assert bool(torch.isfinite(out["band_share"]).all()) and bool((out["band_share"] <= 1).all())
+    h1, w1 = out["hw1_c"]
+    j = out["matches_coarse"][:, 2]
+    assert bool(((j % w1) < math.ceil(130 / 8)).all()) and bool(((j // w1) < math.ceil(45 / 8)).all())
