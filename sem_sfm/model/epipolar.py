@@ -469,6 +469,21 @@ class EpipolarAttention(nn.Module):
         return x + msg
 
 
+def _lse(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
+    """``logsumexp`` that treats terms more than 80 below the maximum as ``e^-80``.
+
+    ``exp`` of values far below 0 produces denormal floats, which are very slow on x86 CPUs;
+    clamping at -80 avoids them at a relative error of at most ``n * e^-80``. The gradient is
+    the softmax (exact up to that error).
+    """
+    m = x.detach().amax(dim=dim, keepdim=True)
+    if torch.is_grad_enabled() and x.requires_grad:
+        out = (x - m).clamp_min(-80.0).exp().sum(dim, keepdim=True).log() + m
+    else:
+        out = (x - m).clamp_min_(-80.0).exp_().sum(dim, keepdim=True).log_().add_(m)
+    return out if keepdim else out.squeeze(dim)
+
+
 def _similarity(f0: torch.Tensor, f1: torch.Tensor, temperature: float) -> torch.Tensor:
     """LoFTR's scaled similarity (B, L, S): (f0 / sqrt(C)) . (f1 / sqrt(C)) / temperature."""
     C = f0.shape[-1]
@@ -495,7 +510,7 @@ def band_log_dual_softmax(
     m = _mask_chunk(mask, 0, f0.shape[1])
     if m is not None:
         s = s.masked_fill(~m, NEG)
-    logm = 2 * s - s.logsumexp(2, keepdim=True) - s.logsumexp(1, keepdim=True)
+    logm = 2 * s - _lse(s, 2, keepdim=True) - _lse(s, 1, keepdim=True)
     if m is not None:
         logm = logm.masked_fill(~m, NEG)
     return logm
@@ -523,7 +538,7 @@ def _lse_chunk(f0c: torch.Tensor, f1: torch.Tensor, m: Optional[torch.Tensor], t
     s = _similarity(f0c, f1, temperature)
     if m is not None:
         s = s.masked_fill(~m, NEG)
-    return s.logsumexp(2), s.logsumexp(1)  # (B, c), (B, S)
+    return _lse(s, 2), _lse(s, 1)  # (B, c), (B, S)
 
 
 def band_match(
@@ -618,7 +633,7 @@ def _block_lse(f0b, f1b, m, temperature):
     sim = _similarity(f0b, f1b, temperature)
     if m is not None:
         sim = sim.masked_fill(~m, NEG)
-    return sim.logsumexp(1), sim.logsumexp(0)
+    return _lse(sim, 1), _lse(sim, 0)
 
 
 def _match_blocks(f0, f1, band: EpipolarBand, temperature: float, grad: bool):
