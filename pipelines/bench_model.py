@@ -10,8 +10,9 @@ What it measures (each configuration in a fresh subprocess, so peak memory is it
     ``band_share`` (keys per query inside the band) is printed.
 * kornia's ``LoFTR`` with random weights (``pretrained=None``): same inputs, same process setup.
 * The epipolar stage of ``paper`` at 832x832 alone (one iteration's attention both ways + matching on
-  random 256-d tokens): SEM's inference path (block-sparse band attention, dense band mask + fast
-  banded matcher), SEM's training path (block-sparse attention and ``band_match``) and dense matching (global softmax attention with its
+  random 256-d tokens): block-sparse band attention with either a dense band mask + the fast banded
+  matcher (SEM's inference path up to 2^25 mask entries) or the block-sparse ``band_match`` (training,
+  and inference at 832x832), and dense matching (global softmax attention with its
   probability matrix, LoFTR's dense dual-softmax confidence matrix), each with its peak memory.
 
 Timing: median of ``--repeats`` forward passes after ``--warmup`` passes, ``torch.inference_mode``.
@@ -161,7 +162,7 @@ def _epistage(spec: dict, dev) -> dict:
         torch.cuda.reset_peak_memory_stats(dev)
 
     def run():
-        if variant == "sem_inference":  # what SEM.forward runs at inference
+        if variant == "sem_dense_mask":  # SEM's inference path up to DENSE_MASK_MAX_ENTRIES (640x480)
             b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
             b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
             n0 = att(f0, f1, b01)
@@ -169,7 +170,7 @@ def _epistage(spec: dict, dev) -> dict:
             m01 = _dense_band(F, xy, xy, 80.0, ok)
             r = fast_band_match(n0, n1, m01, 0.1)
             return float(m01.sum()) / m01.numel(), r
-        if variant == "sem_lean":
+        if variant == "sem_lean":  # training path, and inference above DENSE_MASK_MAX_ENTRIES (832x832)
             b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
             b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
             n0 = att(f0, f1, b01)
@@ -290,7 +291,7 @@ def main(argv=None) -> int:
     if args.epistage:
         size = (832, 832)
         print(f"\n# epipolar stage of 'paper' at {size[0]}x{size[1]} (one iteration: attention both ways + matching)")
-        for variant in ("sem_inference", "sem_lean", "dense"):
+        for variant in ("sem_dense_mask", "sem_lean", "dense"):
             r = _spawn({**base, "kind": "epistage", "variant": variant, "size": size}, args.timeout)
             if "error" in r:
                 print(f"{variant:<16} ERROR {r['error']}")
