@@ -26,7 +26,10 @@ def estimate_pose(kp0: np.ndarray, kp1: np.ndarray, K0: np.ndarray, K1: np.ndarr
     k0 = (kp0 - K0[[0, 1], [2, 2]][None]) / K0[[0, 1], [0, 1]][None]
     k1 = (kp1 - K1[[0, 1], [2, 2]][None]) / K1[[0, 1], [0, 1]][None]
     thr = thresh_px / np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(k0, k1, np.eye(3), threshold=thr, prob=conf, method=cv2.RANSAC)
+    try:
+        E, mask = cv2.findEssentialMat(k0, k1, np.eye(3), threshold=thr, prob=conf, method=cv2.RANSAC)
+    except cv2.error:  # degenerate input (e.g. repeated points): OpenCV's polynomial solver asserts
+        return None
     if E is None:
         return None
     best, best_n = None, 0
@@ -94,7 +97,10 @@ def homography_corner_error(kp0, kp1, H_gt: np.ndarray, hw0: tuple[int, int], co
         kp0, kp1 = kp0[idx], kp1[idx]
     if len(kp0) < 4:
         return math.inf
-    H, _ = cv2.findHomography(kp0, kp1, cv2.RANSAC, ransac_px)
+    try:
+        H, _ = cv2.findHomography(kp0, kp1, cv2.RANSAC, ransac_px)
+    except cv2.error:
+        return math.inf
     if H is None:
         return math.inf
     h, w = hw0
