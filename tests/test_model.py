@@ -376,9 +376,18 @@ def test_match_pair_cli(tmp_path, caplog):
     cv2.imwrite(str(p0), img)
     cv2.imwrite(str(p1), np.roll(img, 8, axis=1))
     out = tmp_path / "m.png"
+    from sem_sfm.match import find_default_checkpoint
+
     rc = main(["match-pair", str(p0), str(p1), "--output_path", str(out), "--show-bands", "--device", "cpu"])
     assert rc == 0
-    assert "RANDOMLY INITIALISED" in caplog.text
+    if find_default_checkpoint() is None:  # no shipped weights: random init, said loudly
+        assert "RANDOMLY INITIALISED" in caplog.text
+    # an explicit checkpoint
+    ck = save_checkpoint(SEM.from_preset("cpu"), tmp_path / "ck.pt")
+    out2 = tmp_path / "m2.png"
+    assert main(["match-pair", str(p0), str(p1), "--output_path", str(out2), "--checkpoint", str(ck),
+                 "--device", "cpu"]) == 0
+    assert cv2.imread(str(out2)) is not None
     pic = cv2.imread(str(out))
     assert pic is not None and pic.shape[1] == 320 and pic.shape[0] >= 120
     assert main(["match-pair", str(p0), str(p1), "--output_path", str(out)]) == 2  # exists: refused
