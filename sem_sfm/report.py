@@ -957,18 +957,24 @@ def table_html(result: Mapping[str, Any], sides: Sequence[Side]) -> str:
     """The side-by-side table: the evaluator's rows (:func:`sem_sfm.evaluate.table_rows`) per side."""
     from .evaluate import table_rows
 
-    cols = {}
-    for s in sides:
+    def rows_of(s: Side) -> list[tuple[str, str]]:
         m = result["metrics"].get(s.label)
         if m is not None:
-            cols[s.label] = dict(table_rows({**m, "timings": s.stage_times}))
+            return table_rows({**m, "timings": s.stage_times})
+        # a failed side: only the times of the stages it ran
+        return [(f"time {k} (s)", f"{float(v):.1f}") for k, v in (s.stage_times or {}).items()
+                if isinstance(v, (int, float))]
+
+    cols = {s.label: dict(rows_of(s)) for s in sides}
     names: list[str] = []
     for s in sides:
-        m = result["metrics"].get(s.label)
-        if m is not None:
-            for n, _ in table_rows({**m, "timings": s.stage_times}):
-                if n not in names:
-                    names.append(n)
+        for n, _ in rows_of(s):
+            if n not in names:
+                names.append(n)
+    # metrics first, then stage times, the total last
+    names = ([n for n in names if not n.startswith("time ")]
+             + [n for n in names if n.startswith("time ") and n != "time total (s)"]
+             + [n for n in names if n == "time total (s)"])
     if not names:
         names = ["registered"]
     # Which side is better per row (only for rows with a clear direction).
@@ -985,7 +991,7 @@ def table_html(result: Mapping[str, Any], sides: Sequence[Side]) -> str:
                    for k, s in enumerate(sides))
     rows = []
     for n in names:
-        vals = [cols.get(s.label, {}).get(n, "-") if s.label in cols else "-" for s in sides]
+        vals = [cols.get(s.label, {}).get(n, "-") for s in sides]
         nums = [num(v) for v in vals]
         best = None
         valid = [x for x in nums if x is not None]
