@@ -416,7 +416,10 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     if not models:
         raise NothingReconstructed(
             f"no model could be reconstructed from {database_path} ({num_images} images, "
-            f"{num_verified} verified pairs)")
+            f"{num_verified} verified pairs): no image pair could start a model"
+            + (f" (it needs {conf.init_min_num_inliers} inliers and a {conf.init_min_tri_angle:g} deg "
+               f"triangulation angle: too few views, too little baseline, or a pure rotation)"
+               if conf.mapper == "incremental" else ""))
     best = max(models, key=lambda m: (m["num_reg_images"], m["num_points3D"]))
     rec = recs[best["index"]]
     out = sparse_dir / "0"
