@@ -357,10 +357,11 @@ def skipped_note(image_path: str | Path) -> str:
     return f" ({len(skipped)} skipped: {listed}{'; ...' if len(skipped) > 3 else ''})"
 
 
-def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
+def read_image(path: str | Path, grayscale: bool = False, apply_orientation: bool = False) -> np.ndarray:
     """Read an image as uint8, ``(H, W, 3)`` RGB or ``(H, W)`` gray, pixels AS STORED.
 
-    The EXIF orientation is ignored (as COLMAP does; see the module doc). 16-bit images are
+    The EXIF orientation is ignored (as COLMAP does; see the module doc) unless
+    ``apply_orientation`` (then the pixels are the EXIF-upright image). 16-bit images are
     scaled to 8 bit; an alpha channel is dropped. Raises :class:`SemSfmError` naming the file
     if it cannot be decoded.
     """
@@ -373,7 +374,9 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
         raise SemSfmError(f"cannot read image {path}: {e.strerror or e}") from None
     if data is None or data.size == 0:
         raise SemSfmError(f"cannot read image {path}: file is missing or empty")
-    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+    if not apply_orientation:
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
     try:
         img = cv2.imdecode(data, flags)
     except cv2.error:

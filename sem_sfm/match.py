@@ -44,6 +44,7 @@ import numpy as np
 
 from .config import Presets, atomic_write_text, to_dict
 from .errors import SemSfmError
+from .images import read_image
 
 logger = logging.getLogger(__name__)
 
@@ -188,29 +189,9 @@ _ORIENTATIONS = (  # the 8 EXIF orientations as numpy transforms of the stored (
 
 
 def decode_gray(path: Path, apply_orientation: bool) -> np.ndarray:
-    """Gray uint8 pixels of an image, with or without its EXIF orientation applied.
-
-    Converted like :func:`sem_sfm.images.read_image` (16 bit scaled, alpha dropped, BGR->gray);
-    an undecodable file raises :class:`SemSfmError` naming it.
-    """
-    import cv2
-
-    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
-    if not apply_orientation:
-        flags |= cv2.IMREAD_IGNORE_ORIENTATION
-    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
-    img = cv2.imdecode(data, flags) if data is not None and data.size else None
-    if img is None:
-        raise SemSfmError(f"cannot read image {path}: missing, empty or not a decodable image")
-    if img.dtype == np.uint16:
-        img = (img.astype(np.float32) / 257.0).round().astype(np.uint8)
-    elif img.dtype != np.uint8:
-        img = np.clip(img, 0, 255).astype(np.uint8)
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, :3]
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    return np.ascontiguousarray(img)
+    """Gray uint8 pixels ``(H, W)`` of an image, with or without its EXIF orientation applied
+    (:func:`sem_sfm.images.read_image`; an undecodable file raises :class:`SemSfmError`)."""
+    return np.ascontiguousarray(read_image(path, grayscale=True, apply_orientation=apply_orientation))
 
 
 def upright_to_stored(stored: np.ndarray, upright: np.ndarray, what: str = "image") -> np.ndarray:
