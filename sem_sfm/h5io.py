@@ -465,18 +465,13 @@ def _resolve_key(key: str, by_flat: dict[str, str] | None) -> tuple[str, str] | 
     return cands[0] if len(cands) == 1 else None
 
 
-@_reader
-def list_matches_pairs(path, image_names=None) -> list[tuple[str, str]]:
-    """Pairs ``(name0, name1)`` in ``matches.h5``, in stored orientation, sorted by key.
-
-    Names come from the group attributes written by :func:`write_matches`; for files written
-    by hloc they are recovered from the key with ``image_names`` (needed to undo ``/`` -> ``-``
-    and the legacy ``_`` separator); a key that cannot be resolved raises :class:`SemSfmError`.
-    """
+def _list_pairs(path, image_names, dataset: str) -> list[tuple[str, str]]:
+    """Pairs ``(name0, name1)`` of the pair groups holding ``dataset``, sorted by key (see
+    :func:`list_matches_pairs`)."""
     by_flat = None if image_names is None else {n.replace("/", "-"): n for n in image_names}
     with _use(path, "r") as f:
         out = []
-        for key, g in sorted(_list_pair_groups(f, "matches0"), key=lambda x: x[0]):
+        for key, g in sorted(_list_pair_groups(f, dataset), key=lambda x: x[0]):
             if "name0" in g.attrs and "name1" in g.attrs:
                 out.append((_stored_name(g, "name0", ""), _stored_name(g, "name1", "")))
                 continue
@@ -485,6 +480,17 @@ def list_matches_pairs(path, image_names=None) -> list[tuple[str, str]]:
                 raise SemSfmError(f"h5 file {_fname(f)}: cannot tell the image names of pair key {key!r}")
             out.append(names)
         return out
+
+
+@_reader
+def list_matches_pairs(path, image_names=None) -> list[tuple[str, str]]:
+    """Pairs ``(name0, name1)`` in ``matches.h5``, in stored orientation, sorted by key.
+
+    Names come from the group attributes written by :func:`write_matches`; for files written
+    by hloc they are recovered from the key with ``image_names`` (needed to undo ``/`` -> ``-``
+    and the legacy ``_`` separator); a key that cannot be resolved raises :class:`SemSfmError`.
+    """
+    return _list_pairs(path, image_names, "matches0")
 
 
 # ----------------------------------------------------------------------------- raw dense matches
@@ -544,15 +550,4 @@ def read_raw_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarr
 @_reader
 def list_raw_pairs(path, image_names=None) -> list[tuple[str, str]]:
     """Pairs ``(name0, name1)`` in ``matches_raw.h5`` in stored orientation, sorted by key."""
-    by_flat = None if image_names is None else {n.replace("/", "-"): n for n in image_names}
-    with _use(path, "r") as f:
-        out = []
-        for key, g in sorted(_list_pair_groups(f, "keypoints0"), key=lambda x: x[0]):
-            if "name0" in g.attrs and "name1" in g.attrs:
-                out.append((_stored_name(g, "name0", ""), _stored_name(g, "name1", "")))
-                continue
-            names = _resolve_key(key, by_flat)
-            if names is None:
-                raise SemSfmError(f"h5 file {_fname(f)}: cannot tell the image names of pair key {key!r}")
-            out.append(names)
-        return out
+    return _list_pairs(path, image_names, "keypoints0")
