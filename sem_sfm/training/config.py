@@ -67,34 +67,25 @@ class TrainConfig:
     log_every: int = 10  # write a metrics line every this many steps
 
 
+# what a 2-core shared machine affords: 256x192 rendered pairs, batch 1, rendered pairs cached
+_CPU_PRESET = {
+    "image_size": [256, 192],
+    "steps": 1500,
+    "lr": 5e-4,
+    "warmup_steps": 50,
+    "decay_milestones": [1000, 1300],
+    "val_every": 100,
+    "val_pairs": 12,
+    "ckpt_every": 25,
+    "cache_dir": "outputs/render_cache",
+}
+
 TRAIN_PRESETS = Presets(
     TrainConfig,
     {
-        # what a 2-core shared machine affords: 256x192 rendered pairs, batch 1, rendered pairs cached
-        "cpu": {
-            "image_size": [256, 192],
-            "steps": 1500,
-            "lr": 5e-4,
-            "warmup_steps": 50,
-            "decay_milestones": [1000, 1300],
-            "val_every": 100,
-            "val_pairs": 12,
-            "ckpt_every": 25,
-            "cache_dir": "outputs/render_cache",
-        },
+        "cpu": _CPU_PRESET,
         # track b: the first 200 steps distil DISK's descriptors into the backbone (same data), then as cpu
-        "cpu-disk": {
-            "image_size": [256, 192],
-            "steps": 1500,
-            "lr": 5e-4,
-            "warmup_steps": 50,
-            "decay_milestones": [1000, 1300],
-            "val_every": 100,
-            "val_pairs": 12,
-            "ckpt_every": 25,
-            "cache_dir": "outputs/render_cache",
-            "distill_steps": 200,
-        },
+        "cpu-disk": {**_CPU_PRESET, "distill_steps": 200},
         "gpu": {
             "model_preset": "paper",
             "image_size": [640, 480],
