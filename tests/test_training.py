@@ -336,3 +336,23 @@ def test_train_pipeline_smoke(tmp_path):
     assert (out / "best.pt").exists() and (out / "loss.png").exists()
     recs = [l for l in (out / "metrics.jsonl").read_text().splitlines() if '"val"' in l]
     assert recs and "auc10" in recs[-1]
+
+
+def test_resume_keeps_the_recorded_architecture(tmp_path, monkeypatch):
+    """A run resumed after its named model preset changed continues with the architecture it started with."""
+    from sem_sfm.model import config as model_config
+    from sem_sfm.training.trainer import Trainer
+
+    torch.set_num_threads(1)
+    conf = _tiny_conf(_photo_folder(tmp_path, 1), steps=2)
+    a = Trainer(conf, tmp_path / "run")
+    a.run(steps=1, progress=False)
+    started = a.model.conf
+    # the "cpu" preset is edited afterwards (as happened when it was made lighter)
+    monkeypatch.setitem(model_config.SEM_PRESETS, "cpu", {**model_config.SEM_PRESETS["cpu"], "initial_dim": 16,
+                                                          "block_dims": [16, 32, 96, 128, 128]})
+    assert model_config.get_config("cpu").block_dims[0] == 16
+    b = Trainer(conf, tmp_path / "run")
+    assert b.step == 1 and b.model.conf == started
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k

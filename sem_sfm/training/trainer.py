@@ -101,6 +101,17 @@ def _set_rng_state(st: dict) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
+def _resume_model_config(path: Path) -> dict | None:
+    """The SEMConfig (as a dict) recorded in a resume state, or None if the file has none."""
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise SemSfmError(f"cannot read training state {path}: {e}") from None
+    if isinstance(st, dict) and isinstance(st.get("model_config"), dict):
+        return st["model_config"]
+    return None
+
+
 class Trainer:
     """One training run. ``Trainer(conf, output_path).run()``; resumes from ``output_path/last.pt``."""
 
@@ -130,7 +141,13 @@ class Trainer:
         torch.manual_seed(conf.seed)
         np.random.seed(conf.seed)
         random.seed(conf.seed)
-        if conf.init_checkpoint:
+        last = self.out / "last.pt"
+        resumed_model_conf = _resume_model_config(last) if last.exists() else None
+        if resumed_model_conf is not None:
+            # a resumed run keeps the architecture it started with, even if the named preset has
+            # changed since (the resume state records the full SEMConfig)
+            self.model = SEM(resumed_model_conf)
+        elif conf.init_checkpoint:
             self.model = SEM.from_checkpoint(conf.init_checkpoint).float()
         else:
             self.model = SEM.from_preset(conf.model_preset)
@@ -157,7 +174,6 @@ class Trainer:
         self.step = 0
         self.best_val = math.inf
         self.history: list[dict] = []
-        last = self.out / "last.pt"
         if last.exists():
             self.load_state(last)
             logger.info("resumed %s at step %d", last, self.step)
