@@ -45,14 +45,20 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 class SEMMatcher:
     is_sem = True
 
-    def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM"):
+    def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM",
+                 overrides: dict | None = None):
+        import dataclasses
+
         import torch
 
         from sem_sfm.model import SEM
+        from sem_sfm.model.config import _validate
 
         self.name = name
 
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
+        if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise
+            self.model.conf = _validate(dataclasses.replace(self.model.conf, **overrides))
         self.resize, self.device, self.torch = resize, device, torch
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray, resize: int | None = None, short_side: int | None = None):
@@ -128,6 +134,22 @@ class SIFTMatcher:
         return xy0[i], xy1[j], 1.0 - best[i]
 
 
+def parse_overrides(text: str) -> dict:
+    """``"coarse_threshold=0.05,border_rm=1"`` -> ``{"coarse_threshold": 0.05, "border_rm": 1}``, typed by
+    SEMConfig's defaults; an unknown field raises."""
+    from sem_sfm.config import ConfigError
+    from sem_sfm.model.config import SEMConfig
+
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, _, val = item.partition("=")
+        if key not in SEMConfig.__dataclass_fields__:
+            raise ConfigError(f"unknown SEMConfig field {key!r} in checkpoint override {item!r}")
+        default = getattr(SEMConfig, key)
+        out[key] = type(default)(val) if isinstance(default, (int, float, str)) else val
+    return out
+
+
 # ------------------------------------------------------------------------------------------ pair sets
 def _grey(img):
     import cv2
@@ -135,11 +157,12 @@ def _grey(img):
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
 
 
-def rendered_pairs(n: int, size, cache_dir: Path | None):
-    """Held-out test-split pairs: (id, img0, img1, K0, K1, T_0to1, texture score)."""
+def rendered_pairs(n: int, size, cache_dir: Path | None, split: str = "test"):
+    """Held-out pairs of ``split`` ("test", or "val" for model selection): (id, img0, img1, K0, K1, T_0to1,
+    texture score)."""
     from sem_sfm.training.datasets import RenderedPairs
 
-    ds = RenderedPairs("test", n, size, (0.3, 0.8), None, cache_dir=cache_dir)
+    ds = RenderedPairs(split, n, size, (0.3, 0.8), None, cache_dir=cache_dir)
     for k in range(n):
         s = ds[k]
         i0 = (s["image0"][0].numpy() * 255).round().astype(np.uint8)
@@ -277,7 +300,12 @@ def format_table(results: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, action="append",
-                    help="SEM checkpoint (repeat to compare several; named SEM, SEM2, .. or LABEL=PATH)")
+                    help="SEM checkpoint (repeat to compare several; named SEM, SEM2, .. or LABEL=PATH); "
+                         "LABEL=PATH@field=value,.. overrides inference fields of its config, e.g. "
+                         "t05=w.pt@coarse_threshold=0.05")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="rendered pairs: the test split (reporting) or the val split (model selection: "
+                         "thresholds, checkpoints); both are seeds never used in training")
     ap.add_argument("--output_path", type=Path, default=None, help="folder for results.json")
     ap.add_argument("--sets", default="rendered,temple,fountain,graffiti")
     ap.add_argument("--resize", type=int, default=320,
@@ -296,14 +324,18 @@ def main(argv=None) -> int:
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
     matchers = []
     for k, c in enumerate(args.checkpoint):
-        label, path = c.split("=", 1) if "=" in c else (f"SEM{k + 1 if k else ''}", c)
-        matchers.append(SEMMatcher(path, args.resize, args.device, label))
+        path, _, ov = c.partition("@")
+        label, path = path.split("=", 1) if "=" in path else (f"SEM{k + 1 if k else ''}", path)
+        overrides = parse_overrides(ov)
+        matchers.append(SEMMatcher(path, args.resize, args.device, label, overrides))
     matchers.append(SIFTMatcher(args.sift_max_size))
     results: dict = {}
     t0 = time.time()
     if "rendered" in sets:
-        eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), args.rendered_cache),
-                  f"rendered test {args.rendered_size[0]}x{args.rendered_size[1]}", results)
+        cache = args.rendered_cache if args.split == "test" else args.rendered_cache.with_name(
+            args.rendered_cache.name.replace("test", "") + "val")
+        eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), cache, args.split),
+                  f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}", results)
     for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):
         if key in sets:
             if (DATA / folder / "gt").is_dir():
