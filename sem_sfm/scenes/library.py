@@ -1,10 +1,11 @@
 """Named scenes shipped in ``sample_scenes/`` and the writer of a scene folder.
 
 - ``demo``: a furnished, richly textured room (noise, blobs, bricks, planks, posters) with a cluster
-  of boxes, stairs, a sphere and a pillar in the middle; 16 views on an orbit around the cluster.
-  SIFT reconstructs it fully.
-- ``hard``: the same kind of orbit in a room of plain paint, two-colour tiles, identical windows,
-  bricks and checkerboards: low texture and strong repetition, where SIFT falls short.
+  of boxes, stairs, a sphere and a pillar in the middle; 16 views around the cluster at varying
+  distance, height and aim (:func:`_demo_views`). SIFT reconstructs it fully.
+- ``hard``: a plain 16-view orbit (radius 4.2 m) in a room of plain paint, two-colour tiles,
+  identical windows, bricks and checkerboards: low texture and strong repetition, where SIFT
+  falls short.
 
 :func:`write_scene` renders the views and writes ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and
 ``gt/scene.json`` (layout in :mod:`sem_sfm.scenes.gt`). Everything is drawn from the seed, so the
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SemSfmError
-from .cameras import intrinsics, orbit
+from .cameras import intrinsics, look_at, orbit
 from .geometry import Cylinder, Material, Planar, Scene, Sphere, box, rect, stairs
 from .gt import write_colmap_text, write_depth_png, write_image_png
 from .render import CameraEffects, EffectsConfig, RenderConfig, render, sample_effects
@@ -102,9 +103,41 @@ def _orbit_views(rng, n=16, size=(640, 480), hfov=65.0, radius=4.2, height=1.6):
     return [(f"view_{i:03d}.png", K, T) for i, T in enumerate(poses)]
 
 
+def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height=(0.9, 2.4),
+                target_spread=(0.7, 0.7, 0.4), roll_deg=6.0):
+    """The demo's camera path: once around the object cluster, like an orbit, but with the distance
+    to the centre, the height and the look-at point varying from view to view.
+
+    A circle of cameras whose optical axes all meet in one point is a critical configuration for
+    self-calibration: the focal length is barely constrained by the images. On the earlier plain
+    orbit (radius 4.2 m, height 1.6 +- 0.3 m, all aimed at one point) COLMAP's mapper converged in
+    2 of 12 seeds to a focal of 509-515 px instead of 502.3, with the poses of one side of the
+    orbit 2-4 degrees off (AUC@5 57-65 instead of 97). Here the distance (``radius`` metres, two
+    periods of a sine over the path), the height (``height`` metres, two periods, another phase),
+    the aim (the cluster centre plus uniform offsets up to ``target_spread`` metres in x, y, z) and
+    the roll (up to ``roll_deg``) vary, so the views see the cluster and the walls at many depths
+    with axes that do not meet; neighbouring views still overlap widely.
+    """
+    K = intrinsics(size, hfov)
+    u = np.arange(n) / n  # position along the path, one turn
+    a = 2 * np.pi * (u + rng.uniform(-0.15, 0.15, n) / n)  # azimuth, jittered by +-15% of a step
+
+    def wave(lo_hi):  # two periods over the path, random phase
+        return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * (0.5 + 0.5 * np.sin(4 * np.pi * u + rng.uniform(0, 2 * np.pi)))
+
+    r, h = wave(radius), wave(height)
+    views = []
+    for i in range(n):
+        eye = np.array([r[i] * np.cos(a[i]), r[i] * np.sin(a[i]), h[i]])
+        target = np.array([0.0, 0.0, 0.6]) + rng.uniform(-1, 1, 3) * np.asarray(target_spread)
+        T = look_at(eye, target, roll=np.radians(rng.uniform(-roll_deg, roll_deg)))
+        views.append((f"view_{i:03d}.png", K, T))
+    return views
+
+
 SCENES = {
-    "demo": {"build": demo_scene, "views": _orbit_views, "seed": 2024,
-             "about": "textured room, object cluster, 16-view orbit"},
+    "demo": {"build": demo_scene, "views": _demo_views, "seed": 2024,
+             "about": "textured room, object cluster, 16 views around it at varying distance, height and aim"},
     "hard": {"build": hard_scene, "views": _orbit_views, "seed": 2025,
              "about": "plain, tiled, checkered and repetitive surfaces, 16-view orbit"},
 }
