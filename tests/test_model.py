@@ -298,12 +298,13 @@ def test_fine_windows_and_expectation():
 
 
 @pytest.mark.parametrize("masked", [False, True])
-@pytest.mark.parametrize("max_entries,block", [(1 << 26, 1 << 21), (1 << 26, 200), (700, 200)])
-def test_fast_band_match_equals_band_match(masked, max_entries, block):
+@pytest.mark.parametrize("block,workers", [(1 << 21, 1), (200, 1), (37, 1), (37, 3)])
+def test_fast_band_match_equals_band_match(masked, block, workers):
     """The inference matcher gives band_match's results (incl. underflowing rows/columns)."""
     from sem_sfm.model.epipolar import band_log_dual_softmax, band_match
     from sem_sfm.model.sem import fast_band_match
 
+    n_threads = torch.get_num_threads()
     torch.manual_seed(0)
     f0, f1 = torch.randn(2, 50, 16) * 3, torch.randn(2, 40, 16) * 3
     f0[0, 7] *= 40  # one very peaked row: other rows underflow against the block maximum
@@ -312,7 +313,8 @@ def test_fast_band_match_equals_band_match(masked, max_entries, block):
         mask[1, 3] = False  # an empty row: filled (global) by both
     gt = (torch.tensor([0, 1, 1]), torch.tensor([7, 3, 10]), torch.tensor([5, 6, 39]))
     ref = band_match(f0, f1, mask, 0.1, gt=gt)
-    got = fast_band_match(f0, f1, mask, 0.1, gt=gt, max_entries=max_entries, block_entries=block)
+    got = fast_band_match(f0, f1, mask, 0.1, gt=gt, block_entries=block, workers=workers)
+    assert torch.get_num_threads() == n_threads  # the worker threads leave the setting as it was
     dense = band_log_dual_softmax(f0, f1, mask, 0.1)
     assert torch.allclose(got.row_max, dense.max(2).values, atol=1e-3, rtol=1e-5)
     for name in ("row_max", "col_max", "lse_row", "lse_col", "gt_log_m"):
@@ -321,6 +323,39 @@ def test_fast_band_match_equals_band_match(masked, max_entries, block):
     # mutual nearest neighbours by value agree with band_match's arg-max test
     mutual_ref = ref.col_argmax.gather(1, ref.row_argmax) == torch.arange(50)[None]
     assert torch.equal(SEM._mutual(got), mutual_ref) and torch.equal(SEM._mutual(ref), mutual_ref)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_fast_band_match_lazy_band_equals_dense_mask(workers):
+    """An EpipolarBand (expanded block by block inside the matcher, float masks) gives what its
+    dense boolean mask gives: padding keys, a fallback pair, empty rows; and counts the band."""
+    from sem_sfm.model.epipolar import EpipolarBand, band_match
+    from sem_sfm.model.sem import _grid, fast_band_match
+
+    torch.manual_seed(1)
+    xy0 = _grid(6, 8, 8, "cpu")[None].repeat(3, 1, 1)
+    xy1 = _grid(5, 9, 8, "cpu")[None].repeat(3, 1, 1)
+    F = torch.randn(3, 3, 3)
+    F[2] = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 100.0]])  # y1 = y0 + 100: rows empty
+    ok = torch.tensor([True, False, True])
+    kv = torch.ones(3, 45, dtype=torch.bool)
+    kv[:, 40:] = False
+    qv = torch.ones(3, 48, dtype=torch.bool)
+    qv[:, 44:] = False
+    f0, f1 = torch.randn(3, 48, 16) * 2, torch.randn(3, 45, 16) * 2
+    band = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, ok, key_valid=kv)
+    dense = band.dense()
+    assert not bool(dense[2].all()) and bool(dense[2, :, :40].all())  # empty rows: every valid key
+    gt = (torch.tensor([0, 1, 2, 0]), torch.tensor([3, 5, 7, 40]), torch.tensor([4, 44, 2, 30]))
+    stats = {"query_valid": qv}
+    got = fast_band_match(f0, f1, band, 0.1, gt=gt, block_entries=90, stats=stats, workers=workers)
+    ref = fast_band_match(f0, f1, dense, 0.1, gt=gt, block_entries=1 << 20, workers=1)
+    lean = band_match(f0, f1, band, 0.1, gt=gt)
+    for name in ("row_max", "col_max", "lse_row", "lse_col", "gt_log_m"):
+        assert torch.allclose(getattr(got, name), getattr(ref, name), atol=1e-4, rtol=1e-5), name
+        assert torch.allclose(getattr(got, name), getattr(lean, name), atol=1e-3, rtol=1e-5), name
+    assert torch.equal(got.row_argmax, ref.row_argmax) and torch.equal(got.row_argmax, lean.row_argmax)
+    assert torch.equal(stats["band_keys"], (dense & qv[:, :, None]).sum((1, 2)).float())
 
 
 def test_backbone_folded_batchnorm_equals_train_path():

@@ -109,6 +109,10 @@ class ResNetFPN_32_8_2(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x ``(B, 1, H, W)``, H and W multiples of 32 -> (f32, f8, f2)."""
         x0 = self.relu(conv_bn(self.conv1, self.bn1, x))
+        if not self.training:
+            # inference: NHWC activations (oneDNN's faster layout for these narrow convolutions;
+            # same values up to float rounding). Training keeps NCHW (bit-identical to before).
+            x0 = x0.contiguous(memory_format=torch.channels_last)
         x1 = self.layer1(x0)
         x2 = self.layer2(x1)
         x3 = self.layer3(x2)

@@ -160,94 +160,220 @@ def _lse(x: torch.Tensor, dim: int) -> torch.Tensor:
     return (x - m).clamp_min_(-80.0).exp_().sum(dim).log_().add_(m.squeeze(dim))
 
 
+def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tensor | None) -> torch.Tensor | None:
+    """Rows ``a:e`` of pair ``b``'s filled band as floats ``(e - a, S)``: 1.0 = key allowed, 0.0 = not.
+
+    ``mask``: a (B, L, S) bool tensor, an :class:`EpipolarBand` (its lines times the keys, one small
+    GEMM per block) or None (returns None: every key). Built with float arithmetic only (CPU bool
+    kernels are ~20x slower than float ones): ``|d| <= w`` is ``clamp(sign(w - |d|) + 1, max=1)``,
+    exact because ``w - |d| >= 0`` iff ``|d| <= w`` in IEEE arithmetic. Empty rows get every key
+    (every valid key: ``kvf`` (B, S) float 1/0 padding mask of an EpipolarBand).
+    """
+    if mask is None:
+        return None
+    n = e - a
+    kv = None
+    if isinstance(mask, EpipolarBand):
+        kv = None if kvf is None else kvf[b]
+        if mask.dense_pairs is not None and bool(mask.dense_pairs[b]):  # pair without F: global
+            return None if kv is None else out[:n].copy_(kv[None].expand(n, -1))
+        keep = torch.mm(mask.lines[b, a:e], mask.keys[b].t(), out=out[:n])  # signed distances
+        keep.abs_().neg_().add_(mask.half_width).sign_().add_(1.0).clamp_max_(1.0)
+        if kv is not None:
+            keep.mul_(kv[None])
+    else:
+        keep = out[:n].copy_(mask[b, a:e].view(torch.uint8) if mask.dtype == torch.bool else mask[b, a:e])
+    empty = keep.amax(1) == 0  # (n,) rows with an empty band
+    if bool(empty.any()):
+        fill = empty.to(keep.dtype)[:, None]
+        keep = torch.maximum(keep, fill if kv is None else fill * kv[None], out=keep)
+    return keep
+
+
+def _for_blocks(starts, make_state, work, workers: int) -> list:
+    """Run ``work(state, a)`` for every block start ``a``; returns the per-worker states.
+
+    ``workers <= 1``: inline, one state. Otherwise ``workers`` Python threads, each with ONE
+    intra-op thread and its own ``make_state()``, take blocks from a shared queue. Why: a block's
+    ops are small (~0.1 ms), so with OpenMP every op is a fork/join of all threads, and on a
+    shared machine each join waits for the most-delayed thread (measured on 2 busy cores: 2x
+    slower than one thread). Here there is one join per pass, and a delayed thread simply takes
+    fewer blocks. torch ops release the GIL, so the threads run in parallel.
+    """
+    if workers <= 1 or len(starts) < 2:
+        st = make_state()
+        for a in starts:
+            work(st, a)
+        return [st]
+    import threading
+
+    it = iter(starts)
+    lock = threading.Lock()
+    inference = torch.is_inference_mode_enabled()
+    states = [make_state() for _ in range(workers)]
+    errors: list = []
+    prev = torch.get_num_threads()
+
+    def run(st):
+        try:
+            torch.set_num_threads(1)  # this thread's OpenMP/MKL team
+            with torch.inference_mode(inference), torch.no_grad():
+                while True:
+                    with lock:
+                        a = next(it, None)
+                    if a is None:
+                        return
+                    work(st, a)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(st,), daemon=True) for st in states]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        torch.set_num_threads(prev)  # the workers' call also changed the process default
+    if errors:
+        raise errors[0]
+    return states
+
+
 @torch.no_grad()
-def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask: torch.Tensor | None, temperature: float,
-                    gt=None, max_entries: int = 1 << 27, block_entries: int = 1 << 21) -> BandMatchResult:
+def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float, gt=None,
+                    block_entries: int = 1 << 18, stats: dict | None = None,
+                    workers: int | None = None) -> BandMatchResult:
     """Inference version of :func:`sem_sfm.model.epipolar.band_match` (no gradient, same results).
 
     ``log M = 2 s - lse_row - lse_col`` with ``s = <f0, f1> / (C temperature)``, masked entries
-    :data:`~sem_sfm.model.epipolar.NEG` (``mask`` (B, L, S) bool; empty rows are filled = global).
+    :data:`~sem_sfm.model.epipolar.NEG`. ``mask``: None (dense dual softmax), a (B, L, S) bool
+    tensor, or an :class:`EpipolarBand` (expanded block by block, never as a whole); empty rows are
+    filled (global), as everywhere.
 
-    Speed on CPUs (where this is the costliest part of SEM): each entry is exponentiated once,
-    against its row maximum ``m_i`` (exact row log-sum-exps); the same exponentials, weighted by
-    ``exp(m_i - G)`` (``G`` the running maximum of the pair), give the column sums in one batched
-    mat-vec. Exponents are clamped at -80 (no slow denormals; relative error <= n e^-80). Columns
-    whose log-sum falls below ``G - 60`` (float32 may have lost their entries) are recomputed
-    exactly. The similarity is kept when it has at most ``max_entries`` entries, else recomputed in
-    the second pass; temporaries are blocks of ``block_entries``.
+    Speed on CPUs (where this is the costliest part of SEM): blocks of ``block_entries`` similarities
+    (rows of one pair), each computed by one GEMM into a reused buffer and finished while it is in
+    the L2 cache; nothing of size L x S is ever allocated (fresh large buffers cost page faults).
+    Pass 1 exponentiates each entry once, against its row maximum ``m_i`` (exact row log-sum-exps);
+    the same exponentials, weighted by ``exp(m_i - G)`` (``G`` the running maximum), give the
+    column sums by one mat-vec per block. Exponents are clamped at -80 (no slow denormals; relative
+    error <= n e^-80). Columns whose log-sum falls below ``G - 60`` (float32 may have lost their
+    entries) are recomputed exactly. Pass 2 recomputes each block's GEMM (cheaper than storing
+    L x S) and forms ``log M`` with one rank-2 update for the row/column maxima. Masks are applied
+    with float arithmetic (``s * keep + NEG * (1 - keep)``, exact). Blocks are spread over
+    ``workers`` single-threaded Python threads (default: ``torch.get_num_threads()`` on CPU, see
+    :func:`_for_blocks`; 1 on other devices).
 
     ``col_argmax`` is not computed (filled with -1): mutual nearest neighbours are tested with
     values, ``row_max[i] >= col_max[row_argmax[i]]`` (what :meth:`SEM._mutual` does).
+    ``stats`` (optional dict): receives ``"band_keys"`` (B,) float, the number of (query, key)
+    entries inside the filled band, over the queries of ``stats["query_valid"]`` (B, L) bool when
+    given (all queries otherwise).
     """
     f0, f1 = f0.float(), f1.float()  # fp16 (autocast) sums of exponentials would lose too much
     B, L, C = f0.shape
     S = f1.shape[1]
     dev, dt = f0.device, f0.dtype
     scale = 1.0 / (C * temperature)
-    f1t = f1.transpose(1, 2)
-    inv = None
-    if mask is not None:
-        inv = ~fill_empty_rows(mask)
-    cs = max(1, min(L, max_entries // max(1, B * S)))  # rows per similarity block
-    rb = max(1, block_entries // max(1, B * S))  # rows per exponential block
-    stored = cs >= L
-
-    def sim(a: int, e: int) -> torch.Tensor:
-        x = torch.matmul(f0[:, a:e], f1t).mul_(scale)  # (B, e - a, S)
-        if inv is not None:
-            x.masked_fill_(inv[:, a:e], NEG)
-        return x
-
+    rb = max(1, min(L, block_entries // max(1, S)))  # rows per block
+    if workers is None:
+        workers = torch.get_num_threads() if dev.type == "cpu" else 1
+    kvf = None
+    if isinstance(mask, EpipolarBand) and mask.key_valid is not None:
+        kvf = mask.key_valid.to(dt)
+    qv = None if stats is None or stats.get("query_valid") is None else stats["query_valid"].to(dt)
     lse_row = torch.empty(B, L, device=dev, dtype=dt)
-    col_sum = torch.zeros(B, 1, S, device=dev, dtype=dt)  # sum_i exp(s_ij - G)
-    G = torch.full((B, 1, 1), -float("inf"), device=dev, dtype=dt)
-    kept = None
-    for a in range(0, L, cs):
-        e = min(L, a + cs)
-        x = sim(a, e)
-        if stored:
-            kept = x
-        for r in range(0, e - a, rb):
-            xs = x[:, r:r + rb]
-            m = xs.amax(dim=2, keepdim=True)  # (B, r, 1)
-            ex = (xs - m).clamp_min_(-80.0).exp_()
-            lse_row[:, a + r:a + r + xs.shape[1]] = ex.sum(2).log_().add_(m[..., 0])
-            g_new = torch.maximum(G, m.amax(dim=1, keepdim=True))
-            col_sum.mul_((G - g_new).clamp_min_(-80.0).exp_())
-            w = (m - g_new).clamp_min_(-80.0).exp_().transpose(1, 2)  # (B, 1, r)
-            col_sum.baddbmm_(w, ex)
-            G = g_new
-            del ex
-        del x
-    lse_col = col_sum[:, 0].log_().add_(G[:, 0])  # (B, S)
-    bad = lse_col <= G[:, 0] - 60.0
-    if bool(bad.any()):  # exact log-sum-exp of the columns that may have underflowed
-        exact = torch.full((B, S), -float("inf"), device=dev, dtype=dt)
-        for a in range(0, L, cs):
-            x = kept if kept is not None else sim(a, min(L, a + cs))
-            exact = torch.logaddexp(exact, _lse(x, 1))
-        lse_col = torch.where(bad, exact, lse_col)
+    lse_col = torch.empty(B, S, device=dev, dtype=dt)
     row_max = torch.empty(B, L, device=dev, dtype=dt)
     row_arg = torch.empty(B, L, device=dev, dtype=torch.long)
-    col_max = torch.full((B, S), -float("inf"), device=dev, dtype=dt)
-    for a in range(0, L, cs):
-        e = min(L, a + cs)
-        x = kept if kept is not None else sim(a, e)
-        logm = x.mul_(2).sub_(lse_row[:, a:e, None]).sub_(lse_col[:, None, :])
-        if inv is not None:
-            logm.masked_fill_(inv[:, a:e], NEG)
-        row_max[:, a:e], row_arg[:, a:e] = logm.max(2)
-        col_max = torch.maximum(col_max, logm.amax(1))
-        del x, logm
-    kept = None
+    col_max = torch.empty(B, S, device=dev, dtype=dt)
+    band_keys = torch.zeros(B, device=dev, dtype=dt)
+    starts = list(range(0, L, rb))
+
+    def buffers() -> dict:
+        # similarities, keep mask (1 / 0), 0-inside / NEG-outside, exponentials then log M
+        return {k: torch.empty(rb, S, device=dev, dtype=dt) for k in ("x", "k", "n", "e")}
+
+    def block(st: dict, b: int, a: int, e: int):
+        """(scaled similarity, keep, NEG-or-0) of rows a:e of pair b; keep/neg None when unmasked."""
+        n = e - a
+        x = torch.mm(f0[b, a:e], f1[b].t(), out=st["x"][:n]).mul_(scale)
+        keep = _keep_block(mask, b, a, e, st["k"], kvf)
+        neg = None if keep is None else torch.mul(keep, -NEG, out=st["n"][:n]).add_(NEG)
+        return x, keep, neg
+
+    for b in range(B):
+        # ---- pass 1: row log-sum-exps, column sums against the running maximum G ----
+        def pass1_state() -> dict:
+            return {**buffers(), "col_sum": torch.zeros(S, device=dev, dtype=dt), "G": -float("inf"),
+                    "keys": torch.zeros((), device=dev, dtype=dt)}
+
+        def pass1(st: dict, a: int, b=b):
+            e = min(L, a + rb)
+            x, keep, neg = block(st, b, a, e)
+            if keep is not None:
+                x = x.mul_(keep).add_(neg)  # masked entries exactly NEG
+                st["keys"] += keep.sum() if qv is None else qv[b, a:e] @ keep.sum(1)
+            m = x.amax(dim=1, keepdim=True)  # (n, 1)
+            ex = torch.sub(x, m, out=st["e"][: e - a]).clamp_min_(-80.0).exp_()
+            lse_row[b, a:e] = ex.sum(1).log_().add_(m[:, 0])
+            gm = float(m.max())
+            if gm > st["G"]:
+                st["col_sum"].mul_(math.exp(max(st["G"] - gm, -80.0)))
+                st["G"] = gm
+            st["col_sum"].addmv_(ex.t(), (m[:, 0] - st["G"]).clamp_min_(-80.0).exp_())
+
+        states = _for_blocks(starts, pass1_state, pass1, workers)
+        G = max(st["G"] for st in states)
+        col_sum = torch.zeros(S, device=dev, dtype=dt)
+        for st in states:
+            col_sum.add_(st["col_sum"], alpha=math.exp(max(st["G"] - G, -80.0)) if st["G"] > -math.inf else 0.0)
+            band_keys[b] += st["keys"]
+        lc = col_sum.log_().add_(G)  # (S,)
+        bad = lc <= G - 60.0
+        if bool(bad.any()):  # exact log-sum-exp of the columns that may have underflowed
+            exact = torch.full((S,), -float("inf"), device=dev, dtype=dt)
+            st = buffers()
+            for a in starts:
+                x, keep, neg = block(st, b, a, min(L, a + rb))
+                if keep is not None:
+                    x = x.mul_(keep).add_(neg)
+                exact = torch.logaddexp(exact, _lse(x, 0))
+            lc = torch.where(bad, exact, lc)
+        lse_col[b] = lc
+
+        # ---- pass 2: log M = 2 s - [lse_row, 1] @ [1; lse_col] (one rank-2 update), maxima ----
+        left = torch.stack([lse_row[b], torch.ones_like(lse_row[b])], 1)  # (L, 2)
+        right = torch.stack([torch.ones_like(lc), lc], 0)  # (2, S)
+
+        def pass2_state() -> dict:
+            return {**buffers(), "cm": torch.full((S,), -float("inf"), device=dev, dtype=dt)}
+
+        def pass2(st: dict, a: int, b=b, left=left, right=right):
+            e = min(L, a + rb)
+            x, keep, neg = block(st, b, a, e)
+            lg = torch.addmm(x, left[a:e], right, beta=2.0, alpha=-1.0, out=st["e"][: e - a])
+            if keep is not None:
+                lg.mul_(keep).add_(neg)
+            torch.max(lg, 1, out=(row_max[b, a:e], row_arg[b, a:e]))
+            torch.maximum(st["cm"], lg.amax(0), out=st["cm"])
+
+        states = _for_blocks(starts, pass2_state, pass2, workers)
+        col_max[b] = torch.stack([st["cm"] for st in states]).amax(0)
     col_arg = torch.full((B, S), -1, device=dev, dtype=torch.long)
+    if stats is not None:
+        stats["band_keys"] = band_keys
     gt_log_m = None
     if gt is not None:
         b, i, j = gt
         sij = (f0[b, i] * f1[b, j]).sum(-1) * scale
         gt_log_m = 2 * sij - lse_row[b, i] - lse_col[b, j]
-        if inv is not None:
-            gt_log_m = torch.where(inv[b, i, j], torch.full_like(gt_log_m, NEG), gt_log_m)
+        if isinstance(mask, EpipolarBand):
+            gt_log_m = torch.where(mask.contains(i, j, b), gt_log_m, torch.full_like(gt_log_m, NEG))
+        elif mask is not None:
+            rows = mask[b, i].to(torch.bool)  # (G, S)
+            inside = rows[torch.arange(rows.shape[0], device=dev), j] | ~rows.any(1)
+            gt_log_m = torch.where(inside, gt_log_m, torch.full_like(gt_log_m, NEG))
     return BandMatchResult(row_max, row_arg, col_max, col_arg, lse_row, lse_col, gt_log_m)
 
 
@@ -460,26 +586,16 @@ class SEM(nn.Module):
                     band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok,
                                                            key_valid=kv0)
                     match_mask = band01
-                    # at inference the matching takes a dense boolean mask when it is small enough
-                    # (with the fast matcher); under autograd band_match uses the lazy band
-                    dense = not self._grad(c0) and B * c0.shape[1] * c1.shape[1] <= DENSE_MASK_MAX_ENTRIES
-                    if dense:
-                        match_mask = _dense_band(Ft, xy0, xy1, half_width, ok, key_valid=kv1)
-                        n_keys = (v0.sum(1) * v1.sum(1)).float()  # (B,) real (query, key) pairs
-                        inside = (match_mask & v0[:, :, None]).sum((1, 2)).float() if m0 is not None \
-                            else match_mask.sum((1, 2)).float()
-                        band_share[t] = (inside / n_keys)[ok].mean()
-                    else:
+                    # at inference fast_band_match expands the band block by block (up to
+                    # DENSE_MASK_MAX_ENTRIES; band_share is counted there); under autograd (and
+                    # above that size) band_match runs the lazy block-sparse band
+                    if not self._fast_match(c0, band01):
                         band_share[t] = band01.key_share()[ok].mean()
                     if gt is not None:
                         gb, gi, gj = gt_idx
                         sel = ok[gb]
                         if bool(sel.any()):
-                            if dense:
-                                hit = match_mask[gb[sel], gi[sel], gj[sel]]
-                            else:
-                                hit = band01.contains(gi[sel], gj[sel], gb[sel])
-                            band_recall[t] = hit.float().mean()
+                            band_recall[t] = band01.contains(gi[sel], gj[sel], gb[sel]).float().mean()
 
             prof_geo.__exit__(None, None, None)
             # -- structured feature fusion, global layers at 1/32 --
@@ -494,8 +610,12 @@ class SEM(nn.Module):
             # -- epipolar matching: dual softmax inside the band (global for fallback pairs) --
             if match_mask is None:
                 match_mask = pad_mask
+            stats = {"query_valid": m0}
             with _rf("sem.matching"):
-                mres = self._match(c0, c1, match_mask, gt_idx)
+                mres = self._match(c0, c1, match_mask, gt_idx, stats)
+            if "band_keys" in stats and band01 is not None:
+                n_keys = (v0.sum(1) * v1.sum(1)).float()  # (B,) real (query, key) pairs
+                band_share[t] = (stats["band_keys"] / n_keys)[ok].mean()
             if want_mats:
                 log_mats.append(band_log_dual_softmax(c0, c1, match_mask, conf.temperature))
             if gt_lp is not None:
@@ -598,14 +718,22 @@ class SEM(nn.Module):
     def _grad(x: torch.Tensor) -> bool:
         return torch.is_grad_enabled() and x.requires_grad
 
-    def _match(self, c0, c1, mask, gt_idx):
-        """Banded dual-softmax matching: ``epipolar.band_match`` under autograd (lean, checkpointed),
-        :func:`fast_band_match` (same results, one exp per entry) at inference."""
-        if self._grad(c0) or self._grad(c1):
-            return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
+    def _fast_match(self, c0, mask) -> bool:
+        """Whether :meth:`_match` takes :func:`fast_band_match` (inference; bands up to
+        :data:`DENSE_MASK_MAX_ENTRIES` entries) rather than ``band_match``."""
+        if self._grad(c0):
+            return False
         if isinstance(mask, EpipolarBand):
+            B, L, S = mask.shape
+            return B * L * S <= DENSE_MASK_MAX_ENTRIES
+        return True
+
+    def _match(self, c0, c1, mask, gt_idx, stats: dict | None = None):
+        """Banded dual-softmax matching: ``epipolar.band_match`` under autograd (lean, checkpointed)
+        and for large bands, :func:`fast_band_match` (same results, one exp per entry) otherwise."""
+        if self._grad(c1) or not self._fast_match(c0, mask):
             return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
-        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
+        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx, stats=stats)
 
     @staticmethod
     def _mutual(mres) -> torch.Tensor:
