@@ -9,13 +9,18 @@ track spanning all of them.
 
 Algorithm (quantise and vote, then clean up), per image:
 
-1. **Quantise.** Every match endpoint that falls in image ``I`` (from every pair that contains
-   ``I``, on either side) is snapped to a square cell of ``cell_size`` pixels. One cell = one
-   keypoint. Cells are centred on multiples of the cell size: cell ``(cx, cy)`` covers
-   ``[(cx-1/2)c, (cx+1/2)c) x [(cy-1/2)c, (cy+1/2)c)`` in pixel-centre coordinates, so that
-   SEM's image-0 points (coarse cell centres at pixel ``8k``, when the image is matched at its
-   own size) sit in the middle of their cells and the refined points near them fall into the same
-   cell.
+1. **Quantise** (``method="cells"``). Every match endpoint that falls in image ``I``
+   (from every pair that contains ``I``, on either side) is snapped to a square cell of
+   ``cell_size`` pixels. One cell = one keypoint. Cells are centred on multiples of the cell size:
+   cell ``(cx, cy)`` covers ``[(cx-1/2)c, (cx+1/2)c) x [(cy-1/2)c, (cy+1/2)c)`` in pixel-centre
+   coordinates. SEM's image-0 points (its query grid: coarse cell centres at ``8k`` pixels of the
+   image SEM was given, ``(8k + 0.5) / scale - 0.5`` original pixels when it was resized) repeat
+   exactly in every pair in which the image is image 0, so they always share a cell whatever its
+   alignment; the refined image-1 points of other pairs join them when they fall into that cell.
+   ``method="cluster"`` (the default) replaces the cells by support-ordered radius clustering
+   (:func:`_cluster`: no cell borders; a refined endpoint within ``radius`` of a repeated
+   query-grid point joins it; a keypoint holds at most one endpoint of each pair). Measurements
+   behind the defaults are in the comments of :class:`TracksConfig`.
 2. **Vote the sub-pixel position.** The keypoint's position is the score-weighted mean of the
    endpoints in its cell (``position="weighted"``), or the position of the best-scored endpoint
    (``position="best"``). Positions are never rounded to the cell centre.
@@ -26,7 +31,16 @@ Algorithm (quantise and vote, then clean up), per image:
    matches over all pairs. If an image has more than ``max_keypoints``, the best ones by accumulated
    score are kept, and every match of a dropped keypoint is re-assigned to the nearest kept
    keypoint within ``max_error`` pixels (or dropped), then step 3 is applied again.
-5. Keypoints left without any match are removed; indices are compacted.
+5. **Consistent tracks** (``consistent``). A greedy union-find over all matches (most supported
+   first, ``track_priority``) keeps a match only if it does not put two keypoints of one image
+   into one track. With SEM, such a conflict is mostly one point reached by two routes: image B's
+   query-grid point ``g`` (matched to C) and, next to it, B's refined point ``r`` of a match from
+   A, while A's match into C lands on the keypoint ``g`` was matched to. ``fuse_radius > 0``
+   keeps that match when, in every image the two tracks share, their keypoints are within
+   ``fuse_radius`` pixels, and fuses those keypoints into one (score-weighted mean position;
+   matches re-made one-to-one). The match graph is the evidence: unlike a larger cell, nothing
+   is merged only because it is near.
+6. Keypoints left without any match are removed; indices are compacted.
 
 Tracks are then the connected components of the match graph over all (image, keypoint) nodes
 (union-find); :func:`track_statistics` reports the track-length histogram and how many tracks
@@ -63,8 +77,8 @@ logger = logging.getLogger(__name__)
 class TracksConfig:
     """How dense per-pair matches are merged into shared per-image keypoints."""
 
-    # side of the quantisation cell in original-image pixels (one keypoint per cell); on rendered
-    # scenes with exact dense matches, 2 px gave better poses than 4 or 8 px (see tests/test_reconstruct.py)
+    # cells: side of the quantisation cell in original-image pixels (one keypoint per cell); on
+    # rendered scenes with exact dense matches, 2 px gave better poses than 4 or 8 px (see tests/test_reconstruct.py)
     cell_size: float = 2.0
     position: str = "weighted"  # sub-pixel position of a keypoint: "weighted" (score-weighted mean) | "best"
     # cap of keypoints per image, best by accumulated match score (0 = no cap); on a rendered scene
@@ -75,16 +89,32 @@ class TracksConfig:
     max_rounds: int = 64  # safety limit on the vectorised rounds of the greedy one-to-one step
     consistent: bool = True  # drop matches that would join two keypoints of one image into one track
     track_priority: str = "degree"  # order of joining: "degree" (score x keypoint support) | "score"
+    # how endpoints become keypoints: "cluster" (support-ordered radius clustering, _cluster) |
+    # "cells" (square cells of cell_size). Measured on `hard` with SEM-like ground-truth matches
+    # (query grid of 480-px matching, 3 noise/outlier/density levels; full pipeline): cluster with
+    # radius 1 px + fuse_radius 3 px gave more triangulated observations on all three (+1 to +3%)
+    # and AUC@1 -0.1 / +0.6 / +0.6 points against 2-px cells without fusion; radius 2 px gained
+    # on sparse noisy matches but lost 13% of the points on dense accurate ones
+    method: str = "cluster"
+    radius: float = 1.0  # cluster: endpoints within this many pixels of a chosen keypoint join it
+    site_eps: float = 0.05  # cluster: endpoints closer than this (pixels) are one site (repeats of a query grid)
+    split_same_pair: bool = True  # cluster: a keypoint holds at most one endpoint of each pair (others split off)
+    # consistent: a match that would put two keypoints of one image into one track is kept when, in
+    # every image the two tracks share, their keypoints are within this many pixels, and those
+    # keypoints are fused into one (0 = never: drop the match); 3 and 4 px measured alike
+    fuse_radius: float = 3.0
 
 
 PRESETS = Presets(
     TracksConfig,
     {
         "default": {},
-        # finer cells: more precise positions, somewhat shorter tracks
-        "fine": {"cell_size": 1.0, "max_error": 2.0},
+        # the merge before radius clustering and fusion: 2-px cells, conflicting matches dropped
+        "cells": {"method": "cells", "fuse_radius": 0.0},
+        # finer: more precise positions, somewhat shorter tracks
+        "fine": {"radius": 0.5, "fuse_radius": 1.5, "max_error": 2.0},
         # coarse cells as for an 8-px coarse grid: longest tracks, up to ~4 px position error
-        "coarse": {"cell_size": 8.0, "max_error": 6.0},
+        "coarse": {"method": "cells", "cell_size": 8.0, "fuse_radius": 0.0, "max_error": 6.0},
         # bounded memory for large scenes: at most 8192 keypoints per image
         "capped": {"max_keypoints": 8192},
     },
@@ -174,6 +204,100 @@ def _quantise(xy: np.ndarray, s: np.ndarray, conf: TracksConfig) -> tuple[np.nda
     return pos, votes, inv
 
 
+def _cluster(xy: np.ndarray, s: np.ndarray, src: np.ndarray, conf: TracksConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Support-ordered radius clustering of endpoints ``xy (M,2)`` with scores ``s (M,)``.
+
+    ``src (M,)`` is the pair index of each endpoint. Endpoints at (nearly) the same place, closer
+    than ``site_eps`` pixels, form a *site*; its support is the number of distinct pairs with an
+    endpoint there (a matcher's query grid, repeated in every pair in which the image is image 0,
+    gives sites of high support), ties broken by summed score. Sites are then taken greedily in
+    order of support: a site becomes a keypoint unless a keypoint already chosen lies within
+    ``radius`` pixels, in which case it joins the nearest chosen one (non-maximum suppression;
+    computed in vectorised rounds, equal to the sequential greedy order). Unlike fixed cells, two
+    endpoints closer than ``radius`` are never split by a cell border, and a refined endpoint next
+    to a well-supported grid point joins it instead of founding its own keypoint.
+
+    Returns ``positions (N,2) float64`` (the best-supported site, ``position="best"``, or the
+    score-weighted mean of the cluster's endpoints, ``"weighted"``), ``votes (N,)`` (summed
+    scores) and ``inverse (M,) int64`` (keypoint index of every endpoint).
+    """
+    from scipy.spatial import cKDTree
+
+    xy = xy.astype(np.float64)
+    w = np.maximum(s.astype(np.float64), 1e-6)
+    # --- sites: exact (to site_eps) repeats of one position ------------------------------------
+    q = np.floor(xy / conf.site_eps + 0.5).astype(np.int64)
+    off, mul = 1 << 30, 1 << 31
+    key = (q[:, 0] + off) * mul + (q[:, 1] + off)
+    _, site = np.unique(key, return_inverse=True)
+    site = site.reshape(-1)
+    n_sites = int(site.max()) + 1
+    site_w = np.bincount(site, weights=w, minlength=n_sites)
+    site_xy = np.stack([np.bincount(site, weights=w * xy[:, k], minlength=n_sites) for k in range(2)], 1)
+    site_xy /= site_w[:, None]
+    support = np.bincount(np.unique(site.astype(np.int64) * (int(src.max()) + 1) + src) // (int(src.max()) + 1),
+                          minlength=n_sites).astype(np.float64)
+    # priority rank: support, then summed score (rank 0 = best)
+    order = np.lexsort((-site_w, -support))
+    rank = np.empty(n_sites, dtype=np.int64)
+    rank[order] = np.arange(n_sites)
+    # --- greedy NMS in rounds -------------------------------------------------------------------
+    centre_of = np.full(n_sites, -1, dtype=np.int64)
+    if conf.radius > 0 and n_sites > 1:
+        tree = cKDTree(site_xy)
+        nb = tree.query_pairs(conf.radius, output_type="ndarray")
+    else:
+        nb = np.zeros((0, 2), dtype=np.int64)
+    # directed edges "better -> worse" among neighbours
+    a, b = nb[:, 0], nb[:, 1]
+    swap = rank[a] > rank[b]
+    hi, lo = np.where(swap, b, a), np.where(swap, a, b)
+    state = np.zeros(n_sites, dtype=np.int8)  # 0 undecided, 1 centre, 2 suppressed
+    while True:
+        und = state == 0
+        if not und.any():
+            break
+        # an undecided site with no undecided better neighbour becomes a centre
+        e = und[hi] & und[lo]
+        blocked = np.zeros(n_sites, dtype=bool)
+        blocked[lo[e]] = True
+        new = und & ~blocked
+        state[new] = 1
+        # undecided neighbours of new centres are suppressed
+        e2 = new[hi] & (state[lo] == 0)
+        state[lo[e2]] = 2
+    centres = np.flatnonzero(state == 1)
+    centre_of[centres] = np.arange(len(centres))
+    sup = np.flatnonzero(state == 2)
+    if len(sup):
+        _, j = cKDTree(site_xy[centres]).query(site_xy[sup])
+        centre_of[sup] = j
+    inv = centre_of[site]
+    n = len(centres)
+    if conf.split_same_pair and len(inv):
+        # one endpoint per pair and keypoint: a pair's other endpoints in the cluster (different
+        # points of that pair, merged only because they are close) are kept as keypoints of their
+        # own instead of being lost to the one-to-one step
+        d = np.linalg.norm(xy - site_xy[centres][inv], axis=1)
+        o = np.lexsort((d, src, inv))
+        first = np.r_[True, (np.diff(inv[o]) != 0) | (np.diff(src[o]) != 0)]
+        extra = o[~first]
+        if len(extra):
+            esites, enew = np.unique(site[extra], return_inverse=True)
+            inv = inv.copy()
+            inv[extra] = n + enew.reshape(-1)
+            centres = np.r_[centres, esites]
+            n = len(centres)
+    votes = np.bincount(inv, weights=w, minlength=n)
+    if conf.position == "weighted":
+        pos = np.stack([np.bincount(inv, weights=w * xy[:, k], minlength=n) for k in range(2)], 1) / votes[:, None]
+    elif conf.position == "best":
+        pos = site_xy[centres]
+    else:
+        raise SemSfmError(f"tracks: unknown position mode {conf.position!r} (weighted | best)")
+    return pos, votes, inv
+
+
 def merge_matches(
     raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]],
     conf: TracksConfig | None = None,
@@ -189,6 +313,8 @@ def merge_matches(
         :class:`MergeResult` with per-image keypoints and one-to-one per-pair matches.
     """
     conf = conf or TracksConfig()
+    if conf.method not in ("cells", "cluster"):
+        raise SemSfmError(f"tracks: unknown merge method {conf.method!r} (cells | cluster)")
     if conf.cell_size <= 0:
         raise SemSfmError(f"tracks: cell_size must be positive, got {conf.cell_size}")
     pairs = list(raw.keys())
@@ -226,7 +352,11 @@ def merge_matches(
             continue
         xy = np.concatenate([p[2] for p in parts[n]])
         s = np.concatenate([p[3] for p in parts[n]])
-        pos, _, inv = _quantise(xy, s, conf)
+        if conf.method == "cluster":
+            src = np.concatenate([np.full(len(p[3]), p[0], dtype=np.int64) for p in parts[n]])
+            pos, _, inv = _cluster(xy, s, src, conf)
+        else:
+            pos, _, inv = _quantise(xy, s, conf)
         positions[n] = pos
         start = 0
         for pi, side, kp, _ in parts[n]:
@@ -282,11 +412,16 @@ def merge_matches(
         pm = new_pm
 
     # --- consistent tracks: no track may hold two keypoints of the same image ------------------
-    n_inconsistent = 0
+    n_inconsistent = n_fused = 0
     if conf.consistent:
-        pm, n_inconsistent = _consistent_tracks(
-            pairs, names, {n: len(positions[n]) for n in names}, pm, conf.track_priority
+        fuse = None
+        if conf.fuse_radius > 0:
+            fuse = (conf.fuse_radius, positions)
+        pm, n_inconsistent, groups = _consistent_tracks(
+            pairs, names, {n: len(positions[n]) for n in names}, pm, conf.track_priority, fuse
         )
+        if groups:
+            pm, positions, n_fused = _fuse_keypoints(pairs, names, pm, positions, groups, conf)
 
     # --- compact: keep matched keypoints only ------------------------------------------------------
     acc = accumulated()
@@ -315,20 +450,30 @@ def merge_matches(
         "keypoints_dropped_by_cap": int(n_dropped),
         "keypoints_reassigned": int(n_reassigned),
         "matches_dropped_inconsistent": int(n_inconsistent),
+        "keypoints_fused": int(n_fused),
         "matches": int(sum(len(m) for m in result.matches.values())),
         "keypoints": int(sum(len(k) for k in result.keypoints.values())),
     }
     return result
 
 
-def _consistent_tracks(pairs, names, sizes, pm, priority="degree"):
+def _consistent_tracks(pairs, names, sizes, pm, priority="degree", fuse=None):
     """Greedy track-consistent union-find over all pairs' matches, best score first.
 
     A match joins the tracks of its two keypoints only if the two tracks observe disjoint sets of
     images; otherwise it would make a track with two different keypoints in one image (two
     physical points glued together by quantisation) and is dropped. This keeps tracks at most one
     observation per image, which stops the chaining of neighbouring cells across many pairs into
-    giant components. Returns the filtered per-pair matches and the number dropped.
+    giant components.
+
+    ``fuse = (radius, positions)``: a match that would join two tracks which share images is kept
+    when, in every shared image, the two tracks' keypoints lie within ``radius`` pixels of each
+    other: the match graph itself then says that they are one point seen by two routes (typically a
+    matcher's query-grid point of an image and a refined point of another pair next to it), and
+    those keypoints are fused afterwards (:func:`_fuse_keypoints`).
+
+    Returns the filtered per-pair matches, the number dropped and the groups of keypoints to fuse
+    (``[(image index, keypoint indices)]``, empty without ``fuse``).
     """
     offset, total = {}, 0
     for n in names:
@@ -342,7 +487,7 @@ def _consistent_tracks(pairs, names, sizes, pm, priority="degree"):
         s_all.append(s)
         pid_all.append(np.full(len(s), pi, dtype=np.int64))
     if not s_all or sum(len(s) for s in s_all) == 0:
-        return pm, 0
+        return pm, 0, []
     u = np.concatenate(u_all)
     v = np.concatenate(v_all)
     s = np.concatenate(s_all)
@@ -371,6 +516,11 @@ def _consistent_tracks(pairs, names, sizes, pm, priority="degree"):
 
     keep = np.zeros(len(s), dtype=bool)
     uo, vo = u[order].tolist(), v[order].tolist()
+    if fuse is not None:
+        radius2 = float(fuse[0]) ** 2
+        node_xy = np.concatenate([np.asarray(fuse[1][n], dtype=np.float64).reshape(-1, 2) for n in names]).tolist()
+        # per track root: {image index: first keypoint node of the track in that image}
+        rep: dict[int, dict[int, int]] = {}
     for k, a, b in zip(order.tolist(), uo, vo):
         ra, rb = find(a), find(b)
         if ra == rb:
@@ -378,22 +528,85 @@ def _consistent_tracks(pairs, names, sizes, pm, priority="degree"):
             continue
         ma = mask.get(ra, bits[node_image[a]])
         mb = mask.get(rb, bits[node_image[b]])
+        if fuse is not None:
+            da = rep.pop(ra, None) or {int(node_image[a]): a}
+            db = rep.pop(rb, None) or {int(node_image[b]): b}
+            small, large = (da, db) if len(da) <= len(db) else (db, da)
         if ma & mb:
-            continue
+            ok = fuse is not None
+            if ok:
+                for im, na in small.items():
+                    nb = large.get(im)
+                    if nb is not None:
+                        pa, pb = node_xy[na], node_xy[nb]
+                        if (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 > radius2:
+                            ok = False
+                            break
+            if not ok:
+                if fuse is not None:  # put the maps back: nothing joined
+                    rep[ra], rep[rb] = da, db
+                continue
         if ra < rb:
             ra, rb = rb, ra
         parent[ra] = rb
         mask[rb] = ma | mb
         mask.pop(ra, None)
+        if fuse is not None:
+            for im, na in small.items():  # the larger track's keypoint stays the representative
+                large.setdefault(im, na)
+            rep[rb] = large
         keep[k] = True
-    del image_bit
+    groups: list[tuple[int, np.ndarray]] = []
+    if fuse is not None:
+        roots = np.array([find(x) for x in range(total)], dtype=np.int64)
+        # matched nodes only: a node's track is its root; fuse nodes of one image in one track
+        matched = np.zeros(total, dtype=bool)
+        matched[u[keep]] = True
+        matched[v[keep]] = True
+        idx = np.flatnonzero(matched)
+        key = roots[idx] * len(names) + node_image[idx]
+        o = np.argsort(key, kind="stable")
+        ks, idx = key[o], idx[o]
+        starts = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
+        ends = np.r_[starts[1:], len(ks)]
+        for a0, b0 in zip(starts.tolist(), ends.tolist()):
+            if b0 - a0 > 1:
+                im = int(node_image[idx[a0]])
+                groups.append((im, idx[a0:b0] - offset[names[im]]))
     out = []
     start = 0
     for i0, i1, sc in pm:
         kk = keep[start : start + len(sc)]
         out.append((i0[kk], i1[kk], sc[kk]))
         start += len(sc)
-    return out, int((~keep).sum())
+    return out, int((~keep).sum()), groups
+
+
+def _fuse_keypoints(pairs, names, pm, positions, groups, conf):
+    """Fuse the keypoint groups found by :func:`_consistent_tracks` (one image's keypoints of one
+    track) into one keypoint each, at the group's mean position weighted by accumulated match
+    score; matches are re-indexed and made one-to-one again. Returns ``(pm, positions, n_fused)``
+    (``n_fused`` = keypoints removed by fusing)."""
+    acc = {n: np.zeros(len(positions[n])) for n in names}
+    for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+        np.add.at(acc[n0], i0, s)
+        np.add.at(acc[n1], i1, s)
+    remap = {n: np.arange(len(positions[n])) for n in names}
+    newpos = {n: np.array(positions[n], dtype=np.float64, copy=True).reshape(-1, 2) for n in names}
+    n_fused = 0
+    for im, idx in groups:
+        n = names[im]
+        w = np.maximum(acc[n][idx], 1e-9)
+        target = int(idx[np.argmax(w)])
+        newpos[n][target] = (newpos[n][idx] * w[:, None]).sum(0) / w.sum()
+        remap[n][idx] = target
+        n_fused += len(idx) - 1
+    out = []
+    for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+        a, b = remap[n0][i0], remap[n1][i1]
+        keep = _one_to_one(a, b, s, conf.max_rounds)
+        out.append((a[keep], b[keep], s[keep]))
+    return out, newpos, n_fused
 
 
 def track_statistics(
@@ -593,19 +806,25 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max_keypoints", type=int, help="cap of keypoints per image (0 = none)")
     p.add_argument("--max_error", type=float, help="re-assignment radius in pixels")
     p.add_argument("--position", choices=["weighted", "best"], help="sub-pixel position vote")
+    p.add_argument("--method", choices=["cells", "cluster"], help="endpoints -> keypoints: cells or radius clustering")
+    p.add_argument("--radius", type=float, help="cluster: merge radius in pixels")
+    p.add_argument("--fuse_radius", type=float, help="fuse keypoints that the track graph links within this "
+                   "many pixels (0 = drop such matches)")
     p.add_argument("--overwrite", action="store_true", help="recompute even if cached")
     p.set_defaults(func=_cli)
 
 
 def _cli(args) -> int:
-    over = {k: getattr(args, k) for k in ("cell_size", "max_keypoints", "max_error", "position")
+    over = {k: getattr(args, k) for k in ("cell_size", "max_keypoints", "max_error", "position", "method",
+                                          "radius", "fuse_radius")
             if getattr(args, k) is not None}
     conf = PRESETS.get_conf(args.preset, over)
     out = run_tracks(args.matches_path, args.output_path, conf, overwrite=args.overwrite)
     info = read_track_summary(out)
     t = info["tracks"]
     print(f"{info['stats']['keypoints']} keypoints, {info['stats']['matches']} matches, "
-          f"{t['tracks']} tracks, mean length {t['mean_length']:.2f}, {t['conflicting']} conflicting")
+          f"{t['tracks']} tracks, mean length {t['mean_length']:.2f}, {t['conflicting']} conflicting, "
+          f"{info['stats'].get('keypoints_fused', 0)} keypoints fused")
     print("track length | count")
     print(format_histogram({int(k): v for k, v in t["histogram"].items()}))
     print(f"wrote {out / 'features.h5'} and {out / 'matches.h5'}")

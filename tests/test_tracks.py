@@ -16,6 +16,9 @@ import pytest
 
 from sem_sfm.tracks import TracksConfig, _one_to_one, merge_matches, track_statistics
 
+# the merge before radius clustering and fusion (the "cells" preset): square cells, conflicts dropped
+CELLS = dict(method="cells", fuse_radius=0.0)
+
 W, H, F = 640, 480, 500.0
 K = np.array([[F, 0, W / 2 - 0.5], [0, F, H / 2 - 0.5], [0, 0, 1.0]])  # pixel-centre principal point
 
@@ -54,10 +57,14 @@ def project(x: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
     return uv, inside
 
 
-def render_matches(cams, rng, noise=0.4, outliers=0.05, grid_noise=0.0):
-    """SEM-like dense matches for every pair: image 0 on its 8-px grid, image 1 refined + noise."""
-    gx, gy = np.meshgrid(np.arange(W // 8) * 8.0, np.arange(H // 8) * 8.0)  # SEM: cell centres at 8k
-    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+def render_matches(cams, rng, noise=0.4, outliers=0.05, grid_noise=0.0, scale=1.0):
+    """SEM-like dense matches for every pair: image 0 on its 8-px grid, image 1 refined + noise.
+
+    ``scale``: SEM's input size / original size; its coarse cell centres sit at ``8k`` input
+    pixels, i.e. ``(8k + 0.5) / scale - 0.5`` original pixels (scale 0.75 = 640 px images matched
+    at 480 px: a 10.67-px grid that is not aligned with any cell grid in original pixels)."""
+    gx, gy = np.meshgrid(np.arange(0, W * scale, 8.0), np.arange(0, H * scale, 8.0))  # SEM: cell centres at 8k
+    grid = (np.stack([gx.ravel(), gy.ravel()], 1) + 0.5) / scale - 0.5
     raw = {}
     for i, j in itertools.combinations(range(len(cams)), 2):
         p0 = grid + rng.normal(0, grid_noise, grid.shape) if grid_noise else grid.copy()
@@ -114,7 +121,7 @@ def scene():
 
 def test_merge_recovers_true_tracks(scene):
     cams, raw = scene
-    result = merge_matches(raw, TracksConfig(cell_size=4.0))
+    result = merge_matches(raw, TracksConfig(cell_size=4.0, **CELLS))
     stats, purity = evaluate_tracks(result, cams)
     # Naive import gives only length-2 tracks. Here a grid point of view i is matched only in the
     # pairs (i, j > i), so the true star tracks average about 3 views; merging joins stars.
@@ -131,7 +138,7 @@ def test_without_consistency_tracks_chain_into_impure_components(scene):
     """Plain union-find over quantised matches chains neighbouring cells into giant tracks; the
     consistency step is what keeps tracks pure."""
     cams, raw = scene
-    result = merge_matches(raw, TracksConfig(cell_size=4.0, consistent=False))
+    result = merge_matches(raw, TracksConfig(cell_size=4.0, consistent=False, **CELLS))
     stats, purity = evaluate_tracks(result, cams)
     assert stats["conflicting"] > 0.2 * stats["tracks"]
     assert max(stats["histogram"]) > 100
@@ -158,10 +165,10 @@ def test_naive_merge_fragments_tracks():
     rng = np.random.default_rng(1)
     cams = make_cameras(6, rng)
     raw = render_matches(cams, rng, grid_noise=0.4)
-    naive = merge_matches(raw, TracksConfig(cell_size=1e-3, max_keypoints=0))
+    naive = merge_matches(raw, TracksConfig(cell_size=1e-3, max_keypoints=0, **CELLS))
     stats, _ = evaluate_tracks(naive, cams)
     assert stats["mean_length"] < 2.2
-    merged = merge_matches(raw, TracksConfig(cell_size=4.0))
+    merged = merge_matches(raw, TracksConfig(cell_size=4.0, **CELLS))
     stats2, purity2 = evaluate_tracks(merged, cams)
     assert stats2["mean_length"] >= 3.0 and purity2 >= 0.9
 
@@ -269,3 +276,149 @@ def test_run_tracks_missing_file(tmp_path):
 
     with pytest.raises(SemSfmError, match="does not exist"):
         run_tracks(tmp_path / "nope.h5", tmp_path / "out")
+
+
+# --- support-ordered clustering and track-evidence fusion ----------------------------------------
+
+CLUSTER_FUSE = dict(method="cluster", radius=2.0, fuse_radius=3.0)
+DEFAULT = TracksConfig()
+
+
+@pytest.fixture(scope="module")
+def scene480():
+    """8 views, matched as SEM matches 640-px images at 480 px (10.67-px query grid), 0.8 px noise."""
+    rng = np.random.default_rng(3)
+    cams = make_cameras(8, rng)
+    return cams, render_matches(cams, rng, noise=0.8, outliers=0.1, scale=0.75)
+
+
+@pytest.mark.parametrize("which", ["scene", "scene480"])
+def test_default_merge_keeps_more_matches_than_cells(which, request):
+    """The default merge (1-px radius clustering + fusion of keypoints the track graph links)
+    against the 2-px cells it replaced: more matches survive, tracks are at least as long, the
+    merged matches are at least as accurate, and tracks stay one observation per image."""
+    cams, raw = request.getfixturevalue(which)
+    cells = merge_matches(raw, TracksConfig(cell_size=2.0, **CELLS))
+    new = merge_matches(raw, DEFAULT)
+    st_c, _ = evaluate_tracks(cells, cams)
+    st_n, _ = evaluate_tracks(new, cams)
+    assert new.stats["matches"] >= 1.04 * cells.stats["matches"], (new.stats, cells.stats)
+    assert st_n["mean_length"] >= st_c["mean_length"]
+    assert match_accuracy(new, cams, 4.0) >= match_accuracy(cells, cams, 4.0) - 0.002
+    assert st_n["conflicting"] == 0 and max(st_n["histogram"]) <= len(cams)
+    assert new.stats["keypoints_fused"] > 0
+
+
+def test_cluster_and_fuse_give_longer_purer_tracks_than_cells(scene480):
+    """On the off-grid 480-px case, radius clustering (no cell borders, refined points join the
+    query-grid point next to them) plus fusion of keypoints the track graph links gives longer and
+    purer tracks than 2-px cells, with at most a few percent fewer matches and no loss of accuracy."""
+    cams, raw = scene480
+    cells = merge_matches(raw, TracksConfig(cell_size=2.0, **CELLS))
+    new = merge_matches(raw, TracksConfig(**CLUSTER_FUSE))
+    st_c, pur_c = evaluate_tracks(cells, cams)
+    st_n, pur_n = evaluate_tracks(new, cams)
+    assert st_n["mean_length"] >= st_c["mean_length"] + 0.05, (st_n["mean_length"], st_c["mean_length"])
+    assert pur_n >= pur_c + 0.01, (pur_n, pur_c)
+    assert new.stats["matches"] >= 0.94 * cells.stats["matches"]
+    assert match_accuracy(new, cams, 4.0) >= match_accuracy(cells, cams, 4.0)
+    assert st_n["conflicting"] == 0 and max(st_n["histogram"]) <= 8
+    assert new.stats["keypoints_fused"] > 0
+    for (n0, n1), m in new.matches.items():  # still one-to-one
+        assert len(np.unique(m[:, 0])) == len(m) and len(np.unique(m[:, 1])) == len(m)
+
+
+def test_fusion_keeps_matches_that_cells_drop(scene480):
+    """Without fusion the consistency step drops the matches that link a query-grid point and a
+    refined point next to it; fusion keeps them (more matches, longer tracks, same accuracy)."""
+    cams, raw = scene480
+    plain = merge_matches(raw, TracksConfig(cell_size=2.0, **CELLS))
+    fused = merge_matches(raw, TracksConfig(cell_size=2.0, method="cells", fuse_radius=3.0))
+    assert fused.stats["matches_dropped_inconsistent"] < plain.stats["matches_dropped_inconsistent"]
+    assert fused.stats["matches"] > 1.02 * plain.stats["matches"]
+    assert evaluate_tracks(fused, cams)[0]["mean_length"] > evaluate_tracks(plain, cams)[0]["mean_length"]
+    assert match_accuracy(fused, cams, 4.0) >= match_accuracy(plain, cams, 4.0) - 0.002
+
+
+def test_fusion_needs_track_evidence_and_respects_radius():
+    """Image b holds a grid point g (matched to c) and, 1.5 px away, a refined point r (matched
+    from a); a's match into c lands next to g's. The three matches close a loop only if r and g
+    are one keypoint: fusion within 3 px makes one 3-view track, a 1-px radius or no fusion keeps
+    two tracks and drops a match."""
+    raw = {
+        ("a", "b"): (np.array([[100.0, 100.0]]), np.array([[51.5, 50.0]]), np.array([0.9])),
+        ("b", "c"): (np.array([[50.0, 50.0]]), np.array([[200.0, 80.0]]), np.array([0.8])),
+        ("a", "c"): (np.array([[100.0, 100.0]]), np.array([[200.1, 80.1]]), np.array([0.7])),
+    }
+    for radius, fused_expected in ((3.0, True), (1.0, False), (0.0, False)):
+        r = merge_matches(raw, TracksConfig(method="cells", cell_size=0.5, fuse_radius=radius))
+        st = track_statistics({n: len(k) for n, k in r.keypoints.items()}, r.matches)
+        assert st["conflicting"] == 0
+        if fused_expected:
+            assert st["histogram"] == {3: 1}, st
+            assert len(r.keypoints["b"]) == 1 and r.stats["keypoints_fused"] >= 1
+            assert 50.0 < r.keypoints["b"][0, 0] < 51.5  # score-weighted mean of g and r
+            assert r.stats["matches"] == 3
+        else:
+            assert r.stats["matches"] == 2 and r.stats["keypoints_fused"] == 0, r.stats
+
+
+def test_cluster_has_no_cell_borders():
+    """Two endpoints 0.4 px apart on either side of a 2-px cell border: cells split them into two
+    keypoints (two tracks), clustering keeps them as one keypoint (one 3-view track)."""
+    raw = {
+        ("a", "b"): (np.array([[10.0, 10.0]]), np.array([[30.8, 20.0]]), np.array([0.9])),
+        ("c", "b"): (np.array([[40.0, 40.0]]), np.array([[31.2, 20.0]]), np.array([0.8])),
+    }
+    cells = merge_matches(raw, TracksConfig(cell_size=2.0, **CELLS))
+    assert len(cells.keypoints["b"]) == 2  # 30.8 -> cell 15, 31.2 -> cell 16
+    cl = merge_matches(raw, TracksConfig(method="cluster", radius=2.0, fuse_radius=0.0))
+    assert len(cl.keypoints["b"]) == 1
+    assert abs(cl.keypoints["b"][0, 0] - (30.8 * 0.9 + 31.2 * 0.8) / 1.7) < 1e-4
+    st = track_statistics({n: len(k) for n, k in cl.keypoints.items()}, cl.matches)
+    assert st["histogram"] == {3: 1}
+
+
+def _nms_reference(xy, support, score, radius):
+    """Sequential greedy: best (support, score) first; a point within radius of a chosen centre
+    is suppressed, otherwise it becomes a centre."""
+    order = np.lexsort((-score, -support))
+    centres = []
+    for i in order:
+        if not any(np.hypot(*(xy[i] - xy[c])) <= radius for c in centres):
+            centres.append(i)
+    return sorted(centres)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_cluster_centres_equal_sequential_greedy(seed):
+    from sem_sfm.tracks import _cluster
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 400))
+    xy = rng.uniform(0, 60, (n, 2))
+    s = rng.uniform(0.1, 1.0, n)
+    src = np.arange(n)  # one endpoint per pair: support 1 everywhere, order by score
+    conf = TracksConfig(method="cluster", radius=3.0, position="best", split_same_pair=False)
+    pos, votes, inv = _cluster(xy, s, src, conf)
+    ref = _nms_reference(xy, np.ones(n), s, 3.0)
+    np.testing.assert_allclose(np.sort(pos[:, 0]), np.sort(xy[ref, 0]))
+    assert len(pos) == len(ref)
+    # every endpoint joins a centre within the radius
+    assert (np.linalg.norm(xy - pos[inv], axis=1) <= 3.0 + 1e-9).all()
+    np.testing.assert_allclose(votes.sum(), s.sum())
+
+
+def test_cluster_prefers_repeated_sites_and_splits_same_pair():
+    """A query-grid point repeated by three pairs outranks a better-scored single endpoint next to
+    it; two endpoints of one pair never share a keypoint."""
+    from sem_sfm.tracks import _cluster
+
+    xy = np.array([[10.0, 10.0], [10.0, 10.0], [10.0, 10.0], [11.0, 10.0], [11.5, 10.5]])
+    s = np.array([0.2, 0.2, 0.2, 0.9, 0.5])
+    src = np.array([0, 1, 2, 3, 3])
+    conf = TracksConfig(method="cluster", radius=2.0, position="best")
+    pos, _, inv = _cluster(xy, s, src, conf)
+    assert inv[0] == inv[1] == inv[2] == inv[3]  # the refined endpoint joins the grid point
+    assert inv[4] != inv[3]  # same pair as endpoint 3 and farther from the centre: split off
+    np.testing.assert_allclose(pos[inv[0]], [10.0, 10.0])
