@@ -68,9 +68,11 @@ def demo_scene(rng: np.random.Generator) -> Scene:
                     (rng.uniform(0.8, 1.4), rng.uniform(0.7, 1.1)),
                     tex(str(rng.choice(["leaves", "noise", "planks", "bricks"])), 1.0))
     sc.add(box((0.0, 0.0, 0), (1.2, 0.9, 0.8), [tex("leaves", 1.2) for _ in range(6)], yaw=0.3))
-    sc.add(box((0.1, 0.05, 0.8), (0.5, 0.5, 0.45), tex("blobs", 0.8), yaw=1.0))
+    # one material per face: a box whose faces share one (same texture, same offset) shows the
+    # same pattern on every face, and SIFT matches one face to another
+    sc.add(box((0.1, 0.05, 0.8), (0.5, 0.5, 0.45), [tex("blobs", 0.8) for _ in range(6)], yaw=1.0))
     sc.add(box((-1.2, 0.8, 0), (0.7, 0.7, 1.2), [tex("planks", 1.0) for _ in range(6)], yaw=-0.2))
-    sc.add(box((1.1, -0.9, 0), (0.7, 1.0, 0.6), tex("bricks", 0.8), yaw=0.8))
+    sc.add(box((1.1, -0.9, 0), (0.7, 1.0, 0.6), [tex("bricks", 0.8) for _ in range(6)], yaw=0.8))
     sc.add(stairs(np.array([0.5, 1.0, 0]), 0.4, 4, 0.9, 0.3, 0.18, tex("noise", 1.2)))
     m = tex("leaves", 2 * np.pi * 0.4 / 2)
     sc.add(Sphere((-1.0, -0.8, 0.4), 0.4, m))
