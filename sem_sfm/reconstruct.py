@@ -470,7 +470,12 @@ def add_cli(subparsers) -> None:
     p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
     p.add_argument("--batch_size", type=int, help="pairs per SEM forward pass")
     p.add_argument("--num_threads", type=int, help="CPU threads for SEM (0 = torch's default)")
-    p.add_argument("--cell_size", type=float, help="tracks: quantisation cell in pixels")
+    p.add_argument("--cell_size", type=float, help="tracks (--merge cells): quantisation cell in pixels")
+    p.add_argument("--merge", choices=["cluster", "cells"], help="tracks: endpoints -> keypoints by radius "
+                   "clustering (default) or square cells")
+    p.add_argument("--merge_radius", type=float, help="tracks (--merge cluster): clustering radius in pixels")
+    p.add_argument("--fuse_radius", type=float, help="tracks: fuse keypoints the track graph links within this "
+                   "many pixels (0 = drop such matches)")
     p.add_argument("--camera_mode", choices=["SINGLE", "PER_FOLDER", "PER_IMAGE"], help="cameras of the database")
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
@@ -496,8 +501,10 @@ def conf_from_args(args) -> ReconstructConfig:
     for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads"):
         if getattr(args, k) is not None:
             over["match"][k] = getattr(args, k)
-    if args.cell_size is not None:
-        over["tracks"]["cell_size"] = args.cell_size
+    for arg, key in (("cell_size", "cell_size"), ("merge", "method"), ("merge_radius", "radius"),
+                     ("fuse_radius", "fuse_radius")):
+        if getattr(args, arg, None) is not None:
+            over["tracks"][key] = getattr(args, arg)
     for k in ("camera_mode", "camera_model", "camera_params"):
         if getattr(args, k) is not None:
             over["database"][k] = getattr(args, k)

@@ -422,3 +422,18 @@ def test_cluster_prefers_repeated_sites_and_splits_same_pair():
     assert inv[0] == inv[1] == inv[2] == inv[3]  # the refined endpoint joins the grid point
     assert inv[4] != inv[3]  # same pair as endpoint 3 and farther from the centre: split off
     np.testing.assert_allclose(pos[inv[0]], [10.0, 10.0])
+
+
+def test_reconstruct_cli_merge_options():
+    import argparse
+
+    from sem_sfm import reconstruct
+
+    parser = argparse.ArgumentParser()
+    reconstruct.add_cli(parser.add_subparsers())
+    args = parser.parse_args(["reconstruct", "img", "out", "--merge", "cells", "--cell_size", "3",
+                              "--fuse_radius", "0"])
+    t = reconstruct.conf_from_args(args).tracks
+    assert (t.method, t.cell_size, t.fuse_radius) == ("cells", 3.0, 0.0)
+    t = reconstruct.conf_from_args(parser.parse_args(["reconstruct", "img", "out", "--merge_radius", "1.5"])).tracks
+    assert (t.method, t.radius, t.fuse_radius) == ("cluster", 1.5, TracksConfig().fuse_radius)
