@@ -100,6 +100,18 @@ SEM_PRESETS = Presets(
             "fundamental_hypotheses": 128,
             "max_fundamental_points": 1024,
         },
+        # cpu-b: the architecture of the shipped weights (sem_sfm/weights/default.pt, training track b): the
+        # cpu preset as it was before it was made lighter for speed, i.e. a 32-d stem and two epipolar
+        # iterations. Kept so that the documented training command rebuilds exactly that network.
+        "cpu-b": {
+            "initial_dim": 32,
+            "block_dims": [32, 64, 96, 128, 128],
+            "nhead": 4,
+            "num_iterations": 2,
+            "num_anchors": 32,
+            "fundamental_hypotheses": 128,
+            "max_fundamental_points": 1024,
+        },
     },
 )
 

@@ -17,7 +17,7 @@ from ..config import Presets
 @dataclass(frozen=True)
 class TrainConfig:
     # ---- model ----
-    model_preset: str = "cpu"  # SEM preset (sem_sfm.model.config.SEM_PRESETS): "cpu" or "paper"
+    model_preset: str = "cpu"  # SEM preset (sem_sfm.model.config.SEM_PRESETS): "cpu", "cpu-b" or "paper"
     init_checkpoint: str = ""  # start from these weights (model only; "" = random init)
 
     # ---- data ----
@@ -84,8 +84,9 @@ TRAIN_PRESETS = Presets(
     TrainConfig,
     {
         "cpu": _CPU_PRESET,
-        # track b: the first 200 steps distil DISK's descriptors into the backbone (same data), then as cpu
-        "cpu-disk": {**_CPU_PRESET, "distill_steps": 200},
+        # track b: the first 200 steps distil DISK's descriptors into the backbone (same data), then as cpu;
+        # the network is SEM preset "cpu-b" (the architecture of the shipped weights: 32-d stem, 2 iterations)
+        "cpu-disk": {**_CPU_PRESET, "distill_steps": 200, "model_preset": "cpu-b"},
         "gpu": {
             "model_preset": "paper",
             "image_size": [640, 480],
