@@ -50,6 +50,7 @@ __all__ = [
     "band_log_dual_softmax",
     "band_match",
     "mutual_nearest",
+    "for_blocks",
 ]
 
 #: Value given to masked similarities and masked log M entries (finite: no NaN, fp16-safe).
@@ -102,6 +103,56 @@ def fill_empty_rows(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(dim=-1, keepdim=True)
 
 
+def for_blocks(starts, make_state, work, workers: int) -> list:
+    """Run ``work(state, a)`` for every block start ``a``; returns the per-worker states.
+
+    ``workers <= 1``: inline, one state. Otherwise ``workers`` Python threads, each with ONE
+    intra-op thread and its own ``make_state()``, take blocks from a shared queue. Why: a block's
+    ops are small (~0.1 ms), so with OpenMP every op is a fork/join of all threads, and on a
+    shared machine each join waits for the most-delayed thread (measured on 2 busy cores: 2x
+    slower than one thread). Here there is one join per pass, and a delayed thread simply takes
+    fewer blocks. torch ops release the GIL, so the threads run in parallel.
+    """
+    if workers <= 1 or len(starts) < 2:
+        st = make_state()
+        for a in starts:
+            work(st, a)
+        return [st]
+    import threading
+
+    it = iter(starts)
+    lock = threading.Lock()
+    inference = torch.is_inference_mode_enabled()
+    states = [make_state() for _ in range(workers)]
+    errors: list = []
+    prev = torch.get_num_threads()
+
+    def run(st):
+        try:
+            torch.set_num_threads(1)  # this thread's OpenMP/MKL team
+            with torch.inference_mode(inference), torch.no_grad():
+                while True:
+                    with lock:
+                        a = next(it, None)
+                    if a is None:
+                        return
+                    work(st, a)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(st,), daemon=True) for st in states]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        torch.set_num_threads(prev)  # the workers' call also changed the process default
+    if errors:
+        raise errors[0]
+    return states
+
+
 @dataclass
 class EpipolarBand:
     """An epipolar band mask held as lines + key coordinates, expanded chunk by chunk.
@@ -122,6 +173,9 @@ class EpipolarBand:
     #: queries per block of the block-sparse plan (:meth:`blocks`); 0 = no plan, plain
     #: chunks of the full key set (same results, dense compute).
     block_size: int = 256
+    #: threads that build the plan and run the block-sparse attention at inference (no grad),
+    #: see :func:`for_blocks`; 1 = inline (training, and the default)
+    workers: int = 1
     _plan: Optional[list] = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
@@ -238,8 +292,9 @@ class EpipolarBand:
                 continue
             order, psi, psi_keys = self._pencil(b)
             keys_b = self.keys[b]
-            entries = []
-            for s in range(0, L, Q):
+
+            def one_block(s: int, b=b, order=order, psi=psi, psi_keys=psi_keys, keys_b=keys_b, kv=kv,
+                          all_keys=all_keys):
                 e = min(L, s + Q)
                 qi = order[s:e]
                 lines_q = self.lines[b, qi]  # (Q, 3)
@@ -254,11 +309,9 @@ class EpipolarBand:
                     ki = torch.nonzero(cand).flatten()
                     if len(ki) < 0.9 * len(all_keys):
                         m = (lines_q @ keys_b[ki].T).abs() <= hw  # (Q, K)
-                        if not bool(m.any(1).all()):
-                            m = None  # a row with an empty band: fill it, using every key
-                        else:
-                            entries.append((s, e, ki, m))
-                            continue
+                        if bool(m.any(1).all()):
+                            return (s, e, ki, m)
+                        # else a row with an empty band: fill it, using every key
                 d = (lines_q @ keys_b.T).abs()  # (Q, S)
                 m = self._finish((d <= hw)[None], batch=torch.tensor([b], device=dev))[0]
                 union = m.any(0)
@@ -266,10 +319,17 @@ class EpipolarBand:
                     union = union & kv
                 if int(union.sum()) >= 0.9 * len(all_keys):
                     km = m[:, all_keys]
-                    entries.append((s, e, all_keys, None if bool(km.all()) else km))
-                else:
-                    ki = torch.nonzero(union).flatten()
-                    entries.append((s, e, ki, m[:, ki]))
+                    return (s, e, all_keys, None if bool(km.all()) else km)
+                ki = torch.nonzero(union).flatten()
+                return (s, e, ki, m[:, ki])
+
+            starts = list(range(0, L, Q))
+            entries = [None] * len(starts)
+
+            def work(_, i, one_block=one_block, starts=starts, entries=entries):
+                entries[i] = one_block(starts[i])
+
+            for_blocks(list(range(len(starts))), lambda: None, work, self.workers)
             plan.append((order, entries))
         self._plan = plan
         return plan
@@ -439,6 +499,19 @@ class EpipolarAttention(nn.Module):
             # One gather per tensor and pair, then torch.split into blocks: the backward is one
             # concatenation + one index_add instead of a full-size gradient per block. The
             # gathered keys (each key in ~L/block x share blocks) stay saved for backward.
+            if band.workers > 1 and not torch.is_grad_enabled():
+                # inference: blocks spread over single-threaded workers (see for_blocks), each
+                # gathering its own keys; outputs written in place, in the sorted query order
+                qo = q[b][:, order]  # (H, L, D)
+                out_b = torch.empty_like(qo)
+
+                def work(_, i, qo=qo, kb_=k[b], vb_=v[b], out_b=out_b, entries=entries):
+                    s, e, ki, m = entries[i]
+                    out_b[:, s:e] = one(qo[:, s:e], kb_[:, ki], vb_[:, ki], None if m is None else m[None, None])
+
+                for_blocks(list(range(len(entries))), lambda: None, work, band.workers)
+                outs.append(out_b[:, torch.argsort(order)])
+                continue
             kcat = torch.cat([ki for _, _, ki, _ in entries])
             sizes = [len(ki) for _, _, ki, _ in entries]
             qs = torch.split(q[b][:, order], [e - s for s, e, _, _ in entries], dim=1)  # (H, Q, D) each

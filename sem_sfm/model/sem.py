@@ -47,6 +47,7 @@ from .epipolar import (
     band_match,
     epipolar_lines,
     fill_empty_rows,
+    for_blocks,
 )
 from .fundamental import estimate_fundamental
 from .structured import StructuredFusion, select_anchors, structured_features
@@ -190,56 +191,6 @@ def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tens
     return keep
 
 
-def _for_blocks(starts, make_state, work, workers: int) -> list:
-    """Run ``work(state, a)`` for every block start ``a``; returns the per-worker states.
-
-    ``workers <= 1``: inline, one state. Otherwise ``workers`` Python threads, each with ONE
-    intra-op thread and its own ``make_state()``, take blocks from a shared queue. Why: a block's
-    ops are small (~0.1 ms), so with OpenMP every op is a fork/join of all threads, and on a
-    shared machine each join waits for the most-delayed thread (measured on 2 busy cores: 2x
-    slower than one thread). Here there is one join per pass, and a delayed thread simply takes
-    fewer blocks. torch ops release the GIL, so the threads run in parallel.
-    """
-    if workers <= 1 or len(starts) < 2:
-        st = make_state()
-        for a in starts:
-            work(st, a)
-        return [st]
-    import threading
-
-    it = iter(starts)
-    lock = threading.Lock()
-    inference = torch.is_inference_mode_enabled()
-    states = [make_state() for _ in range(workers)]
-    errors: list = []
-    prev = torch.get_num_threads()
-
-    def run(st):
-        try:
-            torch.set_num_threads(1)  # this thread's OpenMP/MKL team
-            with torch.inference_mode(inference), torch.no_grad():
-                while True:
-                    with lock:
-                        a = next(it, None)
-                    if a is None:
-                        return
-                    work(st, a)
-        except BaseException as e:  # noqa: BLE001 - re-raised in the caller
-            errors.append(e)
-
-    threads = [threading.Thread(target=run, args=(st,), daemon=True) for st in states]
-    try:
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-    finally:
-        torch.set_num_threads(prev)  # the workers' call also changed the process default
-    if errors:
-        raise errors[0]
-    return states
-
-
 @torch.no_grad()
 def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float, gt=None,
                     block_entries: int = 1 << 18, stats: dict | None = None,
@@ -262,7 +213,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
     L x S) and forms ``log M`` with one rank-2 update for the row/column maxima. Masks are applied
     with float arithmetic (``s * keep + NEG * (1 - keep)``, exact). Blocks are spread over
     ``workers`` single-threaded Python threads (default: ``torch.get_num_threads()`` on CPU, see
-    :func:`_for_blocks`; 1 on other devices).
+    :func:`~sem_sfm.model.epipolar.for_blocks`; 1 on other devices).
 
     ``col_argmax`` is not computed (filled with -1): mutual nearest neighbours are tested with
     values, ``row_max[i] >= col_max[row_argmax[i]]`` (what :meth:`SEM._mutual` does).
@@ -323,7 +274,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
                 st["G"] = gm
             st["col_sum"].addmv_(ex.t(), (m[:, 0] - st["G"]).clamp_min_(-80.0).exp_())
 
-        states = _for_blocks(starts, pass1_state, pass1, workers)
+        states = for_blocks(starts, pass1_state, pass1, workers)
         G = max(st["G"] for st in states)
         col_sum = torch.zeros(S, device=dev, dtype=dt)
         for st in states:
@@ -358,7 +309,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
             torch.max(lg, 1, out=(row_max[b, a:e], row_arg[b, a:e]))
             torch.maximum(st["cm"], lg.amax(0), out=st["cm"])
 
-        states = _for_blocks(starts, pass2_state, pass2, workers)
+        states = for_blocks(starts, pass2_state, pass2, workers)
         col_max[b] = torch.stack([st["cm"] for st in states]).amax(0)
     col_arg = torch.full((B, S), -1, device=dev, dtype=torch.long)
     if stats is not None:
@@ -585,6 +536,9 @@ class SEM(nn.Module):
                     band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok, key_valid=kv1)
                     band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok,
                                                            key_valid=kv0)
+                    if not self.training and not self._grad(c0) and dev.type == "cpu":
+                        # inference on CPUs: plan and block-sparse attention on worker threads
+                        band01.workers = band10.workers = torch.get_num_threads()
                     match_mask = band01
                     # at inference fast_band_match expands the band block by block (up to
                     # DENSE_MASK_MAX_ENTRIES; band_share is counted there); under autograd (and
