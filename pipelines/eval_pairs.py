@@ -20,7 +20,8 @@ at most 1000 matches, RANSAC 3 px, mean corner error, AUC@3/5/10 px, images resi
 
 SIFT: pycolmap's SIFT (COLMAP defaults, at most ``--sift_max_size`` px per side as COLMAP's extractor),
 matched by mutual nearest neighbour with Lowe's ratio test 0.8 (COLMAP's max_ratio), then the same RANSAC.
-SEM: the checkpoint at ``--resize`` px longest side, matches mapped back to original pixels.
+SEM: the checkpoint at ``--resize`` px longest side, matches mapped back to original pixels, with the pipeline's
+constant-patch filter (``sem_sfm.match.MatchConfig.min_cell_std``; ``LABEL=PATH@min_cell_std=0`` = raw output).
 Prints one table and writes ``results.json`` (per pair errors, match counts, timings).
 """
 
@@ -46,7 +47,7 @@ class SEMMatcher:
     is_sem = True
 
     def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM",
-                 overrides: dict | None = None):
+                 overrides: dict | None = None, min_cell_std: float | None = None):
         import dataclasses
 
         import torch
@@ -60,6 +61,10 @@ class SEMMatcher:
         if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise
             self.model.conf = _validate(dataclasses.replace(self.model.conf, **overrides))
         self.resize, self.device, self.torch = resize, device, torch
+        from sem_sfm.match import MatchConfig
+
+        # the pipeline's constant-patch filter (sem_sfm.match.MatchConfig.min_cell_std; 0 = raw SEM output)
+        self.min_cell_std = MatchConfig.min_cell_std if min_cell_std is None else float(min_cell_std)
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray, resize: int | None = None, short_side: int | None = None):
         import cv2
@@ -80,9 +85,16 @@ class SEMMatcher:
             sizes.append(((rw, rh), (w, h)))
         with torch.inference_mode():
             out = self.model({"image0": ims[0], "image1": ims[1]})
-        kp0 = to_original(out["keypoints0"].float().cpu().numpy(), *sizes[0])
-        kp1 = to_original(out["keypoints1"].float().cpu().numpy(), *sizes[1])
-        return kp0.astype(np.float64), kp1.astype(np.float64), out["confidence"].float().cpu().numpy()
+        from sem_sfm.match import signal_mask
+
+        k0 = out["keypoints0"].float().cpu().numpy()
+        k1 = out["keypoints1"].float().cpu().numpy()
+        c = out["confidence"].float().cpu().numpy()
+        keep = signal_mask(ims[0][0, 0].cpu().numpy(), k0, self.min_cell_std) & signal_mask(
+            ims[1][0, 0].cpu().numpy(), k1, self.min_cell_std)
+        kp0 = to_original(k0[keep], *sizes[0])
+        kp1 = to_original(k1[keep], *sizes[1])
+        return kp0.astype(np.float64), kp1.astype(np.float64), c[keep]
 
 
 class SIFTMatcher:
@@ -143,6 +155,9 @@ def parse_overrides(text: str) -> dict:
     out = {}
     for item in filter(None, text.split(",")):
         key, _, val = item.partition("=")
+        if key == "min_cell_std":  # the pipeline's constant-patch filter, not a network field
+            out[key] = float(val)
+            continue
         if key not in SEMConfig.__dataclass_fields__:
             raise ConfigError(f"unknown SEMConfig field {key!r} in checkpoint override {item!r}")
         default = getattr(SEMConfig, key)
@@ -302,7 +317,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", required=True, action="append",
                     help="SEM checkpoint (repeat to compare several; named SEM, SEM2, .. or LABEL=PATH); "
                          "LABEL=PATH@field=value,.. overrides inference fields of its config, e.g. "
-                         "t05=w.pt@coarse_threshold=0.05")
+                         "t05=w.pt@coarse_threshold=0.05; @min_cell_std=0 turns off the pipeline's "
+                         "constant-patch filter (sem_sfm.match.MatchConfig.min_cell_std), i.e. raw SEM output")
     ap.add_argument("--split", choices=("test", "val"), default="test",
                     help="rendered pairs: the test split (reporting) or the val split (model selection: "
                          "thresholds, checkpoints); both are seeds never used in training")
@@ -327,7 +343,8 @@ def main(argv=None) -> int:
         path, _, ov = c.partition("@")
         label, path = path.split("=", 1) if "=" in path else (f"SEM{k + 1 if k else ''}", path)
         overrides = parse_overrides(ov)
-        matchers.append(SEMMatcher(path, args.resize, args.device, label, overrides))
+        cell_std = overrides.pop("min_cell_std", None)
+        matchers.append(SEMMatcher(path, args.resize, args.device, label, overrides, cell_std))
     matchers.append(SIFTMatcher(args.sift_max_size))
     results: dict = {}
     t0 = time.time()

@@ -63,6 +63,11 @@ class MatchConfig:
     preset: str = "cpu"  # SEM preset used only when no checkpoint exists (random weights, with a warning)
     max_matches: int = 0  # keep at most this many matches per pair, best confidence first (0 = all)
     min_confidence: float = 0.0  # drop matches below this confidence (SEM already applies its own 0.2)
+    # drop a match when the 8x8 neighbourhood (SEM input pixels, one coarse cell) of its point in either image
+    # has an intensity standard deviation below this many grey levels (of 255): such a patch is constant
+    # (clipped, empty background), carries no signal to match, and SEM's coarse stage still pairs such cells
+    # by position. 0.5 leaves rendered texture-poor surfaces (noise std >= 1) untouched. 0 = keep every match.
+    min_cell_std: float = 0.5
     mixed_precision: bool = False  # CUDA only: run the network under fp16 autocast
     num_threads: int = 0  # CPU threads for torch (0 = torch's default)
     exif_upright: bool = True  # feed SEM the EXIF-upright image (coordinates still written in the stored frame)
@@ -164,6 +169,31 @@ def resized_size(width: int, height: int, resize_max: int) -> tuple[int, int]:
         return width, height
     s = resize_max / max(width, height)
     return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def signal_mask(image: np.ndarray, points: np.ndarray, min_std: float, window: int = 8) -> np.ndarray:
+    """Which points sit on image signal: ``(K,)`` bool, False where the ``window`` x ``window`` neighbourhood of
+    the point has an intensity standard deviation below ``min_std`` grey levels.
+
+    Args:
+        image: ``(H, W)`` gray image, float in [0, 1] (or uint8 in [0, 255]), the image SEM saw.
+        points: ``(K, 2)`` pixel-centre coordinates in that image.
+        min_std: threshold in grey levels of 255 (0 = every point passes).
+    """
+    import cv2
+
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if min_std <= 0 or len(pts) == 0:
+        return np.ones(len(pts), bool)
+    g = np.asarray(image, np.float32)
+    if g.dtype != np.uint8 and g.max(initial=0.0) <= 1.0 + 1e-6:
+        g = g * 255.0
+    mu = cv2.blur(g, (window, window), borderType=cv2.BORDER_REFLECT)
+    var = cv2.blur(g * g, (window, window), borderType=cv2.BORDER_REFLECT) - mu * mu
+    h, w = g.shape
+    x = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+    return np.sqrt(np.maximum(var[y, x], 0.0)) >= min_std
 
 
 def to_original(points: np.ndarray, size_resized: tuple[int, int], size_orig: tuple[int, int]) -> np.ndarray:
@@ -382,6 +412,10 @@ def run_match(
             with h5io.open_h5(output_path, "a") as f:
                 for b, (n0, n1) in enumerate(batch):
                     sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence))
+                    if conf.min_cell_std > 0 and len(sel):
+                        keep = signal_mask(im0[b, 0].numpy(), kp0[sel], conf.min_cell_std) & signal_mask(
+                            im1[b, 0].numpy(), kp1[sel], conf.min_cell_std)
+                        sel = sel[keep]
                     if conf.max_matches > 0 and len(sel) > conf.max_matches:
                         sel = sel[np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]]
                     _, o0, r0, a0 = cache.get(n0)

@@ -259,3 +259,41 @@ def test_match_writes_stored_frame_for_exif_rotated_image(tmp_path):
     np.testing.assert_allclose(k0[:, 0] % 8, 0, atol=1e-3)
     np.testing.assert_allclose((159 - k0[:, 1]) % 8, 0, atol=1e-3)
     assert (k0[:, 0] < 96).all() and (k0[:, 1] < 160).all() and (k0 >= 0).all()
+
+
+def test_signal_mask_drops_points_on_constant_patches():
+    from sem_sfm.match import signal_mask
+
+    rng = np.random.default_rng(1)
+    img = np.zeros((64, 96), np.float32)
+    img[:, 48:] = rng.random((64, 48))  # left half constant (clipped black), right half textured
+    pts = np.array([[10.0, 10.0], [30.0, 50.0], [70.0, 20.0], [90.0, 60.0]])
+    np.testing.assert_array_equal(signal_mask(img, pts, 0.5), [False, False, True, True])
+    assert signal_mask(img, pts, 0.0).all()
+    # a faint but real texture (std about 1.2 grey levels, like sensor noise on a bare wall) passes 0.5
+    faint = (100 + rng.normal(0, 1.2, (64, 96))).round().clip(0, 255).astype(np.uint8)
+    assert signal_mask(faint, pts, 0.5).all()
+    assert not signal_mask(faint, pts, 5.0).any()
+
+
+def test_match_drops_matches_on_constant_background(tmp_path):
+    """Half of each view is an empty black background: no written match may lie on it."""
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur((rng.random((H + 40, W + 40)) * 255).astype(np.uint8), (0, 0), 2.0)
+    root = tmp_path / "images"
+    root.mkdir()
+    for k in range(2):
+        img = tex[4 * k : 4 * k + H, 6 * k : 6 * k + W].copy()
+        img[:, : W // 2] = 0
+        cv2.imwrite(str(root / f"v{k}.png"), img)
+    pairs = [("v0.png", "v1.png")]
+    counts = {}
+    for std in (0.0, 0.5):
+        tmp = tmp_path / f"std{std}"
+        tmp.mkdir()
+        out = _run((root, None), tmp, pairs, min_cell_std=std, resize_max=0)
+        k0, k1, _ = h5io.read_raw_matches(out, "v0.png", "v1.png")
+        counts[std] = len(k0)
+        if std > 0:  # every kept point has signal around it: none deep inside the black half
+            assert (k0[:, 0] >= W // 2 - 8).all() and (k1[:, 0] >= W // 2 - 8).all()
+    assert counts[0.5] <= counts[0.0]
