@@ -95,6 +95,9 @@ class TracksConfig:
     # radius 1 px + fuse_radius 3 px gave more triangulated observations on all three (+1 to +3%)
     # and AUC@1 -0.1 / +0.6 / +0.6 points against 2-px cells without fusion; radius 2 px gained
     # on sparse noisy matches but lost 13% of the points on dense accurate ones
+    # (lengths are original-image pixels: scaling radius, fuse_radius, cell_size and max_error with
+    # the matcher's downscale factor, found from its query grid, was tried on `hard` matched at
+    # 160 px with noise in matcher pixels: same AUC, 7% fewer triangulated observations; not kept)
     method: str = "cluster"
     radius: float = 1.0  # cluster: endpoints within this many pixels of a chosen keypoint join it
     site_eps: float = 0.05  # cluster: endpoints closer than this (pixels) are one site (repeats of a query grid)
