@@ -8,6 +8,9 @@ What it measures (each configuration in a fresh subprocess, so peak memory is it
   - ``band``: a fundamental matrix from a synthetic relative pose passed as ``data["F"]``, so every
     iteration runs epipolar attention and banded matching (what a trained model runs); its
     ``band_share`` (keys per query inside the band) is printed.
+* the shipped checkpoint (``sem_sfm/weights/default.pt``, what ``sem-sfm match`` uses; its own
+  architecture from its config) at ``--checkpoint_sizes``: ``est`` = the model's own F estimates
+  (band or fallback, as its weights decide on the benchmark's random texture), ``band`` = oracle F.
 * kornia's ``LoFTR`` with random weights (``pretrained=None``): same inputs, same process setup.
 * The epipolar stage of ``paper`` at 832x832 alone (one iteration's attention both ways + matching on
   random 256-d tokens): block-sparse band attention with either a dense band mask + the fast banded
@@ -43,6 +46,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CHECKPOINT = ROOT / "sem_sfm" / "weights" / "default.pt"
 
 
 def _rss_bytes() -> int:
@@ -107,7 +111,10 @@ def worker(spec: dict) -> dict:
         sys.path.insert(0, str(ROOT))
         from sem_sfm.model import SEM
 
-        model = SEM.from_preset(spec["preset"]).eval().to(dev)
+        if spec.get("checkpoint"):
+            model = SEM.from_checkpoint(spec["checkpoint"]).eval().to(dev)
+        else:
+            model = SEM.from_preset(spec["preset"]).eval().to(dev)
         if spec["path"] == "band":
             data["F"] = torch.tensor(synthetic_fundamental(w, h), dtype=torch.float32, device=dev)[None]
     n_params = sum(p.numel() for p in model.parameters())
@@ -236,6 +243,10 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads per measurement")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
+                    help="also time this checkpoint (default: the shipped weights; 'none' to skip), paths "
+                         "'est' (its own F estimate: band or fallback, as the weights decide) and 'band'")
+    ap.add_argument("--checkpoint_sizes", default="640x480", help="sizes at which --checkpoint is timed")
     ap.add_argument("--no-loftr", dest="loftr", action="store_false")
     ap.add_argument("--no-epistage", dest="epistage", action="store_false")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
@@ -260,7 +271,7 @@ def main(argv=None) -> int:
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     base = {"device": dev, "threads": args.threads, "repeats": args.repeats, "warmup": args.warmup}
     results = []
-    hdr = f"{'model':<22}{'size':>10}{'s/pair':>9}{'peak MB':>10}{'matches':>9}  notes"
+    hdr = f"{'model':<26}{'size':>10}{'s/pair':>9}{'peak MB':>10}{'matches':>9}  notes"
     print(hdr)
     print("-" * len(hdr))
     for size in sizes:
@@ -272,20 +283,29 @@ def main(argv=None) -> int:
             for path in args.paths.split(","):
                 jobs.append((f"SEM {preset} {path}", {**base, "kind": "sem", "preset": preset, "path": path,
                                                        "size": size}))
+        if args.checkpoint != "none" and Path(args.checkpoint).is_file() and \
+                f"{size[0]}x{size[1]}" in args.checkpoint_sizes.split(","):
+            for path in ("est", "band"):
+                jobs.append((f"SEM {Path(args.checkpoint).name} {path}",
+                             {**base, "kind": "sem", "checkpoint": str(Path(args.checkpoint).resolve()),
+                              "path": path, "size": size}))
         for label, spec in jobs:
             r = _spawn(spec, args.timeout)
             if label.startswith("LoFTR"):
                 loftr_s = r.get("seconds")
             size_s = f"{size[0]}x{size[1]}"
             if "error" in r:
-                print(f"{label:<22}{size_s:>10}  ERROR {r['error']}")
+                print(f"{label:<26}{size_s:>10}  ERROR {r['error']}")
             else:
                 notes = f"{r['params_M']:.1f}M params"
                 if loftr_s and not label.startswith("LoFTR"):
                     notes += f"; {r['seconds'] / loftr_s:.2f}x LoFTR's time"
                 if r.get("band_share"):
                     notes += f"; band share {r['band_share']}"
-                print(f"{label:<22}{size_s:>10}{r['seconds']:>9.2f}{r['peak_mem_MB']:>10.0f}{r['matches']:>9}  {notes}")
+                fb = r.get("fallbacks") or {}
+                if fb and not fb.get("oracle"):
+                    notes += f"; F per iteration: {', '.join(f'{k} {v}' for k, v in fb.items() if v)}"
+                print(f"{label:<26}{size_s:>10}{r['seconds']:>9.2f}{r['peak_mem_MB']:>10.0f}{r['matches']:>9}  {notes}")
             results.append({"model": label, "size": size, **r})
             sys.stdout.flush()
     if args.epistage:

@@ -440,3 +440,35 @@ def test_oracle_band_with_padding(model):
     h1, w1 = out["hw1_c"]
     j = out["matches_coarse"][:, 2]
     assert bool(((j % w1) < math.ceil(130 / 8)).all()) and bool(((j // w1) < math.ceil(45 / 8)).all())
+
+
+@pytest.mark.parametrize("sizes", [((64, 96), (64, 96)), ((70, 101), (45, 130))])
+def test_threaded_inference_equals_single_thread(model, sizes):
+    """The CPU inference path with n > 1 threads (one intra-op thread, explicit worker threads for
+    the backbones, band plan, band attention and matcher) gives the 1-thread results and leaves
+    the thread setting as it was; batch of 2, oracle band and estimated F."""
+    (h0, w0), (h1, w1) = sizes
+    x0 = torch.cat([_texture(h0, w0, 61), _texture(h0, w0, 62)])
+    x1 = torch.cat([_texture(h1, w1, 63), _texture(h1, w1, 64)])
+    # two iterations (the second with random weights of its own), a low threshold: ~20 matches
+    m = SEM(get_config("cpu", {"num_iterations": 2, "coarse_threshold": 0.01})).eval()
+    m.load_state_dict(model.state_dict(), strict=False)
+    prev = torch.get_num_threads()
+    outs = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                outs[n] = [m({"image0": x0, "image1": x1, "F": F_RECTIFIED[None].repeat(2, 1, 1)}),
+                           m({"image0": x0, "image1": x1})]
+            assert torch.get_num_threads() == n
+    finally:
+        torch.set_num_threads(prev)
+    assert outs[1][0]["fallbacks"]["oracle"] == 4
+    if sizes[0] == sizes[1]:  # (random weights find next to nothing on the padded pair)
+        assert all(o["keypoints0"].shape[0] >= 5 for o in outs[1])
+    for a, b in zip(outs[1], outs[2]):
+        for k in ("matches_coarse", "batch_indexes", "fallback_reason", "num_confident"):
+            assert torch.equal(a[k], b[k]), k
+        for k in ("keypoints0", "keypoints1", "confidence", "fine_std", "band_share"):
+            assert torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4, equal_nan=True), k

@@ -111,6 +111,12 @@ def _to_tokens(x: torch.Tensor) -> torch.Tensor:
     return x.flatten(2).transpose(1, 2)
 
 
+def img_device(data: Mapping[str, Any]) -> torch.device:
+    """Device of ``data["image0"]`` (CPU for anything that is not a tensor: forward raises later)."""
+    img = data.get("image0")
+    return img.device if torch.is_tensor(img) else torch.device("cpu")
+
+
 def _grid(h: int, w: int, stride: int, device) -> torch.Tensor:
     """Pixel-centre locations ``(h*w, 2)`` (x, y) of the cells of a stride-``stride`` grid."""
     ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
@@ -421,7 +427,30 @@ class SEM(nn.Module):
             With ``return_log_matrices``: ``log_matrices``: list of T+1 tensors ``(B, L, S)``.
         Gradients flow to ``keypoints1``, ``fine_*``, ``gt_log_probs`` and ``log_matrices``.
         In eval mode the output is deterministic (anchor sampling and RANSAC use a fixed seed).
+
+        Threads (inference on CPU, no autograd, ``torch.get_num_threads() = n > 1``): the forward runs
+        with ONE intra-op (OpenMP) thread and uses its n threads explicitly, as worker threads
+        that take blocks of work from a queue (:func:`~sem_sfm.model.epipolar.for_blocks`): the two
+        images' backbones, the band plan, the block-sparse epipolar attention and the matcher's
+        blocks. SEM is many small operations, and OpenMP makes every one a fork/join of all n
+        threads, which on a shared machine waits for the most delayed thread each time (measured
+        on 2 busy cores: several times slower than 1 thread). The thread setting is restored on
+        return. Training (and any autograd) keeps the plain OpenMP path.
         """
+        workers = 1
+        if img_device(data).type == "cpu" and not self.training and not torch.is_grad_enabled():
+            workers = torch.get_num_threads()
+        if workers <= 1:
+            return self._forward(data, 1)
+        prev = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._forward(data, workers)
+        finally:
+            torch.set_num_threads(prev)
+
+    def _forward(self, data: Mapping[str, Any], workers: int = 1) -> dict[str, Any]:
+        """:meth:`forward` with ``workers`` threads for its explicitly parallel parts."""
         conf = self.conf
         img0, img1 = data["image0"], data["image1"]
         for name, img in (("image0", img0), ("image1", img1)):
@@ -446,7 +475,15 @@ class SEM(nn.Module):
         _rf = torch.profiler.record_function
         prof_bb = _rf("sem.backbone")
         prof_bb.__enter__()
-        if x0.shape == x1.shape:
+        if workers > 1:  # one image per worker thread (see forward)
+            feats = [None, None]
+
+            def work(_, i):
+                feats[i] = self.backbone((x0, x1)[i])
+
+            for_blocks([0, 1], lambda: None, work, workers)
+            (g0, c0, f2_0), (g1, c1, f2_1) = feats
+        elif x0.shape == x1.shape:
             g, c, f = self.backbone(torch.cat([x0, x1], dim=0))
             (g0, g1), (c0, c1), (f2_0, f2_1) = g.split(B), c.split(B), f.split(B)
         else:
@@ -480,7 +517,7 @@ class SEM(nn.Module):
         want_mats = bool(data.get("return_log_matrices"))
         # M_0: dense dual softmax (padding masked when present); band_match never forms L x S
         with _rf("sem.matching"):
-            mres = self._match(c0, c1, pad_mask, gt_idx)
+            mres = self._match(c0, c1, pad_mask, gt_idx, workers=workers)
         log_mats = [band_log_dual_softmax(c0, c1, pad_mask, conf.temperature)] if want_mats else None
         gt_lp = [mres.gt_log_m.clamp_min(LOG_PROB_FLOOR)] if gt is not None else None
 
@@ -536,9 +573,8 @@ class SEM(nn.Module):
                     band01 = EpipolarBand.from_fundamental(Ft, xy0, xy1, half_width, ok, key_valid=kv1)
                     band10 = EpipolarBand.from_fundamental(Ft.transpose(1, 2), xy1, xy0, half_width, ok,
                                                            key_valid=kv0)
-                    if not self.training and not self._grad(c0) and dev.type == "cpu":
-                        # inference on CPUs: plan and block-sparse attention on worker threads
-                        band01.workers = band10.workers = torch.get_num_threads()
+                    if workers > 1:  # plan and block-sparse attention on worker threads
+                        band01.workers = band10.workers = workers
                     match_mask = band01
                     # at inference fast_band_match expands the band block by block (up to
                     # DENSE_MASK_MAX_ENTRIES; band_share is counted there); under autograd (and
@@ -566,7 +602,7 @@ class SEM(nn.Module):
                 match_mask = pad_mask
             stats = {"query_valid": m0}
             with _rf("sem.matching"):
-                mres = self._match(c0, c1, match_mask, gt_idx, stats)
+                mres = self._match(c0, c1, match_mask, gt_idx, stats, workers)
             if "band_keys" in stats and band01 is not None:
                 n_keys = (v0.sum(1) * v1.sum(1)).float()  # (B,) real (query, key) pairs
                 band_share[t] = (stats["band_keys"] / n_keys)[ok].mean()
@@ -682,12 +718,12 @@ class SEM(nn.Module):
             return B * L * S <= DENSE_MASK_MAX_ENTRIES
         return True
 
-    def _match(self, c0, c1, mask, gt_idx, stats: dict | None = None):
+    def _match(self, c0, c1, mask, gt_idx, stats: dict | None = None, workers: int = 1):
         """Banded dual-softmax matching: ``epipolar.band_match`` under autograd (lean, checkpointed)
         and for large bands, :func:`fast_band_match` (same results, one exp per entry) otherwise."""
         if self._grad(c1) or not self._fast_match(c0, mask):
             return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
-        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx, stats=stats)
+        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx, stats=stats, workers=workers)
 
     @staticmethod
     def _mutual(mres) -> torch.Tensor:
