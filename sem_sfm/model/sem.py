@@ -263,7 +263,8 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
         # ---- pass 1: row log-sum-exps, column sums against the running maximum G ----
         def pass1_state() -> dict:
             return {**buffers(), "col_sum": torch.zeros(S, device=dev, dtype=dt), "G": -float("inf"),
-                    "keys": torch.zeros((), device=dev, dtype=dt)}
+                    "keys": torch.zeros((), device=dev, dtype=dt),
+                    "cmax": torch.full((S,), -float("inf"), device=dev, dtype=dt)}
 
         def pass1(st: dict, a: int, b=b):
             e = min(L, a + rb)
@@ -272,6 +273,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
                 x = x.mul_(keep).add_(neg)  # masked entries exactly NEG
                 st["keys"] += keep.sum() if qv is None else qv[b, a:e] @ keep.sum(1)
             m = x.amax(dim=1, keepdim=True)  # (n, 1)
+            torch.maximum(st["cmax"], x.amax(0), out=st["cmax"])  # column maxima (for the check)
             ex = torch.sub(x, m, out=st["e"][: e - a]).clamp_min_(-80.0).exp_()
             lse_row[b, a:e] = ex.sum(1).log_().add_(m[:, 0])
             gm = float(m.max())
@@ -288,14 +290,21 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
             band_keys[b] += st["keys"]
         lc = col_sum.log_().add_(G)  # (S,)
         bad = lc <= G - 60.0
-        if bool(bad.any()):  # exact log-sum-exp of the columns that may have underflowed
-            exact = torch.full((S,), -float("inf"), device=dev, dtype=dt)
-            st = buffers()
-            for a in starts:
-                x, keep, neg = block(st, b, a, min(L, a + rb))
+        if bool(bad.any()):  # exact log-sum-exps (against the column maxima) where they may have underflowed
+            cmax = torch.stack([st["cmax"] for st in states]).amax(0)
+
+            def exact_state() -> dict:
+                return {**buffers(), "sum": torch.zeros(S, device=dev, dtype=dt)}
+
+            def exact_pass(st: dict, a: int, b=b, cmax=cmax):
+                e = min(L, a + rb)
+                x, keep, neg = block(st, b, a, e)
                 if keep is not None:
                     x = x.mul_(keep).add_(neg)
-                exact = torch.logaddexp(exact, _lse(x, 0))
+                st["sum"] += torch.sub(x, cmax[None], out=st["e"][: e - a]).clamp_min_(-80.0).exp_().sum(0)
+
+            sums = for_blocks(starts, exact_state, exact_pass, workers)
+            exact = torch.stack([st["sum"] for st in sums]).sum(0).log_().add_(cmax)
             lc = torch.where(bad, exact, lc)
         lse_col[b] = lc
 
