@@ -358,6 +358,21 @@ def test_fast_band_match_lazy_band_equals_dense_mask(workers):
     assert torch.equal(stats["band_keys"], (dense & qv[:, :, None]).sum((1, 2)).float())
 
 
+def test_gather_windows_equals_unfold():
+    """The inference window gather gives unfold's windows (borders zero-padded), any memory format."""
+    from sem_sfm.model.fine import gather_windows
+
+    torch.manual_seed(0)
+    f = torch.randn(2, 6, 24, 32)
+    cells = torch.tensor([0, 7, 8, 13, 47, 40, 5])
+    b = torch.tensor([0, 1, 1, 0, 1, 0, 1])
+    ref = unfold_windows(f, 5)[b, cells]
+    for feat in (f, f.contiguous(memory_format=torch.channels_last)):
+        got = gather_windows(feat, 5, b, cells)
+        assert got.shape == (7, 25, 6) and torch.equal(got, ref)
+    assert float(ref[0, 0].abs().sum()) == 0.0  # the top-left window of cell 0 reaches into the padding
+
+
 def test_backbone_folded_batchnorm_equals_train_path():
     """The eval-mode BatchNorm folding gives the same features as the unfused modules."""
     from sem_sfm.model.backbone import ResNetFPN_32_8_2

@@ -25,6 +25,24 @@ def unfold_windows(feat: torch.Tensor, window: int, stride: int = 4) -> torch.Te
     return win.view(b, c, window * window, -1).permute(0, 3, 2, 1)
 
 
+def gather_windows(feat: torch.Tensor, window: int, b_ids: torch.Tensor, cells: torch.Tensor,
+                   stride: int = 4) -> torch.Tensor:
+    """``unfold_windows(feat, window, stride)[b_ids, cells]`` without unfolding the whole map.
+
+    ``feat (B, C, H2, W2)`` (any memory format), ``b_ids``/``cells (K,)`` long -> ``(K, window^2, C)``:
+    the same values (pure gathers from the zero-padded map), only for the K requested cells.
+    """
+    b, c, h, w = feat.shape
+    r = window // 2
+    wc = -(-w // stride)  # columns of the cell grid (= unfold's output width for this padding)
+    padded = F.pad(feat.permute(0, 2, 3, 1), (0, 0, r, r, r, r))  # (B, H2 + 2r, W2 + 2r, C)
+    off = torch.arange(window, device=feat.device)
+    ys = (cells // wc * stride)[:, None] + off[None]  # (K, window) padded rows
+    xs = (cells % wc * stride)[:, None] + off[None]
+    win = padded[b_ids[:, None, None], ys[:, :, None], xs[:, None, :]]  # (K, window, window, C)
+    return win.reshape(-1, window * window, c)
+
+
 def spatial_expectation(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Heatmap ``(K, w, w)`` summing to 1 -> expectation ``(K, 2)`` (x, y in [-1, 1]) and std ``(K,)``.
 
@@ -70,8 +88,12 @@ class FineRefinement(nn.Module):
         if k == 0:
             z = f2_0.new_zeros((0,))
             return f2_0.new_zeros((0, 2)), z
-        win0 = unfold_windows(f2_0, w)[b_ids, i_ids]  # (K, w*w, Cf)
-        win1 = unfold_windows(f2_1, w)[b_ids, j_ids]
+        if torch.is_grad_enabled():
+            win0 = unfold_windows(f2_0, w)[b_ids, i_ids]  # (K, w*w, Cf)
+            win1 = unfold_windows(f2_1, w)[b_ids, j_ids]
+        else:  # inference: the same windows, gathered for the K matches only
+            win0 = gather_windows(f2_0, w, b_ids, i_ids)
+            win1 = gather_windows(f2_1, w, b_ids, j_ids)
         if self.concat_coarse:
             cc = self.down_proj(torch.cat([c0[b_ids, i_ids], c1[b_ids, j_ids]], dim=0))  # (2K, Cf)
             cc0, cc1 = cc.split(k, dim=0)
