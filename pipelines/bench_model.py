@@ -19,6 +19,11 @@ What it measures (each configuration in a fresh subprocess, so peak memory is it
   probability matrix, LoFTR's dense dual-softmax confidence matrix), each with its peak memory.
 
 Timing: median of ``--repeats`` forward passes after ``--warmup`` passes, ``torch.inference_mode``.
+Threads: every measurement sets ``torch.set_num_threads(--threads)``; LoFTR uses them as OpenMP
+intra-op threads, SEM's CPU inference as worker threads with one intra-op thread each (see
+``SEM.forward``). On a machine shared with other jobs the OpenMP figures vary a lot from run to
+run (every op waits for its most delayed thread): compare ratios within one run, and also run
+``--threads 1``, where both models use one thread the same way.
 Memory: CPU = peak resident set size of the subprocess minus its size before the first forward
 (``ru_maxrss``); CUDA = ``torch.cuda.max_memory_allocated``. Random weights throughout (timing
 does not depend on training, except through which path runs: hence the two paths).
