@@ -109,8 +109,8 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
     ``workers <= 1``: inline, one state. Otherwise ``workers`` Python threads, each with ONE
     intra-op thread and its own ``make_state()``, take blocks from a shared queue. Why: a block's
     ops are small (~0.1 ms), so with OpenMP every op is a fork/join of all threads, and on a
-    shared machine each join waits for the most-delayed thread (measured on 2 busy cores: 2x
-    slower than one thread). Here there is one join per pass, and a delayed thread simply takes
+    shared machine each join waits for the most-delayed thread (measured for the matcher on 2
+    cores shared with a training job: 2x to 30x slower than one thread, varying with the load). Here there is one join per pass, and a delayed thread simply takes
     fewer blocks. torch ops release the GIL, so the threads run in parallel.
     """
     if workers <= 1 or len(starts) < 2:
@@ -496,9 +496,6 @@ class EpipolarAttention(nn.Module):
                 ]
                 outs.append(torch.cat(parts, dim=1)[:, torch.argsort(order)])
                 continue
-            # One gather per tensor and pair, then torch.split into blocks: the backward is one
-            # concatenation + one index_add instead of a full-size gradient per block. The
-            # gathered keys (each key in ~L/block x share blocks) stay saved for backward.
             if band.workers > 1 and not torch.is_grad_enabled():
                 # inference: blocks spread over single-threaded workers (see for_blocks), each
                 # gathering its own keys; outputs written in place, in the sorted query order
@@ -512,6 +509,9 @@ class EpipolarAttention(nn.Module):
                 for_blocks(list(range(len(entries))), lambda: None, work, band.workers)
                 outs.append(out_b[:, torch.argsort(order)])
                 continue
+            # One gather per tensor and pair, then torch.split into blocks: the backward is one
+            # concatenation + one index_add instead of a full-size gradient per block. The
+            # gathered keys (each key in ~L/block x share blocks) stay saved for backward.
             kcat = torch.cat([ki for _, _, ki, _ in entries])
             sizes = [len(ki) for _, _, ki, _ in entries]
             qs = torch.split(q[b][:, order], [e - s for s, e, _, _ in entries], dim=1)  # (H, Q, D) each

@@ -57,9 +57,10 @@ from .transformer import EncoderLayer, SelfCrossBlock
 
 #: log-probabilities gathered at ground-truth matches are clamped here (LoFTR clamps M at 1e-6)
 LOG_PROB_FLOOR = math.log(1e-6)
-#: at inference, the banded matching uses a dense boolean mask and :func:`fast_band_match` up to this
-#: many (B * L * S) entries (640x480: 23 M, measured 2x faster than band_match); above it the lazy
-#: block-sparse ``band_match`` (832x832, paper: 117 M entries, measured faster and 2.8x leaner)
+#: at inference, the banded matching runs :func:`fast_band_match` (every entry computed, block by
+#: block, band masks expanded per block; no L x S tensor) up to this many (B * L * S) entries
+#: (640x480: 23 M); above it the lazy block-sparse ``band_match`` (832x832, paper: 117 M entries,
+#: measured faster than the former dense-mask matcher there, and 2.8x leaner)
 DENSE_MASK_MAX_ENTRIES = 1 << 25
 #: names of the fallback counters in ``out["fallbacks"]`` (codes of fundamental.FallbackReason)
 FALLBACK_NAMES = ("ok", "too_few_confident", "too_few_inliers", "low_inlier_ratio", "degenerate")
