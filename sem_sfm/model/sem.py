@@ -112,7 +112,7 @@ def _to_tokens(x: torch.Tensor) -> torch.Tensor:
     return x.flatten(2).transpose(1, 2)
 
 
-def img_device(data: Mapping[str, Any]) -> torch.device:
+def _img_device(data: Mapping[str, Any]) -> torch.device:
     """Device of ``data["image0"]`` (CPU for anything that is not a tensor: forward raises later)."""
     img = data.get("image0")
     return img.device if torch.is_tensor(img) else torch.device("cpu")
@@ -448,7 +448,7 @@ class SEM(nn.Module):
         return. Training (and any autograd) keeps the plain OpenMP path.
         """
         workers = 1
-        if img_device(data).type == "cpu" and not self.training and not torch.is_grad_enabled():
+        if _img_device(data).type == "cpu" and not self.training and not torch.is_grad_enabled():
             workers = torch.get_num_threads()
         if workers <= 1:
             return self._forward(data, 1)
