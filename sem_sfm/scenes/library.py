@@ -105,7 +105,7 @@ def _orbit_views(rng, n=16, size=(640, 480), hfov=65.0, radius=4.2, height=1.6):
     return [(f"view_{i:03d}.png", K, T) for i, T in enumerate(poses)]
 
 
-def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height=(0.9, 2.4),
+def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height=(1.2, 2.2),
                 target_spread=(0.7, 0.7, 0.4), roll_deg=6.0):
     """The demo's camera path: once around the object cluster, like an orbit, but with the distance
     to the centre, the height and the look-at point varying from view to view.
@@ -115,19 +115,22 @@ def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height
     orbit (radius 4.2 m, height 1.6 +- 0.3 m, all aimed at one point) COLMAP's mapper converged in
     2 of 12 seeds to a focal of 509-515 px instead of 502.3, with the poses of one side of the
     orbit 2-4 degrees off (AUC@5 57-65 instead of 97). Here the distance (``radius`` metres, two
-    periods of a sine over the path), the height (``height`` metres, two periods, another phase),
+    periods of a sine over the path), the height (``height`` metres, one period, another phase),
     the aim (the cluster centre plus uniform offsets up to ``target_spread`` metres in x, y, z) and
     the roll (up to ``roll_deg``) vary, so the views see the cluster and the walls at many depths
-    with axes that do not meet; neighbouring views still overlap widely.
+    with axes that do not meet. The height changes slowly: with two periods over 0.9-2.4 m the
+    neighbours' changes of height and tilt cost SEM (shipped weights) a quarter of its correct
+    matches (median per neighbour pair 581 instead of 783 within 3 px of the truth).
     """
     K = intrinsics(size, hfov)
     u = np.arange(n) / n  # position along the path, one turn
     a = 2 * np.pi * (u + rng.uniform(-0.15, 0.15, n) / n)  # azimuth, jittered by +-15% of a step
 
-    def wave(lo_hi):  # two periods over the path, random phase
-        return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * (0.5 + 0.5 * np.sin(4 * np.pi * u + rng.uniform(0, 2 * np.pi)))
+    def wave(lo_hi, periods):  # from lo to hi and back ``periods`` times over the path, random phase
+        return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * (0.5 + 0.5 * np.sin(2 * np.pi * periods * u
+                                                                       + rng.uniform(0, 2 * np.pi)))
 
-    r, h = wave(radius), wave(height)
+    r, h = wave(radius, 2), wave(height, 1)
     views = []
     for i in range(n):
         eye = np.array([r[i] * np.cos(a[i]), r[i] * np.sin(a[i]), h[i]])
