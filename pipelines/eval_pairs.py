@@ -28,6 +28,7 @@ Prints one table and writes ``results.json`` (per pair errors, match counts, tim
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
 import math
@@ -109,7 +110,9 @@ class SIFTMatcher:
         self._cache: dict = {}
 
     def features(self, img: np.ndarray):
-        key = (img.__array_interface__["data"][0], img.shape)  # the pair sets reuse loaded images
+        # the pair sets reuse loaded images: key on the content (a memory address would be reused by numpy for
+        # a later image once the earlier one is freed, and serve it the wrong features)
+        key = (hashlib.sha1(np.ascontiguousarray(img).tobytes()).hexdigest(), img.shape)
         if key not in self._cache:
             if len(self._cache) > 32:
                 self._cache.clear()
