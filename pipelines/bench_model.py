@@ -14,7 +14,8 @@ What it measures (each configuration in a fresh subprocess, so peak memory is it
 * kornia's ``LoFTR`` with random weights (``pretrained=None``): same inputs, same process setup.
 * The epipolar stage of ``paper`` at 832x832 alone (one iteration's attention both ways + matching on
   random 256-d tokens): block-sparse band attention with either a dense band mask + the fast banded
-  matcher (SEM's inference path up to 2^25 mask entries) or the block-sparse ``band_match`` (training,
+  matcher ``fast_band_match`` (SEM's inference matcher up to 2^25 entries, where it takes the lazy band
+  itself instead of a dense mask) or the block-sparse ``band_match`` (training,
   and inference at 832x832), and dense matching (global softmax attention with its
   probability matrix, LoFTR's dense dual-softmax confidence matrix), each with its peak memory.
 
@@ -174,7 +175,7 @@ def _epistage(spec: dict, dev) -> dict:
         torch.cuda.reset_peak_memory_stats(dev)
 
     def run():
-        if variant == "sem_dense_mask":  # SEM's inference path up to DENSE_MASK_MAX_ENTRIES (640x480)
+        if variant == "sem_dense_mask":  # the fast matcher (SEM's up to DENSE_MASK_MAX_ENTRIES) on a dense mask
             b01 = EpipolarBand.from_fundamental(F, xy, xy, 80.0, ok)
             b10 = EpipolarBand.from_fundamental(F.transpose(1, 2), xy, xy, 80.0, ok)
             n0 = att(f0, f1, b01)
