@@ -269,14 +269,21 @@ def test_covisibility_pairs_from_a_model_into_a_database(scene, sift_db, gt_raw,
 
 @pytest.mark.slow
 @pytest.mark.skipif(find_default_checkpoint() is None, reason="no trained SEM weights in sem_sfm/weights/")
-def test_sem_matches_register_every_image(scene, sift_db, tmp_path):
-    """With trained weights: SEM's own matches in the user's database map every image."""
+def test_sem_matches_register_every_image(tmp_path_factory, tmp_path):
+    """With trained weights: SEM's own matches in the user's SIFT database map every image of the demo scene
+    (all 16 views: the weights shipped today do not bridge the twice as wide steps between the views of the
+    8-view subset the other tests use)."""
+    scene = get_scene(tmp_path_factory, every=1)
     db = tmp_path / "user.db"
-    shutil.copy(sift_db, db)
+    sift_database(scene, db, match=True)
+    layout = read_database_layout(db)
     conf = WorkflowConfig(match=MatchConfig(resize_max=640, device="auto"))
     match_into_database(db, scene["images"], tmp_path / "work", conf=conf, replace_features=True)
     verify(db)
     model = run_mapping(db, scene["images"], tmp_path / "map", MapConfig(min_model_size=3))
     m = evaluate_model(model, scene["model"])
     print(m["num_registered"], m["auc"])
+    assert read_database_layout(db) == layout  # image names, ids and cameras unchanged
+    assert _backups(db)  # the SIFT features were backed up before being replaced
     assert m["num_registered"] == len(scene["names"])
+    assert m["auc"]["5"] > 30  # a real model, not 16 images registered anywhere

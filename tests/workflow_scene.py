@@ -20,18 +20,21 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_scenes" / "demo"
 
 
-def get_scene(tmp_path_factory) -> dict:
-    """``{"root", "images", "model", "gt": {name: {K, cam_from_world, size, depth}}, "names", "source"}``."""
+def get_scene(tmp_path_factory, every: int = 2) -> dict:
+    """``{"root", "images", "model", "gt": {name: {K, cam_from_world, size, depth}}, "names", "source"}``.
+
+    ``every``: keep every ``every``-th view of ``sample_scenes/demo`` (2: 8 views 45 degrees apart; 1: all 16).
+    """
     from sem_sfm.scenes.gt import read_scene_gt, write_colmap_text
 
-    root = tmp_path_factory.getbasetemp() / "workflow_scene"
+    root = tmp_path_factory.getbasetemp() / ("workflow_scene" if every == 2 else f"workflow_scene_{every}")
     done = root / ".done"
     if not done.is_file():
         if root.exists():
             shutil.rmtree(root)
         if (SAMPLE / "gt" / "colmap_text" / "images.txt").is_file() and (SAMPLE / "images").is_dir():
             gt = read_scene_gt(SAMPLE)
-            names = sorted(gt)[::2]
+            names = sorted(gt)[::every]
             (root / "images").mkdir(parents=True)
             (root / "gt" / "depth").mkdir(parents=True)
             for n in names:
@@ -41,7 +44,7 @@ def get_scene(tmp_path_factory) -> dict:
             write_colmap_text(root / "gt" / "colmap_text",
                               [{"name": n, "K": gt[n]["K"], "size": gt[n]["size"],
                                 "cam_from_world": gt[n]["cam_from_world"]} for n in names])
-            (root / "SOURCE").write_text(f"every second view of {SAMPLE}\n")
+            (root / "SOURCE").write_text(f"every {every}. view of {SAMPLE}\n")
         else:
             from sem_sfm.scenes.library import write_scene
 
