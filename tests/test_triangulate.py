@@ -3,7 +3,8 @@
 The reference model is the scene's ground truth (PINHOLE cameras, exact poses). The matches are
 real SIFT matches (pycolmap's extraction + exhaustive matching, SIMPLE_RADIAL camera in the
 database) and, separately, ground-truth dense matches pushed through sem-sfm's track merge and
-database import: SEM's own weights are not trained yet, so SEM's matches are not used here.
+database import (fast enough for the default suite). SEM's own matches, triangulated the same way,
+are checked by the slow ``tests/test_workflow.py::test_sem_matches_register_every_image``.
 The points must reproject within 1.5 px, lie where the rendered depth says the surface is, and
 the poses and intrinsics must come out exactly as given.
 """

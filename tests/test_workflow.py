@@ -287,3 +287,11 @@ def test_sem_matches_register_every_image(tmp_path_factory, tmp_path):
     assert _backups(db)  # the SIFT features were backed up before being replaced
     assert m["num_registered"] == len(scene["names"])
     assert m["auc"]["5"] > 30  # a real model, not 16 images registered anywhere
+    # the same SEM matches triangulated with the scene's true poses (sem-sfm triangulate): the points reproject
+    # within 1.5 px and lie on the rendered surfaces
+    from sem_sfm.triangulate import TriangulateConfig, triangulate_model
+    from test_triangulate import check_model
+
+    tri = triangulate_model(db, scene["model"], scene["images"], tmp_path / "tri", TriangulateConfig())
+    stats = check_model(tri, scene, min_points=1000)
+    print("triangulated with GT poses:", stats)
