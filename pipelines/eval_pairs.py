@@ -49,10 +49,9 @@ class SEMMatcher:
 
     def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM",
                  overrides: dict | None = None, min_cell_std: float | None = None):
-        import dataclasses
-
         import torch
 
+        from sem_sfm.config import replace
         from sem_sfm.model import SEM
         from sem_sfm.model.config import _validate
 
@@ -60,7 +59,7 @@ class SEMMatcher:
 
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
         if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise
-            self.model.conf = _validate(dataclasses.replace(self.model.conf, **overrides))
+            self.model.conf = _validate(replace(self.model.conf, **overrides))
         self.resize, self.device, self.torch = resize, device, torch
         from sem_sfm.match import MatchConfig
 
@@ -331,7 +330,8 @@ def main(argv=None) -> int:
                     help="SEM input: longest side (pose sets); 320 is about the scale the cpu presets train at")
     ap.add_argument("--rendered_pairs", type=int, default=24)
     ap.add_argument("--rendered_size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
-    ap.add_argument("--rendered_cache", type=Path, default=Path("outputs/render_cache_test"))
+    ap.add_argument("--rendered_cache", type=Path, default=None,
+                    help="cache of the rendered pairs (default: outputs/render_cache_<split>)")
     ap.add_argument("--max_view_angle", type=float, default=45.0)
     ap.add_argument("--sift_max_size", type=int, default=1600)
     ap.add_argument("--threads", type=int, default=1)
@@ -352,8 +352,7 @@ def main(argv=None) -> int:
     results: dict = {}
     t0 = time.time()
     if "rendered" in sets:
-        cache = args.rendered_cache if args.split == "test" else args.rendered_cache.with_name(
-            args.rendered_cache.name.replace("test", "") + "val")
+        cache = args.rendered_cache or Path(f"outputs/render_cache_{args.split}")
         eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), cache, args.split),
                   f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}", results)
     for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):

@@ -38,8 +38,6 @@ def export(output_path: Path, dest: Path, model_overrides: dict | None = None, w
     ``model_overrides`` change inference-time fields of the SEM config (e.g. ``coarse_threshold``); the
     weights must still fit (strict loading), so architecture fields cannot change here.
     """
-    import torch
-
     from sem_sfm.model import SEM
     from sem_sfm.model.checkpoint import read_checkpoint, save_checkpoint
 
@@ -48,7 +46,9 @@ def export(output_path: Path, dest: Path, model_overrides: dict | None = None, w
         model = SEM.from_checkpoint(best)
         meta = read_checkpoint(best).get("meta", {})
     else:
-        st = torch.load(output_path / "last.pt", map_location="cpu", weights_only=False)
+        from sem_sfm.training.trainer import read_state
+
+        st = read_state(output_path / "last.pt")
         from sem_sfm.config import from_dict
         from sem_sfm.model.config import SEMConfig
 

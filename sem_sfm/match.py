@@ -176,7 +176,7 @@ def signal_mask(image: np.ndarray, points: np.ndarray, min_std: float, window: i
     the point has an intensity standard deviation below ``min_std`` grey levels.
 
     Args:
-        image: ``(H, W)`` gray image, float in [0, 1] (or uint8 in [0, 255]), the image SEM saw.
+        image: ``(H, W)`` gray image SEM saw: float in [0, 1], or uint8 in [0, 255].
         points: ``(K, 2)`` pixel-centre coordinates in that image.
         min_std: threshold in grey levels of 255 (0 = every point passes).
     """
@@ -185,9 +185,8 @@ def signal_mask(image: np.ndarray, points: np.ndarray, min_std: float, window: i
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     if min_std <= 0 or len(pts) == 0:
         return np.ones(len(pts), bool)
-    g = np.asarray(image, np.float32)
-    if g.dtype != np.uint8 and g.max(initial=0.0) <= 1.0 + 1e-6:
-        g = g * 255.0
+    image = np.asarray(image)
+    g = image.astype(np.float32) * (1.0 if image.dtype == np.uint8 else 255.0)
     mu = cv2.blur(g, (window, window), borderType=cv2.BORDER_REFLECT)
     var = cv2.blur(g * g, (window, window), borderType=cv2.BORDER_REFLECT) - mu * mu
     h, w = g.shape

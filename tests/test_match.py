@@ -274,6 +274,10 @@ def test_signal_mask_drops_points_on_constant_patches():
     faint = (100 + rng.normal(0, 1.2, (64, 96))).round().clip(0, 255).astype(np.uint8)
     assert signal_mask(faint, pts, 0.5).all()
     assert not signal_mask(faint, pts, 5.0).any()
+    # uint8 is read as grey levels even when a dark image never exceeds 1 (0/1 values: std 0.5 levels)
+    dark = rng.integers(0, 2, (64, 96)).astype(np.uint8)
+    assert not signal_mask(dark, pts, 2.0).any()
+    assert signal_mask(dark.astype(np.float32), pts, 2.0).all()  # the same 0/1 as floats: black and white
 
 
 def test_match_drops_matches_on_constant_background(tmp_path):

@@ -244,6 +244,13 @@ def _user_files(folder: Path) -> Path:
     return folder
 
 
+def _writing_commands(images, out, db) -> tuple:
+    """The commands that write an output folder: sift, map (from ``db``) and reconstruct, into ``out``."""
+    return (["sift", "--image_path", images, "--output_path", out, *SIFT_FAST],
+            ["map", "--database_path", db, "--image_path", images, "--output_path", out],
+            ["reconstruct", images, out])
+
+
 def test_existing_outputs_are_never_overwritten(tmp_path, capsys, views):
     images = write_views(tmp_path / "images", {"a.png": views[0], "b.png": views[1]})
     # database
@@ -256,9 +263,7 @@ def test_existing_outputs_are_never_overwritten(tmp_path, capsys, views):
     user = _user_files(tmp_path / "user")
     real_db = synthetic_database(tmp_path / "s")
     before = snapshot(tmp_path)
-    for argv in (["sift", "--image_path", images, "--output_path", user, *SIFT_FAST],
-                 ["map", "--database_path", real_db, "--image_path", images, "--output_path", user],
-                 ["reconstruct", images, user]):
+    for argv in _writing_commands(images, user, real_db):
         rc, _, err = run(capsys, argv)
         line = one_error_line(err)
         assert rc == 2 and "not empty" in line and "--overwrite" in line, (argv[0], line)
@@ -288,9 +293,7 @@ def test_second_run_on_a_locked_folder_is_refused(tmp_path, capsys, views):
         assert holder["pid"] == proc.pid and holder["host"] == socket.gethostname()
         db = synthetic_database(tmp_path / "s")
         before = snapshot(tmp_path)
-        for argv in (["sift", "--image_path", images, "--output_path", out, *SIFT_FAST],
-                     ["map", "--database_path", db, "--image_path", images, "--output_path", out],
-                     ["reconstruct", images, out]):
+        for argv in _writing_commands(images, out, db):
             rc, _, err = run(capsys, argv)
             line = one_error_line(err)
             assert rc == 2 and "is in use by another" in line and f"pid {proc.pid}" in line, line

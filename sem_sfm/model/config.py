@@ -84,34 +84,28 @@ def _validate(conf: SEMConfig) -> SEMConfig:
     return conf
 
 
+# cpu: narrower backbone (its 1/2-resolution stages dominate on CPUs), 96-d coarse tokens and one epipolar
+# iteration (M_0 global, M_1 in the band): each matching pass costs O(L*S)
+_CPU = {
+    "initial_dim": 24,
+    "block_dims": [24, 48, 96, 128, 128],
+    "nhead": 4,
+    "num_iterations": 1,
+    "num_anchors": 32,
+    "fundamental_hypotheses": 128,
+    "max_fundamental_points": 1024,
+}
+
 # The paper's sizes (trained at 832x832) and a small preset for 2-core CPU machines.
 SEM_PRESETS = Presets(
     SEMConfig,
     {
         "paper": {},
-        # cpu: narrower backbone (its 1/2-resolution stages dominate on CPUs), 96-d coarse tokens and
-        # one epipolar iteration (M_0 global, M_1 in the band): each matching pass costs O(L*S)
-        "cpu": {
-            "initial_dim": 24,
-            "block_dims": [24, 48, 96, 128, 128],
-            "nhead": 4,
-            "num_iterations": 1,
-            "num_anchors": 32,
-            "fundamental_hypotheses": 128,
-            "max_fundamental_points": 1024,
-        },
+        "cpu": _CPU,
         # cpu-b: the architecture of the shipped weights (sem_sfm/weights/default.pt, training track b): the
         # cpu preset as it was before it was made lighter for speed, i.e. a 32-d stem and two epipolar
         # iterations. Kept so that the documented training command rebuilds exactly that network.
-        "cpu-b": {
-            "initial_dim": 32,
-            "block_dims": [32, 64, 96, 128, 128],
-            "nhead": 4,
-            "num_iterations": 2,
-            "num_anchors": 32,
-            "fundamental_hypotheses": 128,
-            "max_fundamental_points": 1024,
-        },
+        "cpu-b": {**_CPU, "initial_dim": 32, "block_dims": [32, 64, 96, 128, 128], "num_iterations": 2},
     },
 )
 

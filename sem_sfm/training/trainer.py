@@ -101,15 +101,15 @@ def _set_rng_state(st: dict) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
-def _resume_model_config(path: Path) -> dict | None:
-    """The SEMConfig (as a dict) recorded in a resume state, or None if the file has none."""
+def read_state(path, map_location="cpu") -> dict:
+    """A resume state written by :meth:`Trainer.save_state` (SemSfmError if unreadable or not one)."""
     try:
-        st = torch.load(path, map_location="cpu", weights_only=False)
+        st = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as e:  # noqa: BLE001
         raise SemSfmError(f"cannot read training state {path}: {e}") from None
-    if isinstance(st, dict) and isinstance(st.get("model_config"), dict):
-        return st["model_config"]
-    return None
+    if not isinstance(st, dict) or st.get("format") != RESUME_FORMAT:
+        raise SemSfmError(f"{path} is not a sem-sfm training state")
+    return st
 
 
 class Trainer:
@@ -142,11 +142,11 @@ class Trainer:
         np.random.seed(conf.seed)
         random.seed(conf.seed)
         last = self.out / "last.pt"
-        resumed_model_conf = _resume_model_config(last) if last.exists() else None
-        if resumed_model_conf is not None:
+        resume = read_state(last, self.dev) if last.exists() else None
+        if resume is not None:
             # a resumed run keeps the architecture it started with, even if the named preset has
             # changed since (the resume state records the full SEMConfig)
-            self.model = SEM(resumed_model_conf)
+            self.model = SEM(resume["model_config"])
         elif conf.init_checkpoint:
             self.model = SEM.from_checkpoint(conf.init_checkpoint).float()
         else:
@@ -174,8 +174,8 @@ class Trainer:
         self.step = 0
         self.best_val = math.inf
         self.history: list[dict] = []
-        if last.exists():
-            self.load_state(last)
+        if resume is not None:
+            self.load_state(resume)
             logger.info("resumed %s at step %d", last, self.step)
         self.dataset = build_dataset(conf, "train")
         self.val_dataset = build_dataset(conf, "val") if conf.val_every > 0 and conf.val_pairs > 0 else None
@@ -203,13 +203,9 @@ class Trainer:
         os.replace(tmp, path)
         return path
 
-    def load_state(self, path) -> None:
-        try:
-            st = torch.load(path, map_location=self.dev, weights_only=False)
-        except Exception as e:  # noqa: BLE001
-            raise SemSfmError(f"cannot read training state {path}: {e}") from None
-        if not isinstance(st, dict) or st.get("format") != RESUME_FORMAT:
-            raise SemSfmError(f"{path} is not a sem-sfm training state")
+    def load_state(self, state) -> None:
+        """Restore a resume state: a path of one, or the dict :func:`read_state` returned."""
+        st = state if isinstance(state, dict) else read_state(state, self.dev)
         self.model.load_state_dict(st["model"], strict=True)
         self.opt.load_state_dict(st["optimizer"])
         if self.distiller is not None and st.get("distiller") is not None:
