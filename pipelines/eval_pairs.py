@@ -20,8 +20,11 @@ at most 1000 matches, RANSAC 3 px, mean corner error, AUC@3/5/10 px, images resi
 
 SIFT: pycolmap's SIFT (COLMAP defaults, at most ``--sift_max_size`` px per side as COLMAP's extractor),
 matched by mutual nearest neighbour with Lowe's ratio test 0.8 (COLMAP's max_ratio), then the same RANSAC.
-SEM: the checkpoint at ``--resize`` px longest side, matches mapped back to original pixels, with the pipeline's
-constant-patch filter (``sem_sfm.match.MatchConfig.min_cell_std``; ``LABEL=PATH@min_cell_std=0`` = raw output).
+SEM: the checkpoint run as ``sem-sfm match`` runs it (``sem_sfm.match.MatchConfig``: ``--resize`` px longest side,
+smaller images enlarged unless ``--no-upsample``, the pipeline's match filters), matches mapped back to original
+pixels; ``LABEL=PATH@field=value`` overrides a MatchConfig or SEMConfig field for one checkpoint
+(``@min_cell_std=0,min_confidence=0,max_fine_std=0`` = raw SEM output).
+Pose AUCs are over ``--ransac_reps`` RANSAC runs per pair, the matches shuffled for each run (both matchers).
 Prints one table and writes ``results.json`` (per pair errors, match counts, timings).
 """
 
@@ -45,10 +48,13 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 # ------------------------------------------------------------------------------------------ matchers
 class SEMMatcher:
+    """SEM as the pipeline runs it (``sem-sfm match``): the same resizing, rotation search and match filters,
+    taken from :class:`sem_sfm.match.MatchConfig` (``match``); coordinates come back in original pixels."""
+
     is_sem = True
 
-    def __init__(self, checkpoint: str, resize: int, device: str = "cpu", name: str = "SEM",
-                 overrides: dict | None = None, min_cell_std: float | None = None):
+    def __init__(self, checkpoint: str, match, device: str = "cpu", name: str = "SEM",
+                 overrides: dict | None = None):
         import torch
 
         from sem_sfm.config import replace
@@ -56,22 +62,15 @@ class SEMMatcher:
         from sem_sfm.model.config import _validate
 
         self.name = name
-
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
         if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise
             self.model.conf = _validate(replace(self.model.conf, **overrides))
-        self.resize, self.device, self.torch = resize, device, torch
-        from sem_sfm.match import MatchConfig
+        self.match, self.device, self.torch = match, device, torch
 
-        # the pipeline's constant-patch filter (sem_sfm.match.MatchConfig.min_cell_std; 0 = raw SEM output)
-        self.min_cell_std = MatchConfig.min_cell_std if min_cell_std is None else float(min_cell_std)
+    def __call__(self, img0: np.ndarray, img1: np.ndarray, short_side: int | None = None):
+        from sem_sfm.match import fine_std_mask, forward_best_rotation, resize_gray, resized_size, signal_mask, to_original
 
-    def __call__(self, img0: np.ndarray, img1: np.ndarray, resize: int | None = None, short_side: int | None = None):
-        import cv2
-
-        from sem_sfm.match import resized_size, to_original
-
-        torch = self.torch
+        torch, mc = self.torch, self.match
         ims, sizes = [], []
         for im in (img0, img1):
             h, w = im.shape[:2]
@@ -79,19 +78,22 @@ class SEMMatcher:
                 s = short_side / min(h, w)
                 rw, rh = int(round(w * s)), int(round(h * s))
             else:
-                rw, rh = resized_size(w, h, resize or self.resize)
-            g = cv2.resize(im, (rw, rh), interpolation=cv2.INTER_AREA) if (rw, rh) != (w, h) else im
+                rw, rh = resized_size(w, h, mc.resize_max, mc.upsample)
+            g = resize_gray(im, (rw, rh))
             ims.append(torch.from_numpy(g.astype(np.float32) / 255.0)[None, None].to(self.device))
             sizes.append(((rw, rh), (w, h)))
-        with torch.inference_mode():
-            out = self.model({"image0": ims[0], "image1": ims[1]})
-        from sem_sfm.match import signal_mask
 
+        def forward(a, b):
+            with torch.inference_mode():
+                return self.model({"image0": a, "image1": b})
+
+        out = forward_best_rotation(forward, ims[0], ims[1])[0] if mc.rotation_search else forward(ims[0], ims[1])
         k0 = out["keypoints0"].float().cpu().numpy()
         k1 = out["keypoints1"].float().cpu().numpy()
         c = out["confidence"].float().cpu().numpy()
-        keep = signal_mask(ims[0][0, 0].cpu().numpy(), k0, self.min_cell_std) & signal_mask(
-            ims[1][0, 0].cpu().numpy(), k1, self.min_cell_std)
+        keep = (c >= mc.min_confidence) & fine_std_mask(out, mc.max_fine_std)
+        keep &= signal_mask(ims[0][0, 0].cpu().numpy(), k0, mc.min_cell_std)
+        keep &= signal_mask(ims[1][0, 0].cpu().numpy(), k1, mc.min_cell_std)
         kp0 = to_original(k0[keep], *sizes[0])
         kp1 = to_original(k1[keep], *sizes[1])
         return kp0.astype(np.float64), kp1.astype(np.float64), c[keep]
@@ -148,23 +150,31 @@ class SIFTMatcher:
         return xy0[i], xy1[j], 1.0 - best[i]
 
 
-def parse_overrides(text: str) -> dict:
-    """``"coarse_threshold=0.05,border_rm=1"`` -> ``{"coarse_threshold": 0.05, "border_rm": 1}``, typed by
-    SEMConfig's defaults; an unknown field raises."""
+def parse_overrides(text: str) -> tuple[dict, dict]:
+    """``"coarse_threshold=0.05,min_confidence=0.1"`` -> (SEMConfig overrides, MatchConfig overrides), typed by
+    the fields' defaults: fields of :class:`sem_sfm.match.MatchConfig` (the pipeline: ``resize_max``,
+    ``upsample``, ``min_confidence``, ``max_fine_std``, ``min_cell_std``, ``rotation_search``) go to the second
+    dict, fields of the network's SEMConfig to the first; an unknown field raises."""
     from sem_sfm.config import ConfigError
+    from sem_sfm.match import MatchConfig
     from sem_sfm.model.config import SEMConfig
 
-    out = {}
+    model, match = {}, {}
     for item in filter(None, text.split(",")):
         key, _, val = item.partition("=")
-        if key == "min_cell_std":  # the pipeline's constant-patch filter, not a network field
-            out[key] = float(val)
-            continue
-        if key not in SEMConfig.__dataclass_fields__:
-            raise ConfigError(f"unknown SEMConfig field {key!r} in checkpoint override {item!r}")
-        default = getattr(SEMConfig, key)
-        out[key] = type(default)(val) if isinstance(default, (int, float, str)) else val
-    return out
+        if key in MatchConfig.__dataclass_fields__:
+            dest, default = match, getattr(MatchConfig, key)
+        elif key in SEMConfig.__dataclass_fields__:
+            dest, default = model, getattr(SEMConfig, key)
+        else:
+            raise ConfigError(f"unknown SEMConfig/MatchConfig field {key!r} in checkpoint override {item!r}")
+        if isinstance(default, bool):
+            if val.lower() not in ("1", "0", "true", "false"):
+                raise ConfigError(f"{key} takes true/false, got {val!r}")
+            dest[key] = val.lower() in ("1", "true")
+        else:
+            dest[key] = type(default)(val) if isinstance(default, (int, float, str)) else val
+    return model, match
 
 
 # ------------------------------------------------------------------------------------------ pair sets
@@ -251,7 +261,7 @@ def graffiti_pairs(scene: Path):
 
 
 # ------------------------------------------------------------------------------------------ evaluation
-def eval_pose(matchers, pairs, label, results, sem_kw=None):
+def eval_pose(matchers, pairs, label, results, sem_kw=None, reps: int = 1):
     from sem_sfm.evaluate import pose_auc
     from sem_sfm.training.metrics import epipolar_precision, relative_pose_error
 
@@ -261,8 +271,11 @@ def eval_pose(matchers, pairs, label, results, sem_kw=None):
             t0 = time.perf_counter()
             kp0, kp1, conf = m(i0, i1, **(sem_kw or {})) if m.is_sem else m(i0, i1)
             dt = time.perf_counter() - t0
-            err = relative_pose_error(kp0, kp1, K0, K1, T)
-            rows[m.name].append({"pair": pid, "error": err, "matches": int(len(kp0)), "seconds": dt,
+            errs = []
+            for rep in range(max(1, reps)):
+                order = np.random.default_rng(rep).permutation(len(kp0)) if rep else np.arange(len(kp0))
+                errs.append(relative_pose_error(kp0[order], kp1[order], K0, K1, T))
+            rows[m.name].append({"pair": pid, "error": errs[0], "errors": errs, "matches": int(len(kp0)), "seconds": dt,
                                  "precision": epipolar_precision(kp0, kp1, K0, K1, T), "texture": tex})
     for name, r in rows.items():
         subsets = {label: r}
@@ -270,7 +283,7 @@ def eval_pose(matchers, pairs, label, results, sem_kw=None):
             med = float(np.median([x["texture"] for x in r]))
             subsets[f"{label} (texture-poor half)"] = [x for x in r if x["texture"] <= med]
         for sl, rr in subsets.items():
-            auc = pose_auc([x["error"] for x in rr], [5, 10, 20])
+            auc = pose_auc([e for x in rr for e in x["errors"]], [5, 10, 20])
             results.setdefault(sl, {})[name] = {
                 "auc5": auc[0], "auc10": auc[1], "auc20": auc[2], "pairs": len(rr),
                 "matches": float(np.mean([x["matches"] for x in rr])) if rr else 0.0,
@@ -326,8 +339,14 @@ def main(argv=None) -> int:
                          "thresholds, checkpoints); both are seeds never used in training")
     ap.add_argument("--output_path", type=Path, default=None, help="folder for results.json")
     ap.add_argument("--sets", default="rendered,temple,fountain,graffiti")
-    ap.add_argument("--resize", type=int, default=320,
-                    help="SEM input: longest side (pose sets); 320 is about the scale the cpu presets train at")
+    ap.add_argument("--resize", type=int, default=640,
+                    help="SEM input: longest side (pose sets), MatchConfig.resize_max")
+    ap.add_argument("--upsample", action=argparse.BooleanOptionalAction, default=True,
+                    help="enlarge smaller images (the 320x240 rendered pairs) to --resize, MatchConfig.upsample "
+                         "(COLMAP's SIFT doubles every image too)")
+    ap.add_argument("--ransac_reps", type=int, default=5,
+                    help="pose RANSAC runs per pair, each on the matches in another random order; AUCs are over "
+                         "all runs (OpenCV's RANSAC is deterministic for one input order but jumps with it)")
     ap.add_argument("--rendered_pairs", type=int, default=24)
     ap.add_argument("--rendered_size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
     ap.add_argument("--rendered_cache", type=Path, default=None,
@@ -342,23 +361,27 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
     matchers = []
+    from sem_sfm.config import replace
+    from sem_sfm.match import MatchConfig
+
+    base = replace(MatchConfig(), resize_max=args.resize, upsample=args.upsample)
     for k, c in enumerate(args.checkpoint):
         path, _, ov = c.partition("@")
         label, path = path.split("=", 1) if "=" in path else (f"SEM{k + 1 if k else ''}", path)
-        overrides = parse_overrides(ov)
-        cell_std = overrides.pop("min_cell_std", None)
-        matchers.append(SEMMatcher(path, args.resize, args.device, label, overrides, cell_std))
+        model_ov, match_ov = parse_overrides(ov)
+        matchers.append(SEMMatcher(path, replace(base, **match_ov), args.device, label, model_ov))
     matchers.append(SIFTMatcher(args.sift_max_size))
     results: dict = {}
     t0 = time.time()
     if "rendered" in sets:
         cache = args.rendered_cache or Path(f"outputs/render_cache_{args.split}")
         eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), cache, args.split),
-                  f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}", results)
+                  f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}", results,
+                  reps=args.ransac_reps)
     for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):
         if key in sets:
             if (DATA / folder / "gt").is_dir():
-                eval_pose(matchers, gt_pairs(DATA / folder, args.max_view_angle), key, results)
+                eval_pose(matchers, gt_pairs(DATA / folder, args.max_view_angle), key, results, reps=args.ransac_reps)
             else:
                 print(f"{key}: {DATA / folder} absent, skipped")
     if "graffiti" in sets:
@@ -367,7 +390,8 @@ def main(argv=None) -> int:
         else:
             print("graffiti: data absent, skipped")
     print(format_table(results))
-    print(f"total {time.time() - t0:.0f} s; SEM resize {args.resize}; checkpoint {args.checkpoint}")
+    print(f"total {time.time() - t0:.0f} s; SEM resize {args.resize} (upsample {args.upsample}); "
+          f"RANSAC runs per pair {args.ransac_reps}; checkpoint {args.checkpoint}")
     if args.output_path:
         args.output_path.mkdir(parents=True, exist_ok=True)
         (args.output_path / "results.json").write_text(json.dumps(

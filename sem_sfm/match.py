@@ -56,13 +56,19 @@ MATCHER_FORMAT = "sem_sfm.match/1"  # recorded in the file; bump when the stored
 class MatchConfig:
     """How SEM is run over the pairs."""
 
-    resize_max: int = 640  # longest image side fed to SEM, pixels (0 = original size; never upsampled)
+    resize_max: int = 640  # longest image side fed to SEM, pixels (0 = original size)
+    # also enlarge images whose longest side is below resize_max (bilinear), as COLMAP's SIFT doubles every image
+    # (first_octave -1): SEM's fine stage works at 1/2 of its input, so small images gain sub-pixel precision
+    upsample: bool = False
     batch_size: int = 1  # pairs per forward pass (pairs of equal resized sizes are batched together)
     device: str = "auto"  # "auto" (CUDA if available) | "cpu" | "cuda" | "cuda:N"
     checkpoint: str = ""  # SEM checkpoint path; "" = the shipped weights in sem_sfm/weights/ if any
     preset: str = "cpu"  # SEM preset used only when no checkpoint exists (random weights, with a warning)
     max_matches: int = 0  # keep at most this many matches per pair, best confidence first (0 = all)
-    min_confidence: float = 0.0  # drop matches below this confidence (SEM already applies its own 0.2)
+    # drop matches below this confidence (SEM's own coarse threshold, in the checkpoint, is lower: 0.01 for the
+    # shipped weights). 0.05 and max_fine_std 0.8 were chosen on the val split of the rendered pairs
+    # (pipelines/eval_pairs.py --split val): together they keep ~40 % of the matches, the better-localised ones
+    min_confidence: float = 0.05
     # drop a match when the 8x8 neighbourhood (SEM input pixels, one coarse cell) of its point in either image
     # has an intensity standard deviation below this many grey levels (of 255): such a patch is constant
     # (clipped, empty background), carries no signal to match, and SEM's coarse stage still pairs such cells
@@ -71,6 +77,14 @@ class MatchConfig:
     mixed_precision: bool = False  # CUDA only: run the network under fp16 autocast
     num_threads: int = 0  # CPU threads for torch (0 = torch's default)
     exif_upright: bool = True  # feed SEM the EXIF-upright image (coordinates still written in the stored frame)
+    # drop a match whose fine heatmap is spread out: LoFTR's std of the 5x5 soft-argmax (sum over x and y of the
+    # standard deviation, in window units: 1 = 4 SEM-input pixels). A flat heatmap is a point SEM cannot
+    # localise (aperture problem on weak texture); 0 = keep every match
+    max_fine_std: float = 0.8
+    # also try image 1 rotated by 90, 180 and 270 degrees and keep, per pair, the rotation whose matches have the
+    # largest summed confidence (SEM, like LoFTR, is not rotation-invariant; cameras rolled against each other,
+    # e.g. a turntable ring or portrait/landscape shots, need this). Four forward passes per pair
+    rotation_search: bool = False
 
 
 PRESETS = Presets(
@@ -163,12 +177,24 @@ def resolve_device(name: str) -> str:
     return name
 
 
-def resized_size(width: int, height: int, resize_max: int) -> tuple[int, int]:
-    """``(w, h)`` with the longest side ``resize_max`` (aspect kept, never upsampled, at least 1)."""
-    if resize_max <= 0 or max(width, height) <= resize_max:
+def resized_size(width: int, height: int, resize_max: int, upsample: bool = False) -> tuple[int, int]:
+    """``(w, h)`` with the longest side ``resize_max`` (aspect kept, at least 1); smaller images keep their size
+    unless ``upsample``."""
+    if resize_max <= 0 or max(width, height) == resize_max or (max(width, height) < resize_max and not upsample):
         return width, height
     s = resize_max / max(width, height)
     return max(1, int(round(width * s))), max(1, int(round(height * s)))
+
+
+def resize_gray(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``img`` resized to ``size = (w, h)``: area averaging when shrinking, bilinear when enlarging."""
+    import cv2
+
+    h, w = img.shape[:2]
+    if (w, h) == tuple(size):
+        return img
+    interp = cv2.INTER_AREA if size[0] * size[1] < w * h else cv2.INTER_LINEAR
+    return cv2.resize(img, tuple(size), interpolation=interp)
 
 
 def signal_mask(image: np.ndarray, points: np.ndarray, min_std: float, window: int = 8) -> np.ndarray:
@@ -251,9 +277,11 @@ class _ImageCache:
     Items: ``(tensor, (W, H) upright original size, (w, h) resized size, A (2,3) upright->stored)``.
     """
 
-    def __init__(self, image_path: Path, resize_max: int, capacity: int = 64, upright: bool = True):
+    def __init__(self, image_path: Path, resize_max: int, capacity: int = 64, upright: bool = True,
+                 upsample: bool = False):
         self.image_path = image_path
         self.resize_max = resize_max
+        self.upsample = upsample
         self.upright = upright
         self.capacity = capacity
         self.items: OrderedDict[str, tuple] = OrderedDict()
@@ -273,15 +301,72 @@ class _ImageCache:
         else:
             img, to_stored = stored, np.array([[1.0, 0, 0], [0, 1.0, 0]])
         h, w = img.shape
-        rw, rh = resized_size(w, h, self.resize_max)
-        if (rw, rh) != (w, h):
-            img = cv2.resize(img, (rw, rh), interpolation=cv2.INTER_AREA)
+        rw, rh = resized_size(w, h, self.resize_max, self.upsample)
+        img = resize_gray(img, (rw, rh))
         t = torch.from_numpy(img.astype(np.float32) / 255.0)[None]
         item = (t, (w, h), (rw, rh), to_stored)
         self.items[name] = item
         if len(self.items) > self.capacity:
             self.items.popitem(last=False)
         return item
+
+
+#: the in-plane rotations tried by ``rotation_search`` (quarter turns of image 1)
+SEARCH_ROTATIONS = (0, 1, 2, 3)
+
+
+def rotate_image(img, k: int):
+    """``img (..., H, W)`` (tensor or array) rotated by ``k`` quarter turns, as ``torch.rot90(img, k, (-2, -1))``
+    / ``np.rot90`` (counter-clockwise on screen)."""
+    k %= 4
+    if k == 0:
+        return img
+    if hasattr(img, "rot90"):
+        return img.rot90(k, (-2, -1))
+    return np.ascontiguousarray(np.rot90(img, k, axes=(-2, -1)))
+
+
+def unrotate_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.ndarray:
+    """Pixel-centre points ``(K, 2)`` of ``rotate_image(img, k)`` -> the same points in ``img``, whose size is
+    ``size = (W, H)``."""
+    k %= 4
+    w, h = size
+    x, y = points[:, 0], points[:, 1]
+    if k == 0:
+        return points
+    if k == 1:  # rot90: out[i, j] = img[j, W-1-i]
+        return np.stack([w - 1 - y, x], axis=1).astype(points.dtype)
+    if k == 2:
+        return np.stack([w - 1 - x, h - 1 - y], axis=1).astype(points.dtype)
+    return np.stack([y, h - 1 - x], axis=1).astype(points.dtype)  # k == 3: out[i, j] = img[H-1-j, i]
+
+
+def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS):
+    """Run ``forward(im0, rotate_image(im1, k))`` for every ``k`` of ``rotations`` on ONE pair (``im0/im1 (1, 1, h, w)``)
+    and keep the output whose matches have the largest summed confidence. Returns ``(out, k)``; ``out``'s
+    ``keypoints1`` are mapped back to the frame of ``im1``."""
+    best, best_k, best_score = None, 0, -1.0
+    for k in rotations:
+        out = forward(im0, rotate_image(im1, k))
+        score = float(out["confidence"].float().sum())
+        if score > best_score:
+            best, best_k, best_score = out, k, score
+    if best_k:
+        import torch
+
+        h, w = im1.shape[-2:]
+        kp1 = best["keypoints1"].float().cpu().numpy()
+        best = dict(best)
+        best["keypoints1"] = torch.from_numpy(unrotate_points(kp1, best_k, (w, h)))
+    return best, best_k
+
+
+def fine_std_mask(out: dict, max_std: float) -> np.ndarray:
+    """``(K,)`` bool: matches whose fine std (``out["fine_std"]``) is at most ``max_std`` (all when 0)."""
+    std = out["fine_std"].float().cpu().numpy() if "fine_std" in out else None
+    if max_std <= 0 or std is None:
+        return np.ones(len(out["confidence"]), bool)
+    return std <= max_std
 
 
 def _apply(a: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -376,7 +461,7 @@ def run_match(
     if conf.num_threads > 0:
         torch.set_num_threads(conf.num_threads)
     model = load_model(conf, device)
-    cache = _ImageCache(image_path, conf.resize_max, upright=conf.exif_upright)
+    cache = _ImageCache(image_path, conf.resize_max, upright=conf.exif_upright, upsample=conf.upsample)
 
     # group pairs of equal resized sizes so that they can share a batch (order kept otherwise)
     def size_of(name):
@@ -388,11 +473,13 @@ def run_match(
     batches = [g[i : i + conf.batch_size] for g in groups.values() for i in range(0, len(g), conf.batch_size)]
 
     fallbacks: dict[str, int] = {}
+    rot_counts: dict[int, int] = {}  # rotation_search: pairs per chosen rotation of image 1 (degrees)
     n_matches = 0
     t0 = time.time()
     attrs = {"config": _record_json(record)}
     use_amp = conf.mixed_precision and device.startswith("cuda")
     from .safety import OomFallback
+    from .safety import concat_outputs
 
     guard = OomFallback(model, device)
     bar = tqdm(total=len(pairs), initial=len(done), unit="pair", desc="match", disable=not progress,
@@ -401,16 +488,27 @@ def run_match(
         for batch in batches:
             im0 = torch.stack([cache.get(a)[0] for a, _ in batch])  # (B, 1, h0, w0)
             im1 = torch.stack([cache.get(b)[0] for _, b in batch])  # (B, 1, h1, w1)
-            out = guard(im0, im1, use_amp)  # to the device; out of memory: smaller batches, then the CPU
+            if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
+                outs = []
+                for b in range(len(batch)):
+                    o, k = forward_best_rotation(lambda a, c: guard(a, c, use_amp), im0[b : b + 1], im1[b : b + 1])
+                    rot_counts[90 * k] = rot_counts.get(90 * k, 0) + 1
+                    outs.append(o)
+                out = outs[0]
+                for b, o in enumerate(outs[1:], 1):
+                    out = concat_outputs(out, o, b)
+            else:
+                out = guard(im0, im1, use_amp)  # to the device; out of memory: smaller batches, then the CPU
             for k, v in out.get("fallbacks", {}).items():
                 fallbacks[k] = fallbacks.get(k, 0) + int(v)
             kp0 = out["keypoints0"].float().cpu().numpy()
             kp1 = out["keypoints1"].float().cpu().numpy()
             conf_ = out["confidence"].float().cpu().numpy()
             bidx = out["batch_indexes"].cpu().numpy()
+            sharp = fine_std_mask(out, conf.max_fine_std)
             with h5io.open_h5(output_path, "a") as f:
                 for b, (n0, n1) in enumerate(batch):
-                    sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence))
+                    sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence) & sharp)
                     if conf.min_cell_std > 0 and len(sel):
                         keep = signal_mask(im0[b, 0].numpy(), kp0[sel], conf.min_cell_std) & signal_mask(
                             im1[b, 0].numpy(), kp1[sel], conf.min_cell_std)
@@ -438,6 +536,7 @@ def run_match(
         "seconds_this_run": round(elapsed, 3),
         "pairs_per_second": round(len(todo) / elapsed, 4) if elapsed > 0 else None,
         "fallbacks_this_run": fallbacks,
+        "rotations_chosen_this_run": {str(k): v for k, v in sorted(rot_counts.items())} if conf.rotation_search else None,
         "out_of_memory_fallbacks": guard.events,  # batch splits / moves to the CPU (sem_sfm.safety)
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
@@ -465,11 +564,30 @@ def add_cli(subparsers) -> None:
     p.add_argument("--batch_size", type=int, help="pairs per forward pass")
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
     p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")
+    add_match_filter_args(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     from .workflow import add_match_database_args  # --database_path: SEM into an existing COLMAP database
 
     add_match_database_args(p)
     p.set_defaults(func=_cli)
+
+
+#: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
+MATCH_FILTER_ARGS = ("upsample", "rotation_search", "min_confidence", "max_fine_std")
+
+
+def add_match_filter_args(p) -> None:
+    """The flags of :data:`MATCH_FILTER_ARGS` (unset = the preset's value)."""
+    import argparse
+
+    p.add_argument("--upsample", action=argparse.BooleanOptionalAction, default=None,
+                   help="enlarge images smaller than --resize_max to it (MatchConfig.upsample)")
+    p.add_argument("--rotation_search", action=argparse.BooleanOptionalAction, default=None,
+                   help="also match image 1 turned by 90/180/270 degrees and keep the best turn per pair "
+                        "(for cameras rolled against each other; 4x the matching time)")
+    p.add_argument("--min_confidence", type=float, help="drop matches below this SEM confidence")
+    p.add_argument("--max_fine_std", type=float, help="drop matches whose fine heatmap std exceeds this "
+                   "(window units; 0 = off)")
 
 
 def _overrides(args, keys: Sequence[str]) -> dict:
@@ -478,7 +596,8 @@ def _overrides(args, keys: Sequence[str]) -> dict:
 
 def _cli(args) -> int:
     conf = PRESETS.get_conf(
-        args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads"))
+        args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads",
+                                       *MATCH_FILTER_ARGS))
     )
     if getattr(args, "database_path", None) is not None:  # see sem_sfm.workflow
         from .workflow import cli_match_into_database

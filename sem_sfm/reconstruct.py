@@ -470,6 +470,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
     p.add_argument("--batch_size", type=int, help="pairs per SEM forward pass")
     p.add_argument("--num_threads", type=int, help="CPU threads for SEM (0 = torch's default)")
+    from .match import add_match_filter_args
+
+    add_match_filter_args(p)
     p.add_argument("--cell_size", type=float, help="tracks (--merge cells): quantisation cell in pixels")
     p.add_argument("--merge", choices=["cluster", "cells"], help="tracks: endpoints -> keypoints by radius "
                    "clustering (default) or square cells")
@@ -498,8 +501,10 @@ def conf_from_args(args) -> ReconstructConfig:
             over["pairs"][k] = getattr(args, k)
     if args.pairs_path is not None and args.pairs is None:
         over["pairs"]["mode"] = "file"
-    for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads"):
-        if getattr(args, k) is not None:
+    from .match import MATCH_FILTER_ARGS
+
+    for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads", *MATCH_FILTER_ARGS):
+        if getattr(args, k, None) is not None:
             over["match"][k] = getattr(args, k)
     for arg, key in (("cell_size", "cell_size"), ("merge", "method"), ("merge_radius", "radius"),
                      ("fuse_radius", "fuse_radius")):

@@ -345,7 +345,7 @@ class OomFallback:
                         f"({tuple(image0.shape[-2:])} px): splitting it into {h} + {b - h}")
             first = self(image0[:h], image1[:h], use_amp)
             second = self(image0[h:], image1[h:], use_amp)
-            return _concat_outputs(first, second, h)
+            return concat_outputs(first, second, h)
         if self.device.startswith("cuda"):
             self._event(f"out of memory on {self.device} with a single pair ({tuple(image0.shape[-2:])} px): "
                         "continuing on the CPU (slower)")
@@ -369,7 +369,7 @@ class OomFallback:
         self.events.append(msg)
 
 
-def _concat_outputs(a: dict, b: dict, offset: int) -> dict:
+def concat_outputs(a: dict, b: dict, offset: int) -> dict:
     """The outputs of two sub-batches as one (``b``'s batch indexes shifted by ``offset``)."""
     import torch
 
@@ -379,6 +379,8 @@ def _concat_outputs(a: dict, b: dict, offset: int) -> dict:
         "confidence": torch.cat([a["confidence"].float().cpu(), b["confidence"].float().cpu()]),
         "batch_indexes": torch.cat([a["batch_indexes"].cpu(), b["batch_indexes"].cpu() + offset]),
     }
+    if "fine_std" in a and "fine_std" in b:
+        out["fine_std"] = torch.cat([a["fine_std"].float().cpu(), b["fine_std"].float().cpu()])
     fb: dict = {}
     for d in (a.get("fallbacks") or {}, b.get("fallbacks") or {}):
         for k, v in d.items():

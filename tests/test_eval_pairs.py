@@ -27,11 +27,45 @@ def test_sift_cache_is_keyed_on_image_content():
 
 
 def test_checkpoint_overrides_are_typed_and_strict():
-    assert eval_pairs.parse_overrides("coarse_threshold=0.05,border_rm=1,min_cell_std=0") == {
-        "coarse_threshold": 0.05, "border_rm": 1, "min_cell_std": 0.0}
+    model, match = eval_pairs.parse_overrides(
+        "coarse_threshold=0.05,border_rm=1,min_cell_std=0,rotation_search=true,upsample=0,resize_max=480")
+    assert model == {"coarse_threshold": 0.05, "border_rm": 1}
+    assert match == {"min_cell_std": 0.0, "rotation_search": True, "upsample": False, "resize_max": 480}
     import pytest
 
     from sem_sfm.config import ConfigError
 
-    with pytest.raises(ConfigError, match="unknown SEMConfig field"):
+    with pytest.raises(ConfigError, match="unknown SEMConfig/MatchConfig field"):
         eval_pairs.parse_overrides("coarse_treshold=0.05")
+    with pytest.raises(ConfigError, match="true/false"):
+        eval_pairs.parse_overrides("rotation_search=yes please")
+
+
+def test_pose_auc_runs_ransac_on_shuffled_matches():
+    """Several RANSAC runs per pair, each on another order of the same matches; the AUC is over all runs."""
+    from sem_sfm.training.metrics import relative_pose_error  # noqa: F401  (the protocol's estimator)
+
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(4, 6, 300)]
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 0.0, 0.2]
+    x0 = X @ K.T
+    x1 = (X + T[:3, 3]) @ K.T
+    kp0, kp1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:] + rng.normal(0, 0.2, (300, 2))
+
+    class Fixed:
+        name, is_sem = "fixed", False
+
+        def __call__(self, a, b):
+            return kp0, kp1, np.ones(len(kp0))
+
+    img = np.zeros((240, 320), np.uint8)
+    results: dict = {}
+    eval_pairs.eval_pose([Fixed()], [("p", img, img, K, K, T, None)], "set", results, reps=4)
+    row = results["set"]["fixed"]["per_pair"][0]
+    assert len(row["errors"]) == 4 and row["error"] == row["errors"][0]
+    # OpenCV's 5-point RANSAC keeps a minimal-sample model (no refit): errors of a few degrees, varying by run
+    assert all(np.isfinite(row["errors"])) and max(row["errors"]) < 10 and np.median(row["errors"]) < 4
+    assert len(set(row["errors"])) > 1
+    assert results["set"]["fixed"]["auc20"] > 60
