@@ -63,6 +63,13 @@ class PairsStageConfig:
     pairs_path: str = ""  # file: the pairs file to use
 
 
+#: inliers a pair of SEM's matches needs to be verified. COLMAP's 15 was set for SIFT's ratio-tested matches;
+#: SEM matches every pair densely, and on pairs of unrelated rendered val views (two different scenes, best of
+#: four turns) COLMAP's verification still found up to 29 and 41 inliers in two runs (48 and 24 pairs,
+#: `pipelines/calibrate_verification.py`); 50 rejects all of them and keeps 21 of 24 true val pairs (as 30 does).
+SEM_MIN_NUM_INLIERS = 50
+
+
 @dataclass(frozen=True)
 class ReconstructConfig:
     """The configuration of every stage of ``sem-sfm reconstruct``."""
@@ -71,7 +78,8 @@ class ReconstructConfig:
     match: MatchConfig = field(default_factory=MatchConfig)  # SEM matching
     tracks: TracksConfig = field(default_factory=TracksConfig)  # the merge into shared keypoints
     database: DatabaseConfig = field(default_factory=DatabaseConfig)  # cameras of the database
-    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0))  # geometric verification
+    # geometric verification of SEM's matches: COLMAP's options, but a pair needs SEM_MIN_NUM_INLIERS inliers
+    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0, min_num_inliers=SEM_MIN_NUM_INLIERS))
     map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0))  # COLMAP mapping
     sift: SiftConfig = field(default_factory=SiftConfig)  # the SIFT baseline (--with-sift)
 
@@ -479,6 +487,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--merge_radius", type=float, help="tracks (--merge cluster): clustering radius in pixels")
     p.add_argument("--fuse_radius", type=float, help="tracks: fuse keypoints the track graph links within this "
                    "many pixels (0 = drop such matches)")
+    p.add_argument("--min_num_inliers", type=int, help="verification: inliers a pair needs (default "
+                   f"{SEM_MIN_NUM_INLIERS} for SEM's dense matches; the SIFT baseline keeps COLMAP's 15)")
     p.add_argument("--camera_mode", choices=["SINGLE", "PER_FOLDER", "PER_IMAGE"], help="cameras of the database")
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
@@ -515,6 +525,8 @@ def conf_from_args(args) -> ReconstructConfig:
             over["database"][k] = getattr(args, k)
     if args.mapper is not None:
         over["map"]["mapper"] = args.mapper
+    if getattr(args, "min_num_inliers", None) is not None:
+        over["verify"] = {"min_num_inliers": args.min_num_inliers}
     sift_over = {k: v for k, v in over["database"].items()}
     if sift_over:
         over["sift"] = sift_over  # the same cameras for SIFT
