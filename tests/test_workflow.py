@@ -286,7 +286,7 @@ def test_sem_matches_register_every_image(tmp_path_factory, tmp_path):
     assert read_database_layout(db) == layout  # image names, ids and cameras unchanged
     assert _backups(db)  # the SIFT features were backed up before being replaced
     assert m["num_registered"] == len(scene["names"])
-    assert m["auc"]["5"] > 30  # a real model, not 16 images registered anywhere
+    assert m["auc"]["5"] > 80, m["auc"]  # poses agree with the ground truth (95.5 with the step-1800 weights)
     # the same SEM matches triangulated with the scene's true poses (sem-sfm triangulate): the points reproject
     # within 1.5 px and lie on the rendered surfaces
     from sem_sfm.triangulate import TriangulateConfig, triangulate_model
