@@ -73,7 +73,9 @@ def main(argv=None) -> int:
     rot = SEMMatcher(args.checkpoint, replace(base, rotation_search=True), name="SEM-rot")
     plain = SEMMatcher(args.checkpoint, base, name="SEM")
     unrelated, true = [], []
-    jobs = [(i, 1 + k // n_src) for k, i in enumerate(list(range(n_src)) * (1 + args.pairs // n_src))][: args.pairs]
+    if args.pairs > n_src * (n_src - 1):
+        raise SystemExit(f"--pairs: at most {n_src * (n_src - 1)} unrelated pairs from {n_src} val pairs")
+    jobs = [(k % n_src, 1 + k // n_src) for k in range(args.pairs)]  # (val pair, offset of the other scene)
     for i, k in tqdm(jobs, desc="unrelated pairs"):
         kp0, kp1, _ = rot(views[i][0], views[(i + k) % n_src][1])
         unrelated.append({"pair": f"val{i}/0-val{(i + k) % n_src}/1", "matches": len(kp0),

@@ -68,7 +68,7 @@ class SEMMatcher:
         self.match, self.device, self.torch = match, device, torch
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray, short_side: int | None = None):
-        from sem_sfm.match import fine_std_mask, forward_best_rotation, resize_gray, resized_size, signal_mask, to_original
+        from sem_sfm.match import filter_matches, forward_best_rotation, resize_gray, resized_size, to_original
 
         torch, mc = self.torch, self.match
         ims, sizes = [], []
@@ -91,9 +91,8 @@ class SEMMatcher:
         k0 = out["keypoints0"].float().cpu().numpy()
         k1 = out["keypoints1"].float().cpu().numpy()
         c = out["confidence"].float().cpu().numpy()
-        keep = (c >= mc.min_confidence) & fine_std_mask(out, mc.max_fine_std)
-        keep &= signal_mask(ims[0][0, 0].cpu().numpy(), k0, mc.min_cell_std)
-        keep &= signal_mask(ims[1][0, 0].cpu().numpy(), k1, mc.min_cell_std)
+        keep = filter_matches(ims[0][0, 0].cpu().numpy(), ims[1][0, 0].cpu().numpy(), k0, k1, c,
+                              out["fine_std"].float().cpu().numpy(), mc)
         kp0 = to_original(k0[keep], *sizes[0])
         kp1 = to_original(k1[keep], *sizes[1])
         return kp0.astype(np.float64), kp1.astype(np.float64), c[keep]

@@ -361,12 +361,18 @@ def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS):
     return best, best_k
 
 
-def fine_std_mask(out: dict, max_std: float) -> np.ndarray:
-    """``(K,)`` bool: matches whose fine std (``out["fine_std"]``) is at most ``max_std`` (all when 0)."""
-    std = out["fine_std"].float().cpu().numpy() if "fine_std" in out else None
-    if max_std <= 0 or std is None:
-        return np.ones(len(out["confidence"]), bool)
-    return std <= max_std
+def filter_matches(image0: np.ndarray, image1: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, confidence: np.ndarray,
+                   fine_std: np.ndarray, conf: MatchConfig) -> np.ndarray:
+    """The match filters of ``conf`` (``min_confidence``, ``max_fine_std``, ``min_cell_std``) for ONE pair:
+    ``(K,)`` bool keep-mask. ``image0/1 (h, w)`` are the images SEM saw and ``kp0/kp1 (K, 2)`` points in them
+    (pixel centres, image 1's after any rotation search is undone); ``confidence``/``fine_std (K,)``."""
+    keep = confidence >= conf.min_confidence
+    if conf.max_fine_std > 0:
+        keep &= fine_std <= conf.max_fine_std
+    if conf.min_cell_std > 0 and keep.any():
+        keep[keep] = signal_mask(image0, kp0[keep], conf.min_cell_std) & signal_mask(
+            image1, kp1[keep], conf.min_cell_std)
+    return keep
 
 
 def _apply(a: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -505,14 +511,12 @@ def run_match(
             kp1 = out["keypoints1"].float().cpu().numpy()
             conf_ = out["confidence"].float().cpu().numpy()
             bidx = out["batch_indexes"].cpu().numpy()
-            sharp = fine_std_mask(out, conf.max_fine_std)
+            std = out["fine_std"].float().cpu().numpy()
             with h5io.open_h5(output_path, "a") as f:
                 for b, (n0, n1) in enumerate(batch):
-                    sel = np.flatnonzero((bidx == b) & (conf_ >= conf.min_confidence) & sharp)
-                    if conf.min_cell_std > 0 and len(sel):
-                        keep = signal_mask(im0[b, 0].numpy(), kp0[sel], conf.min_cell_std) & signal_mask(
-                            im1[b, 0].numpy(), kp1[sel], conf.min_cell_std)
-                        sel = sel[keep]
+                    sel = np.flatnonzero(bidx == b)
+                    sel = sel[filter_matches(im0[b, 0].numpy(), im1[b, 0].numpy(), kp0[sel], kp1[sel], conf_[sel],
+                                             std[sel], conf)]
                     if conf.max_matches > 0 and len(sel) > conf.max_matches:
                         sel = sel[np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]]
                     _, o0, r0, a0 = cache.get(n0)

@@ -379,8 +379,7 @@ def concat_outputs(a: dict, b: dict, offset: int) -> dict:
         "confidence": torch.cat([a["confidence"].float().cpu(), b["confidence"].float().cpu()]),
         "batch_indexes": torch.cat([a["batch_indexes"].cpu(), b["batch_indexes"].cpu() + offset]),
     }
-    if "fine_std" in a and "fine_std" in b:
-        out["fine_std"] = torch.cat([a["fine_std"].float().cpu(), b["fine_std"].float().cpu()])
+    out["fine_std"] = torch.cat([a["fine_std"].float().cpu(), b["fine_std"].float().cpu()])
     fb: dict = {}
     for d in (a.get("fallbacks") or {}, b.get("fallbacks") or {}):
         for k, v in d.items():

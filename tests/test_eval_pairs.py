@@ -43,8 +43,6 @@ def test_checkpoint_overrides_are_typed_and_strict():
 
 def test_pose_auc_runs_ransac_on_shuffled_matches():
     """Several RANSAC runs per pair, each on another order of the same matches; the AUC is over all runs."""
-    from sem_sfm.training.metrics import relative_pose_error  # noqa: F401  (the protocol's estimator)
-
     rng = np.random.default_rng(0)
     K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
     X = np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(4, 6, 300)]

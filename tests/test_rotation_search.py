@@ -19,6 +19,7 @@ torch = pytest.importorskip("torch")
 from sem_sfm import h5io  # noqa: E402
 from sem_sfm.match import (  # noqa: E402
     MatchConfig,
+    filter_matches,
     find_default_checkpoint,
     forward_best_rotation,
     resized_size,
@@ -74,6 +75,19 @@ def test_resized_size_upsamples_only_when_asked():
     assert resized_size(320, 240, 640, upsample=True) == (640, 480)
     assert resized_size(1280, 960, 640, upsample=True) == (640, 480)
     assert resized_size(320, 240, 0, upsample=True) == (320, 240)
+
+
+def test_filter_matches_applies_each_filter():
+    """Confidence, fine std and constant patch each drop exactly their own match; 0 turns a filter off."""
+    img = _texture()[:H, :W].astype(np.float32) / 255
+    img[:40, :40] = 0.5  # a constant patch around (10, 10)
+    kp = np.array([[100.0, 100.0], [150.0, 120.0], [200.0, 90.0], [10.0, 10.0]], np.float32)
+    confidence = np.array([0.9, 0.01, 0.9, 0.9], np.float32)
+    std = np.array([0.5, 0.5, 1.5, 0.5], np.float32)
+    conf = MatchConfig(min_confidence=0.05, max_fine_std=0.8, min_cell_std=0.5)
+    assert filter_matches(img, img, kp, kp, confidence, std, conf).tolist() == [True, False, False, False]
+    off = MatchConfig(min_confidence=0.0, max_fine_std=0.0, min_cell_std=0.0)
+    assert filter_matches(img, img, kp, kp, confidence, std, off).all()
 
 
 needs_weights = pytest.mark.skipif(find_default_checkpoint() is None, reason="no shipped weights")
