@@ -119,7 +119,7 @@ def from_dict(cls: type[T], data: Mapping[str, Any] | None = None, *, _where: st
             f = names[k]
             base = f.default_factory() if f.default_factory is not dataclasses.MISSING else None
             if base is not None:
-                v = {**to_dict(base), **v}
+                v = _deep_merge(to_dict(base), v)  # nested factories' values survive
         kwargs[k] = _coerce(v, tp, prefix + k)
     return cls(**kwargs)
 

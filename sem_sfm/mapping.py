@@ -79,6 +79,14 @@ class MapConfig:
     ba_refine_focal_length: bool = True  # bundle adjustment refines focal lengths
     ba_refine_principal_point: bool = False  # bundle adjustment refines principal points
     ba_refine_extra_params: bool = True  # bundle adjustment refines distortion parameters
+    # incremental: when a model ends with a distortion parameter beyond COLMAP's bogus limit
+    # (|k| > mapper.max_extra_param = 1, after which COLMAP refuses to register more images into
+    # that camera), map again with the distortion fixed at the database's value (0 for the
+    # cameras sem-sfm writes) and keep the run whose largest model registers more images (a tie:
+    # the run without the bogus camera). Distortion is barely observable when the matched points
+    # cluster near the image centre (a small object on a plain background), and noisy matches
+    # then drive k to -1 or -2 (see _distortion_diverged).
+    distortion_fallback: bool = True
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
 
 
@@ -363,7 +371,6 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     Returns ``(sparse/0 path, summary, timings)``.
     """
     import pycolmap
-    from tqdm import tqdm
 
     with open_database(database_path) as db:
         num_images = db.num_images()
@@ -393,13 +400,38 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     logger.info("%s mapping of %d images from %s", conf.mapper, num_images, database_path)
+    fallback: dict[str, Any] | None = None
     if conf.mapper == "incremental":
-        with tqdm(total=num_images, desc="mapping (registration steps)", unit="img") as bar:
-            recs = pycolmap.incremental_mapping(
-                str(database_path), str(image_path), str(models_dir),
-                _incremental_options(conf, image_path),
-                next_image_callback=lambda: bar.update(1),
-            )
+        recs = _incremental(database_path, image_path, models_dir, conf, num_images)
+        diverged = _distortion_diverged(recs, _incremental_options(conf, image_path))
+        if diverged and conf.distortion_fallback and conf.ba_refine_extra_params:
+            first_best = _largest_size(recs)
+            logger.warning(
+                "distortion refinement diverged (%s; COLMAP stops registering into such a camera): "
+                "mapping again with the distortion fixed", "; ".join(
+                    f"model {d['model']}: camera {d['camera_id']} extra params {d['extra_params']}"
+                    for d in diverged))
+            first_dir = output_path / "models_distortion_refined"
+            if first_dir.exists():
+                shutil.rmtree(first_dir)
+            models_dir.rename(first_dir)
+            models_dir.mkdir(parents=True)
+            fixed_conf = dataclasses.replace(conf, ba_refine_extra_params=False)
+            recs2 = _incremental(database_path, image_path, models_dir, fixed_conf, num_images)
+            second_best = _largest_size(recs2)
+            keep_fixed = second_best >= first_best
+            if keep_fixed:
+                recs = recs2
+                shutil.rmtree(first_dir)
+            else:
+                shutil.rmtree(models_dir)
+                first_dir.rename(models_dir)
+            fallback = {"diverged": diverged, "largest_refined": first_best,
+                        "largest_fixed": second_best,
+                        "kept": "distortion_fixed" if keep_fixed else "distortion_refined"}
+            logger.warning("largest model: %d images with the distortion refined, %d with it fixed: "
+                           "kept the %s run", first_best, second_best,
+                           "distortion-fixed" if keep_fixed else "distortion-refined")
     else:
         recs = pycolmap.global_mapping(str(database_path), str(image_path), str(models_dir),
                                        _global_options(conf, image_path))
@@ -430,11 +462,49 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     logger.info("%d model(s); largest: %d/%d images, %d points -> %s", len(models),
                 best["num_reg_images"], num_images, best["num_points3D"], out)
     summary = {"num_images": int(num_images), "models": models, "largest": best["index"]}
+    if fallback is not None:
+        summary["distortion_fallback"] = fallback
     return out, summary, timings
 
 
+def _incremental(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
+                 num_images: int) -> dict:
+    import pycolmap
+    from tqdm import tqdm
+
+    with tqdm(total=num_images, desc="mapping (registration steps)", unit="img") as bar:
+        return pycolmap.incremental_mapping(
+            str(database_path), str(image_path), str(models_dir),
+            _incremental_options(conf, image_path),
+            next_image_callback=lambda: bar.update(1),
+        )
+
+
+def _largest_size(recs: dict) -> int:
+    return max((int(r.num_reg_images()) for r in recs.values()), default=0)
+
+
+def _distortion_diverged(recs: dict, options) -> list[dict[str, Any]]:
+    """Cameras of ``recs`` whose distortion is beyond COLMAP's bogus limit.
+
+    COLMAP's incremental mapper treats a camera with any extra (distortion) parameter of
+    magnitude above ``options.mapper.max_extra_param`` as bogus and stops registering images into
+    it; the model then ends early, or the scene splits into several models. Returns one entry per
+    such camera: ``{"model", "camera_id", "extra_params"}``.
+    """
+    limit = float(options.mapper.max_extra_param)
+    out = []
+    for idx, rec in sorted(recs.items()):
+        for cid, cam in rec.cameras.items():
+            extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+            if extra and max(abs(v) for v in extra) > limit:
+                out.append({"model": int(idx), "camera_id": int(cid),
+                            "extra_params": [round(v, 4) for v in extra]})
+    return out
+
+
 # Files a mapping output may hold besides the database: what run_mapping owns and replaces.
-_MAP_OWNED = ("models", "sparse", "config.json", "timings.json", "metrics.json")
+_MAP_OWNED = ("models", "models_distortion_refined", "sparse", "config.json", "timings.json", "metrics.json")
 
 
 def _read_record(output_path: Path) -> dict | None:

@@ -81,7 +81,9 @@ class ReconstructConfig:
     # geometric verification of SEM's matches: COLMAP's options, but a pair needs SEM_MIN_NUM_INLIERS inliers
     verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0, min_num_inliers=SEM_MIN_NUM_INLIERS))
     map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0))  # COLMAP mapping
-    sift: SiftConfig = field(default_factory=SiftConfig)  # the SIFT baseline (--with-sift)
+    # the SIFT baseline (--with-sift): COLMAP's defaults, seeded like SEM's stages
+    sift: SiftConfig = field(default_factory=lambda: SiftConfig(verify=VerifyConfig(random_seed=0),
+                                                                map=MapConfig(random_seed=0)))
 
 
 PRESETS = Presets(
@@ -492,7 +494,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--camera_mode", choices=["SINGLE", "PER_FOLDER", "PER_IMAGE"], help="cameras of the database")
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
-    p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper")
+    p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper, for SEM and the SIFT baseline")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
     p.add_argument("--raw_matches", type=Path, help="use these dense matches (matches_raw.h5 layout) instead of "
                    "running SEM")
@@ -527,7 +529,9 @@ def conf_from_args(args) -> ReconstructConfig:
         over["map"]["mapper"] = args.mapper
     if getattr(args, "min_num_inliers", None) is not None:
         over["verify"] = {"min_num_inliers": args.min_num_inliers}
-    sift_over = {k: v for k, v in over["database"].items()}
+    sift_over: dict = {k: v for k, v in over["database"].items()}
+    if args.mapper is not None:
+        sift_over["map"] = {"mapper": args.mapper}  # the same mapper for SIFT
     if sift_over:
         over["sift"] = sift_over  # the same cameras for SIFT
     return PRESETS.get_conf(args.preset, {k: v for k, v in over.items() if v})

@@ -220,3 +220,141 @@ def test_map_into_the_folder_of_the_database(synth, tmp_path):
     assert sparse == tmp_path / "sparse" / "0" and (sparse / "images.bin").is_file()
     assert side.read_text() == "{}" and db.is_file()
     assert json.loads((tmp_path / "config.json").read_text())["complete"]
+
+
+# ----------------------------------------------------------------------------- distortion fallback
+
+
+def _with_distortion(rec_dir: Path, k: float) -> pycolmap.Reconstruction:
+    rec = pycolmap.Reconstruction(str(rec_dir))
+    for cam in rec.cameras.values():
+        p = list(cam.params)
+        for i in cam.extra_params_idxs():
+            p[i] = k
+        cam.params = p
+    return rec
+
+
+def test_distortion_diverged_uses_colmaps_bogus_limit(synth, tmp_path):
+    from sem_sfm.mapping import _distortion_diverged, _incremental_options
+
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    sparse = run_mapping(db, synth["images"], tmp_path / "out")
+    opts = _incremental_options(MapConfig(), synth["images"])
+    assert opts.mapper.max_extra_param == 1.0  # COLMAP's limit, not ours
+    fine = {0: _with_distortion(sparse, -0.9)}
+    assert _distortion_diverged(fine, opts) == []
+    bad = {0: fine[0], 3: _with_distortion(sparse, -1.3)}
+    (d,) = _distortion_diverged(bad, opts)
+    assert d["model"] == 3 and d["extra_params"] == [-1.3]
+
+
+def _fake_first_run(synth, tmp_path, k: float, drop: int):
+    """A real model of the synthetic scene, then changed to look like a diverged run."""
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    good = run_mapping(db, synth["images"], tmp_path / "good")
+    rec = _with_distortion(good, k)
+    for frame_id in sorted(rec.reg_frame_ids())[:drop]:
+        rec.deregister_frame(frame_id)
+    return db, rec
+
+
+@pytest.mark.parametrize("drop", [3, 0])
+def test_diverged_distortion_maps_again_with_it_fixed(synth, tmp_path, monkeypatch, drop):
+    """A run ending with |k| > 1 is mapped again with k fixed; the larger largest model is kept.
+
+    ``drop=3``: the diverged run registered 5 of 8 images: the fixed run (all 8) is kept.
+    ``drop=0``: the diverged run already registered all 8: a tie, the run without the bogus
+    camera is kept.
+    """
+    import sem_sfm.mapping as M
+
+    db, first = _fake_first_run(synth, tmp_path, -1.6, drop)
+    real = M._incremental
+    calls = []
+
+    def fake(database_path, image_path, models_dir, conf, num_images):
+        calls.append(conf.ba_refine_extra_params)
+        if len(calls) == 1:
+            (models_dir / "0").mkdir(parents=True)
+            first.write_binary(str(models_dir / "0"))
+            return {0: first}
+        return real(database_path, image_path, models_dir, conf, num_images)
+
+    monkeypatch.setattr(M, "_incremental", fake)
+    out = tmp_path / "out"
+    sparse = run_mapping(db, synth["images"], out)
+    assert calls == [True, False]
+    conf = json.loads((out / "config.json").read_text())
+    fb = conf["distortion_fallback"]
+    assert fb["kept"] == "distortion_fixed" and fb["largest_refined"] == NUM_IMAGES - drop
+    assert fb["largest_fixed"] == NUM_IMAGES and fb["diverged"][0]["extra_params"] == [-1.6]
+    assert not (out / "models_distortion_refined").exists()
+    rec = pycolmap.Reconstruction(str(sparse))
+    assert rec.num_reg_images() == NUM_IMAGES
+    (cam,) = rec.cameras.values()
+    # fixed at the database's value (the synthetic camera's true k = 0.05; 0 for sem-sfm's cameras)
+    assert [cam.params[i] for i in cam.extra_params_idxs()] == [0.05]
+    assert evaluate_model(out, synth["gt"])["auc"]["5"] > 95.0
+
+
+def test_diverged_run_kept_when_fixing_registers_fewer(synth, tmp_path, monkeypatch):
+    import sem_sfm.mapping as M
+
+    db, first = _fake_first_run(synth, tmp_path, 1.8, 0)
+    calls = []
+
+    def fake(database_path, image_path, models_dir, conf, num_images):
+        calls.append(conf.ba_refine_extra_params)
+        (models_dir / "0").mkdir(parents=True)
+        if len(calls) == 1:
+            first.write_binary(str(models_dir / "0"))
+            return {0: first}
+        worse = pycolmap.Reconstruction(first)
+        for frame_id in sorted(worse.reg_frame_ids())[:4]:
+            worse.deregister_frame(frame_id)
+        worse.write_binary(str(models_dir / "0"))
+        return {0: worse}
+
+    monkeypatch.setattr(M, "_incremental", fake)
+    out = tmp_path / "out"
+    sparse = run_mapping(db, synth["images"], out)
+    fb = json.loads((out / "config.json").read_text())["distortion_fallback"]
+    assert fb["kept"] == "distortion_refined" and fb["largest_fixed"] == NUM_IMAGES - 4
+    assert pycolmap.Reconstruction(str(sparse)).num_reg_images() == NUM_IMAGES
+    assert (out / "models" / "0" / "images.bin").is_file()
+    assert not (out / "models_distortion_refined").exists()
+
+
+def test_no_second_run_without_divergence_or_when_disabled(synth, tmp_path, monkeypatch):
+    import sem_sfm.mapping as M
+
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    real = M._incremental
+    calls = []
+
+    def counting(*a):
+        calls.append(a[3].ba_refine_extra_params)
+        return real(*a)
+
+    monkeypatch.setattr(M, "_incremental", counting)
+    run_mapping(db, synth["images"], tmp_path / "a")
+    assert calls == [True]  # the synthetic scene's distortion stays tiny
+    assert "distortion_fallback" not in json.loads((tmp_path / "a" / "config.json").read_text())
+
+    (tmp_path / "x").mkdir()
+    _, first = _fake_first_run(synth, tmp_path / "x", -1.6, 3)
+    calls.clear()
+
+    def diverging(database_path, image_path, models_dir, conf, num_images):
+        calls.append(conf.ba_refine_extra_params)
+        (models_dir / "0").mkdir(parents=True)
+        first.write_binary(str(models_dir / "0"))
+        return {0: first}
+
+    monkeypatch.setattr(M, "_incremental", diverging)
+    run_mapping(db, synth["images"], tmp_path / "b", MapConfig(distortion_fallback=False))
+    assert calls == [True]

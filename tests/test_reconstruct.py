@@ -209,3 +209,22 @@ def test_kill_during_matching_then_rerun_loses_nothing(scene, tmp_path):
     assert len(h5io.list_raw_pairs(raw)) == 15
     info = json.loads(raw.with_suffix(".json").read_text())
     assert info["pairs_reused"] >= done_at_kill and info["pairs_matched_this_run"] == 15 - info["pairs_reused"]
+
+
+def test_command_line_mapper_and_cameras_apply_to_sift_too():
+    """``--mapper`` / camera options change SEM and the SIFT baseline alike; seeds stay fixed."""
+    import argparse
+
+    from sem_sfm.reconstruct import add_cli, conf_from_args
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    c = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out", "--mapper", "global",
+                                          "--camera_mode", "PER_IMAGE"]))
+    assert c.map.mapper == c.sift.map.mapper == "global"
+    assert c.database.camera_mode == c.sift.camera_mode == "PER_IMAGE"
+    # nested overrides keep the values the defaults' factories set (a shallow merge lost them)
+    assert c.map.random_seed == c.sift.map.random_seed == c.sift.verify.random_seed == 0
+    d = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out"]))
+    assert d.sift.map.mapper == "incremental" and d.sift.map.random_seed == 0
+    assert d.map.distortion_fallback and d.sift.map.distortion_fallback
