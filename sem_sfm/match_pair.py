@@ -132,30 +132,36 @@ def draw_matches(img0: np.ndarray, img1: np.ndarray, kp0: np.ndarray, kp1: np.nd
 
 def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", preset: str = "cpu",
                resize_max: int = 640, show_bands: bool = False, num_bands: int = 6, device: str = "auto",
-               overwrite: bool = False, max_lines: int = 1000) -> dict:
+               overwrite: bool = False, max_lines: int = 1000, raw: bool = False,
+               min_confidence: float | None = None, max_fine_std: float | None = None) -> dict:
     """Match two image files with SEM and write the picture to ``output_path`` (PNG).
 
-    Returns a summary dict: ``num_matches``, ``output_path``, ``weights`` ("checkpoint" | "shipped"
-    | "random"), ``fundamental_source`` ("sem" | "opencv" | None) and the matches in original pixels
-    (``keypoints0``, ``keypoints1``, ``confidence``).
+    The matches drawn are those ``sem-sfm match`` keeps: SEM's output through
+    :func:`sem_sfm.match.filter_matches` with :class:`~sem_sfm.match.MatchConfig`'s defaults
+    (``min_confidence``, ``max_fine_std`` override them); ``raw=True`` draws SEM's unfiltered output.
+    Returns a summary dict: ``num_matches`` (drawn), ``num_raw_matches``, ``output_path``,
+    ``weights`` ("checkpoint" | "shipped" | "random"), ``fundamental_source`` ("sem" | "opencv" |
+    None) and the matches in original pixels (``keypoints0``, ``keypoints1``, ``confidence``).
     """
     import cv2
     import torch
 
     from .images import read_image
-    from .match import MatchConfig, load_model, model_identity, resized_size, resolve_device, to_original
+    from .match import (MatchConfig, filter_matches, load_model, model_identity, resized_size, resolve_device,
+                        to_original)
 
     output_path = Path(output_path)
     if output_path.suffix.lower() != ".png":
         raise SemSfmError(f"match-pair: output {output_path} must be a .png file")
     if output_path.exists() and not overwrite:
         raise SemSfmError(f"match-pair: output {output_path} exists (pass --overwrite to replace it)")
-    conf = MatchConfig(resize_max=resize_max, checkpoint=checkpoint or "", preset=preset, device=device)
+    filters = {k: v for k, v in (("min_confidence", min_confidence), ("max_fine_std", max_fine_std)) if v is not None}
+    conf = MatchConfig(resize_max=resize_max, checkpoint=checkpoint or "", preset=preset, device=device, **filters)
     dev = resolve_device(device)
     ident = model_identity(conf)
     model = load_model(conf, dev)
 
-    rgb, tens, sizes = [], [], []
+    rgb, grays, tens, sizes = [], [], [], []
     for p in (image0_path, image1_path):
         img = read_image(p)
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
@@ -164,13 +170,21 @@ def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", pres
         if (rw, rh) != (w, h):
             gray = cv2.resize(gray, (rw, rh), interpolation=cv2.INTER_AREA)
         rgb.append(img)
+        grays.append(gray)
         tens.append(torch.from_numpy(gray.astype(np.float32) / 255.0)[None, None].to(dev))
         sizes.append(((w, h), (rw, rh)))
     with torch.inference_mode():
         out = model({"image0": tens[0], "image1": tens[1]})
-    kp0 = to_original(out["keypoints0"].cpu().numpy(), sizes[0][1], sizes[0][0])
-    kp1 = to_original(out["keypoints1"].cpu().numpy(), sizes[1][1], sizes[1][0])
-    confs = out["confidence"].cpu().numpy()
+    kr0 = out["keypoints0"].float().cpu().numpy()
+    kr1 = out["keypoints1"].float().cpu().numpy()
+    confs = out["confidence"].float().cpu().numpy()
+    num_raw = len(kr0)
+    if not raw:  # what sem-sfm match keeps (the images SEM saw: grey levels in [0, 1])
+        keep = filter_matches(grays[0].astype(np.float32) / 255.0, grays[1].astype(np.float32) / 255.0, kr0, kr1,
+                              confs, out["fine_std"].float().cpu().numpy(), conf)
+        kr0, kr1, confs = kr0[keep], kr1[keep], confs[keep]
+    kp0 = to_original(kr0, sizes[0][1], sizes[0][0])
+    kp1 = to_original(kr1, sizes[1][1], sizes[1][0])
 
     F, f_src, band_idx = None, None, None
     band_px = 0.0
@@ -194,6 +208,7 @@ def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", pres
             band_px = model.conf.band_half_width * 8.0 * sizes[1][0][0] / sizes[1][1][0]
             band_idx = _spread(kp0, confs, num_bands)
     title = f"SEM {ident['weights']} weights: {len(kp0)} matches"
+    title += " (raw, unfiltered)" if raw else f" (of {num_raw}, kept by sem-sfm match's filters)"
     if ident["weights"] == "random":
         title += " (RANDOM WEIGHTS: meaningless)"
     if f_src is not None:
@@ -204,7 +219,7 @@ def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", pres
     if not cv2.imwrite(str(tmp), pic[:, :, ::-1]):
         raise SemSfmError(f"match-pair: cannot write {output_path}")
     tmp.replace(output_path)
-    return {"num_matches": int(len(kp0)), "output_path": str(output_path), "weights": ident["weights"],
+    return {"num_matches": int(len(kp0)), "num_raw_matches": int(num_raw), "output_path": str(output_path), "weights": ident["weights"],
             "fundamental_source": f_src, "keypoints0": kp0, "keypoints1": kp1, "confidence": confs,
             "fallbacks": out["fallbacks"]}
 
@@ -213,9 +228,11 @@ def _run(args) -> int:
     res = match_pair(args.image0, args.image1, args.output_path, checkpoint=args.checkpoint or "",
                      preset=args.preset, resize_max=args.resize_max, show_bands=args.show_bands,
                      num_bands=args.num_bands, device=args.device, overwrite=args.overwrite,
-                     max_lines=args.max_lines)
+                     max_lines=args.max_lines, raw=args.raw, min_confidence=args.min_confidence,
+                     max_fine_std=args.max_fine_std)
     fb = res["fallbacks"]
-    print(f"{res['num_matches']} matches ({res['weights']} weights) -> {res['output_path']}; "
+    print(f"{res['num_matches']} matches" + ("" if args.raw else f" of {res['num_raw_matches']} kept by the filters")
+          + f" ({res['weights']} weights) -> {res['output_path']}; "
           f"band used {fb['ok'] + fb['oracle']} times, fell back "
           f"{sum(v for k, v in fb.items() if k not in ('ok', 'oracle'))} times")
     return 0
@@ -238,5 +255,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--num-bands", dest="num_bands", type=int, default=6, help="how many bands to draw")
     p.add_argument("--max-lines", dest="max_lines", type=int, default=1000, help="most match lines drawn")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--raw", action="store_true", help="draw SEM's unfiltered output (default: the matches "
+                   "'sem-sfm match' keeps)")
+    p.add_argument("--min_confidence", type=float, default=None, help="filter: MatchConfig.min_confidence")
+    p.add_argument("--max_fine_std", type=float, default=None, help="filter: MatchConfig.max_fine_std (0 = off)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.set_defaults(func=_run)

@@ -444,6 +444,32 @@ def test_match_pair_cli(tmp_path, caplog):
     assert main(["match-pair", str(p0), str(tmp_path / "missing.png"), "--output_path", str(tmp_path / "x.png")]) == 2
 
 
+def test_match_pair_draws_the_matches_sem_sfm_match_keeps(tmp_path):
+    """The picture shows what the pipeline uses: ``match-pair`` and ``sem-sfm match`` keep the same
+    matches of a pair (same filters, same coordinates); ``raw=True`` shows SEM's unfiltered output."""
+    import cv2
+
+    from sem_sfm import h5io
+    from sem_sfm.match import MatchConfig, run_match
+    from sem_sfm.match_pair import match_pair
+
+    img = (_texture(120, 160, 43)[0, 0].numpy() * 255).astype(np.uint8)
+    img[:, :40] = 128  # a flat strip: the constant-patch filter has something to drop
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    cv2.imwrite(str(imgs / "a.png"), img)
+    cv2.imwrite(str(imgs / "b.png"), np.roll(img, 8, axis=1))
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    run_match(imgs, tmp_path / "pairs.txt", tmp_path / "m.h5", MatchConfig(device="cpu"))  # the defaults
+    k0, k1, sc = h5io.read_raw_matches(tmp_path / "m.h5", "a.png", "b.png")
+    res = match_pair(imgs / "a.png", imgs / "b.png", tmp_path / "p.png", device="cpu")
+    raw = match_pair(imgs / "a.png", imgs / "b.png", tmp_path / "r.png", device="cpu", raw=True)
+    assert 20 < res["num_matches"] == len(k0) < raw["num_matches"] == res["num_raw_matches"]
+    order = lambda k: np.lexsort((k[:, 1], k[:, 0]))  # noqa: E731
+    np.testing.assert_allclose(res["keypoints0"][order(res["keypoints0"])], k0[order(k0)], atol=1e-4)
+    np.testing.assert_allclose(np.sort(res["confidence"]), np.sort(sc), atol=1e-5)
+
+
 def test_oracle_band_with_padding(model):
     """Band path on sizes that need padding (lazy bands with key padding for attention, dense
     masks for matching): padded cells never match, band share counts real cells only."""
