@@ -654,6 +654,9 @@ def add_cli(subparsers) -> None:
     m.add_argument("--min_model_size", type=int, default=None, help="smallest model kept (MapConfig.min_model_size, or "
                    "global_min_model_size with --mapper global)")
     m.add_argument("--num_threads", type=int, default=None, help="override MapConfig.num_threads")
+    m.add_argument("--no_distortion_fallback", dest="distortion_fallback", action="store_false", default=None,
+                   help="incremental: keep the run even when its distortion diverges past COLMAP's bogus "
+                   "limit (default: map again with the distortion fixed, MapConfig.distortion_fallback)")
     m.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
     m.set_defaults(func=_cli_map)
 
@@ -666,7 +669,8 @@ def _cli_verify(args) -> int:
 
 
 def _cli_map(args) -> int:
-    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads", "distortion_fallback")
+                 if getattr(args, k) is not None}
     mapper = args.mapper or MAP_PRESETS[args.preset].get("mapper", "incremental")
     if args.min_model_size is not None:
         key = "global_min_model_size" if mapper == "global" else "min_model_size"

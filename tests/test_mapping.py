@@ -358,3 +358,13 @@ def test_no_second_run_without_divergence_or_when_disabled(synth, tmp_path, monk
     monkeypatch.setattr(M, "_incremental", diverging)
     run_mapping(db, synth["images"], tmp_path / "b", MapConfig(distortion_fallback=False))
     assert calls == [True]
+
+
+def test_map_cli_no_distortion_fallback_is_recorded(synth, tmp_path):
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    for flag, want in (([], True), (["--no_distortion_fallback"], False)):
+        out = tmp_path / f"out{int(want)}"
+        assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
+                     "--output_path", str(out), *flag]) == 0
+        assert json.loads((out / "config.json").read_text())["config"]["distortion_fallback"] is want
