@@ -87,7 +87,8 @@ class SEMMatcher:
             with torch.inference_mode():
                 return self.model({"image0": a, "image1": b})
 
-        out = forward_best_rotation(forward, ims[0], ims[1])[0] if mc.rotation_search else forward(ims[0], ims[1])
+        out = (forward_best_rotation(forward, ims[0], ims[1], search_size=mc.rotation_search_size)[0]
+               if mc.rotation_search else forward(ims[0], ims[1]))
         k0 = out["keypoints0"].float().cpu().numpy()
         k1 = out["keypoints1"].float().cpu().numpy()
         c = out["confidence"].float().cpu().numpy()

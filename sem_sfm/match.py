@@ -83,8 +83,12 @@ class MatchConfig:
     max_fine_std: float = 0.8
     # also try image 1 rotated by 90, 180 and 270 degrees and keep, per pair, the rotation whose matches have the
     # largest summed confidence (SEM, like LoFTR, is not rotation-invariant; cameras rolled against each other,
-    # e.g. a turntable ring or portrait/landscape shots, need this). Four forward passes per pair
+    # e.g. a turntable ring or portrait/landscape shots, need this)
     rotation_search: bool = False
+    # rotation_search: compare the four turns on copies of the two images shrunk to this longest side, then match
+    # the chosen turn once at full size (five passes, four of them small: about half the time of four full-size
+    # passes at 640 px); 0, or images already this small: compare at full size and keep the best pass
+    rotation_search_size: int = 320
 
 
 PRESETS = Presets(
@@ -134,12 +138,15 @@ def stage_record(conf: MatchConfig) -> dict:
     """The configuration recorded in ``matches_raw.h5`` (what must agree for a cache to be reused).
 
     ``device``, ``batch_size`` and ``num_threads`` do not change the matches and are left out, so
-    a run started on a GPU can be finished on the CPU.
+    a run started on a GPU can be finished on the CPU; ``rotation_search_size`` only counts when
+    ``rotation_search`` is on.
     """
     d = to_dict(conf)
     for k in ("device", "batch_size", "num_threads"):
         d.pop(k)
     d.pop("checkpoint")
+    if not conf.rotation_search:
+        d.pop("rotation_search_size")
     return {"format": MATCHER_FORMAT, "match": d, "model": model_identity(conf)}
 
 
@@ -341,16 +348,41 @@ def unrotate_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.nda
     return np.stack([y, h - 1 - x], axis=1).astype(points.dtype)  # k == 3: out[i, j] = img[H-1-j, i]
 
 
-def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS):
+def shrink_pair(im0, im1, size: int):
+    """``im0/im1 (1, 1, h, w)`` tensors shrunk (area averaging) so that the longer side of the larger of the two is
+    ``size``; ``None`` when both are already that small (or ``size`` is 0)."""
+    import torch.nn.functional as F
+
+    longest = max(im0.shape[-1], im0.shape[-2], im1.shape[-1], im1.shape[-2])
+    if size <= 0 or longest <= size:
+        return None
+    s = size / longest
+
+    def one(t):
+        h, w = t.shape[-2:]
+        return F.interpolate(t.float(), size=(max(8, round(h * s)), max(8, round(w * s))), mode="area").to(t.dtype)
+
+    return one(im0), one(im1)
+
+
+def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS, search_size: int = 0):
     """Run ``forward(im0, rotate_image(im1, k))`` for every ``k`` of ``rotations`` on ONE pair (``im0/im1 (1, 1, h, w)``)
     and keep the output whose matches have the largest summed confidence. Returns ``(out, k)``; ``out``'s
-    ``keypoints1`` are mapped back to the frame of ``im1``."""
+    ``keypoints1`` are mapped back to the frame of ``im1``.
+
+    ``search_size > 0``: the turns are compared on copies shrunk to that longest side (:func:`shrink_pair`), and the
+    chosen turn is then matched once at full size (the comparison needs only the ranking of the summed confidences,
+    not precise points)."""
+    small = shrink_pair(im0, im1, search_size)
+    s0, s1 = small if small is not None else (im0, im1)
     best, best_k, best_score = None, 0, -1.0
     for k in rotations:
-        out = forward(im0, rotate_image(im1, k))
+        out = forward(s0, rotate_image(s1, k))
         score = float(out["confidence"].float().sum())
         if score > best_score:
             best, best_k, best_score = out, k, score
+    if small is not None:
+        best = forward(im0, rotate_image(im1, best_k))
     if best_k:
         import torch
 
@@ -497,7 +529,8 @@ def run_match(
             if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
                 outs = []
                 for b in range(len(batch)):
-                    o, k = forward_best_rotation(lambda a, c: guard(a, c, use_amp), im0[b : b + 1], im1[b : b + 1])
+                    o, k = forward_best_rotation(lambda a, c: guard(a, c, use_amp), im0[b : b + 1], im1[b : b + 1],
+                                                 search_size=conf.rotation_search_size)
                     rot_counts[90 * k] = rot_counts.get(90 * k, 0) + 1
                     outs.append(o)
                 out = outs[0]
@@ -577,7 +610,7 @@ def add_cli(subparsers) -> None:
 
 
 #: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
-MATCH_FILTER_ARGS = ("upsample", "rotation_search", "min_confidence", "max_fine_std")
+MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "min_confidence", "max_fine_std")
 
 
 def add_match_filter_args(p) -> None:
@@ -588,7 +621,9 @@ def add_match_filter_args(p) -> None:
                    help="enlarge images smaller than --resize_max to it (MatchConfig.upsample)")
     p.add_argument("--rotation_search", action=argparse.BooleanOptionalAction, default=None,
                    help="also match image 1 turned by 90/180/270 degrees and keep the best turn per pair "
-                        "(for cameras rolled against each other; 4x the matching time)")
+                        "(for cameras rolled against each other; about 2x the matching time at 640 px)")
+    p.add_argument("--rotation_search_size", type=int, help="rotation search: longest side at which the four "
+                   "turns are compared before the chosen one is matched at full size (0 = compare at full size)")
     p.add_argument("--min_confidence", type=float, help="drop matches below this SEM confidence")
     p.add_argument("--max_fine_std", type=float, help="drop matches whose fine heatmap std exceeds this "
                    "(window units; 0 = off)")

@@ -70,6 +70,29 @@ def test_forward_best_rotation_keeps_the_most_confident_turn():
     assert np.allclose(out["keypoints1"].numpy(), [[2.0, 2.0], [2.0, 2.0]])
 
 
+def test_forward_best_rotation_compares_small_then_matches_full_size():
+    """``search_size``: the four turns are compared on shrunk copies, the winner is matched once at full size."""
+    im0 = torch.rand(1, 1, 48, 64)
+    im1 = torch.rand(1, 1, 48, 64)
+    shapes = []
+
+    def forward(a, b):
+        shapes.append((tuple(a.shape[-2:]), tuple(b.shape[-2:])))
+        score = 2.0 if b.shape[-2] > b.shape[-1] and b.shape[-1] == 24 else 1.0  # wins turned (1 or 3), shrunk
+        if b.shape[-2:] == (64, 48):  # a full-size turned pass
+            score = 5.0
+        return {"confidence": torch.tensor([score]), "keypoints1": torch.tensor([[1.0, 2.0]])}
+
+    out, k = forward_best_rotation(forward, im0, im1, search_size=32)
+    assert k == 1  # the first of the two shrunk winners
+    assert shapes[:4] == [((24, 32), (24, 32)), ((24, 32), (32, 24)), ((24, 32), (24, 32)), ((24, 32), (32, 24))]
+    assert shapes[4:] == [((48, 64), (64, 48))]  # one full-size pass of the chosen turn
+    assert float(out["confidence"][0]) == 5.0
+    shapes.clear()
+    forward_best_rotation(forward, im0, im1, search_size=64)  # already that small: the old four full-size passes
+    assert len(shapes) == 4 and all(a == (48, 64) for a, _ in shapes)
+
+
 def test_resized_size_upsamples_only_when_asked():
     assert resized_size(320, 240, 640) == (320, 240)
     assert resized_size(320, 240, 640, upsample=True) == (640, 480)
@@ -127,6 +150,16 @@ def test_rotation_search_matches_an_upside_down_view(rotated_pair, tmp_path):
     assert np.median(err) < 1.5 and np.mean(err < 3) > 0.8
     k0n, errn, _ = _match(rotated_pair, tmp_path / "plain.h5")
     assert np.mean(errn < 3) < 0.2  # without the search SEM mismatches the upside-down view
+
+
+@needs_weights
+def test_small_rotation_search_gives_the_full_size_search_matches(rotated_pair, tmp_path):
+    """Comparing the turns at half size picks the same turn, and the matches are those of the full-size pass."""
+    k0, err, info = _match(rotated_pair, tmp_path / "half.h5", rotation_search=True, rotation_search_size=160)
+    assert info["rotations_chosen_this_run"] == {"180": 1}
+    k0f, errf, _ = _match(rotated_pair, tmp_path / "full.h5", rotation_search=True, rotation_search_size=0)
+    assert np.array_equal(k0, k0f) and np.allclose(err, errf)
+    assert np.median(err) < 1.5
 
 
 @needs_weights
