@@ -26,12 +26,15 @@ import json
 import logging
 import os
 import shutil
+import sqlite3
 import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
+
+import numpy as np
 
 from .config import Presets, config_hash, from_dict, to_dict, write_config_json
 from .errors import NothingReconstructed, SemSfmError
@@ -87,6 +90,17 @@ class MapConfig:
     # cluster near the image centre (a small object on a plain background), and noisy matches
     # then drive k to -1 or -2 (see _distortion_diverged).
     distortion_fallback: bool = True
+    # incremental: re-check every verified pair against the model and map again without the pairs it contradicts,
+    # up to this many times (0 = off). A pair contradicts the model when fewer than recheck_min_ratio of its
+    # verified inliers lie within recheck_max_error pixels of the epipolar lines of the model's poses (pairs with
+    # an image the model did not register are kept). Wrong pairs that pass two-view verification (a symmetric
+    # object seen from opposite sides, repeated structure) pull images into wrong poses; most other pairs then
+    # disagree with them. A round replaces the previous result unless its largest model registers fewer
+    # images, which ends the rounds; they also end when a set of pairs repeats. The database itself is never changed (rounds map a
+    # scratch copy). See _recheck_pairs.
+    recheck_rounds: int = 3
+    recheck_max_error: float = 4.0  # pixels, in the second image: COLMAP's verification threshold
+    recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
 
 
@@ -401,37 +415,12 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     t0 = time.perf_counter()
     logger.info("%s mapping of %d images from %s", conf.mapper, num_images, database_path)
     fallback: dict[str, Any] | None = None
+    recheck: dict[str, Any] | None = None
     if conf.mapper == "incremental":
-        recs = _incremental(database_path, image_path, models_dir, conf, num_images)
-        diverged = _distortion_diverged(recs, _incremental_options(conf, image_path))
-        if diverged and conf.distortion_fallback and conf.ba_refine_extra_params:
-            first_best = _largest_size(recs)
-            logger.warning(
-                "distortion refinement diverged (%s; COLMAP stops registering into such a camera): "
-                "mapping again with the distortion fixed", "; ".join(
-                    f"model {d['model']}: camera {d['camera_id']} extra params {d['extra_params']}"
-                    for d in diverged))
-            first_dir = output_path / "models_distortion_refined"
-            if first_dir.exists():
-                shutil.rmtree(first_dir)
-            models_dir.rename(first_dir)
-            models_dir.mkdir(parents=True)
-            fixed_conf = dataclasses.replace(conf, ba_refine_extra_params=False)
-            recs2 = _incremental(database_path, image_path, models_dir, fixed_conf, num_images)
-            second_best = _largest_size(recs2)
-            keep_fixed = second_best >= first_best
-            if keep_fixed:
-                recs = recs2
-                shutil.rmtree(first_dir)
-            else:
-                shutil.rmtree(models_dir)
-                first_dir.rename(models_dir)
-            fallback = {"diverged": diverged, "largest_refined": first_best,
-                        "largest_fixed": second_best,
-                        "kept": "distortion_fixed" if keep_fixed else "distortion_refined"}
-            logger.warning("largest model: %d images with the distortion refined, %d with it fixed: "
-                           "kept the %s run", first_best, second_best,
-                           "distortion-fixed" if keep_fixed else "distortion-refined")
+        recs, fallback = _incremental_with_fallback(database_path, image_path, models_dir, conf, num_images)
+        if conf.recheck_rounds > 0:
+            recs, fallback, recheck = _recheck_pairs(database_path, image_path, output_path, conf, num_images,
+                                                     recs, fallback)
     else:
         recs = pycolmap.global_mapping(str(database_path), str(image_path), str(models_dir),
                                        _global_options(conf, image_path))
@@ -464,7 +453,198 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     summary = {"num_images": int(num_images), "models": models, "largest": best["index"]}
     if fallback is not None:
         summary["distortion_fallback"] = fallback
+    if recheck is not None:
+        summary["recheck"] = recheck
     return out, summary, timings
+
+
+def _incremental_with_fallback(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
+                               num_images: int) -> tuple[dict, dict[str, Any] | None]:
+    """Incremental mapping into ``models_dir`` with the distortion fallback of :class:`MapConfig`.
+
+    Returns ``(models, fallback record or None)``.
+    """
+    recs = _incremental(database_path, image_path, models_dir, conf, num_images)
+    diverged = _distortion_diverged(recs, _incremental_options(conf, image_path))
+    if not (diverged and conf.distortion_fallback and conf.ba_refine_extra_params):
+        return recs, None
+    first_best = _largest_size(recs)
+    logger.warning(
+        "distortion refinement diverged (%s; COLMAP stops registering into such a camera): "
+        "mapping again with the distortion fixed", "; ".join(
+            f"model {d['model']}: camera {d['camera_id']} extra params {d['extra_params']}" for d in diverged))
+    first_dir = models_dir.with_name(models_dir.name + "_distortion_refined")
+    if first_dir.exists():
+        shutil.rmtree(first_dir)
+    models_dir.rename(first_dir)
+    models_dir.mkdir(parents=True)
+    fixed_conf = dataclasses.replace(conf, ba_refine_extra_params=False)
+    recs2 = _incremental(database_path, image_path, models_dir, fixed_conf, num_images)
+    second_best = _largest_size(recs2)
+    keep_fixed = second_best >= first_best
+    if keep_fixed:
+        recs = recs2
+        shutil.rmtree(first_dir)
+    else:
+        shutil.rmtree(models_dir)
+        first_dir.rename(models_dir)
+    logger.warning("largest model: %d images with the distortion refined, %d with it fixed: kept the %s run",
+                   first_best, second_best, "distortion-fixed" if keep_fixed else "distortion-refined")
+    return recs, {"diverged": diverged, "largest_refined": first_best, "largest_fixed": second_best,
+                  "kept": "distortion_fixed" if keep_fixed else "distortion_refined"}
+
+
+def _largest(recs: dict):
+    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D())) if recs else None
+
+
+def _verified_pairs(database_path: Path, min_inliers: int):
+    """Verified pairs of the database: ``{(image_id0, image_id1): (M, 2) inlier keypoint indexes}``, image names
+    ``{image_id: name}`` and keypoints ``{image_id: (K, 2)}`` (COLMAP's pixel-corner origin)."""
+    import pycolmap
+
+    with open_database(database_path) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        pairs = {}
+        for pid, g in zip(pair_ids, geoms):
+            m = np.asarray(g.inlier_matches)
+            if len(m) >= max(min_inliers, 1):
+                pairs[tuple(int(v) for v in pycolmap.pair_id_to_image_pair(pid))] = m
+        used = {i for p in pairs for i in p}
+        keypoints = {i: np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in used}
+    return pairs, names, keypoints
+
+
+def pair_consistency(rec, name0: str, name1: str, kp0: np.ndarray, kp1: np.ndarray,
+                     max_error: float) -> float | None:
+    """Share of matches ``kp0 (M, 2) <-> kp1 (M, 2)`` (COLMAP pixel coordinates of images ``name0`` and ``name1``)
+    that lie within ``max_error`` pixels of the epipolar lines of the model ``rec``'s poses, measured in image 1
+    (distortion removed with the model's cameras). Without a baseline (the same centre) the rotation's transfer
+    error is used. ``None`` when an image is not registered in ``rec``."""
+    ims = {im.name: im for im in rec.images.values() if im.has_pose}
+    a, b = ims.get(name0), ims.get(name1)
+    if a is None or b is None or len(kp0) == 0:
+        return None
+    Ta, Tb = a.cam_from_world(), b.cam_from_world()
+    Ra, Rb = np.asarray(Ta.rotation.matrix()), np.asarray(Tb.rotation.matrix())
+    R = Rb @ Ra.T
+    t = np.asarray(Tb.translation).reshape(3) - R @ np.asarray(Ta.translation).reshape(3)
+    ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
+    x0 = np.c_[np.asarray(ca.cam_from_img(kp0)), np.ones(len(kp0))]
+    x1 = np.c_[np.asarray(cb.cam_from_img(kp1)), np.ones(len(kp1))]
+    f = float(cb.mean_focal_length())
+    tn = float(np.linalg.norm(t))
+    if tn < 1e-12:
+        y = x0 @ R.T
+        d = np.linalg.norm(y[:, :2] / y[:, 2:] - x1[:, :2], axis=1) * f
+    else:
+        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) / tn
+        lines = x0 @ (tx @ R).T
+        d = np.abs((x1 * lines).sum(1)) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12) * f
+    return float(np.mean(d < max_error))
+
+
+def _consistent_pairs(rec, pairs, names, keypoints, conf: MapConfig) -> tuple[set, int]:
+    """Pairs to keep (consistent with ``rec``, or with an image it did not register) and how many are consistent."""
+    keep, n_ok = set(), 0
+    for (i, j), m in pairs.items():
+        share = pair_consistency(rec, names[i], names[j], keypoints[i][m[:, 0]], keypoints[j][m[:, 1]],
+                                 conf.recheck_max_error)
+        if share is None:
+            keep.add((i, j))
+        elif share >= conf.recheck_min_ratio:
+            keep.add((i, j))
+            n_ok += 1
+    return keep, n_ok
+
+
+def _pruned_copy(database_path: Path, dst: Path, drop: Iterable[tuple[int, int]]) -> Path:
+    """A copy of the database without the two-view geometries of ``drop`` (the original is only read)."""
+    import pycolmap
+
+    if dst.exists():
+        dst.unlink()
+    src = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
+    try:
+        out = sqlite3.connect(str(dst))
+        try:
+            src.backup(out)
+            out.executemany("DELETE FROM two_view_geometries WHERE pair_id = ?",
+                            [(int(pycolmap.image_pair_to_pair_id(i, j)),) for i, j in drop])
+            out.commit()
+        finally:
+            out.close()
+    finally:
+        src.close()
+    return dst
+
+
+def _recheck_pairs(database_path: Path, image_path: Path, output_path: Path, conf: MapConfig, num_images: int,
+                   recs: dict, fallback: dict[str, Any] | None):
+    """Rounds of: check every verified pair against the largest model, map again without the contradicting ones.
+
+    Round 0 is the mapping already in ``output_path/models``. Round r > 0 maps a scratch copy of the database
+    without the pairs round r-1's model contradicts (:func:`pair_consistency`). A round replaces the previous one
+    unless its largest model registers fewer images, which ends the rounds (the count of pairs a model explains
+    is no guide: a model built on wrong pairs explains those). They also end after ``conf.recheck_rounds``
+    rounds, or when a set of pairs comes back.
+    Returns ``(models, fallback record of the kept round, recheck record)``.
+    """
+    from tqdm import tqdm
+
+    pairs, names, keypoints = _verified_pairs(database_path, conf.min_num_matches)
+    models_dir = output_path / "models"
+    scratch = output_path / "recheck"
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    rounds: list[dict[str, Any]] = []
+    keep = set(pairs)
+    seen: list[set] = []
+    best = None  # (registered, round, recs, fallback, models folder, pairs used)
+    cur_recs, cur_fb, cur_dir = recs, fallback, models_dir
+    try:
+        for r in range(conf.recheck_rounds + 1):
+            if r > 0:
+                scratch.mkdir(exist_ok=True)
+                db_r = _pruned_copy(database_path, scratch / "database.db", set(pairs) - keep)
+                cur_dir = scratch / f"round{r}"
+                cur_dir.mkdir()
+                tqdm.write(f"re-check round {r}: mapping again without {len(pairs) - len(keep)} of the "
+                           f"{len(pairs)} verified pairs (they contradict round {r - 1}'s model)")
+                cur_recs, cur_fb = _incremental_with_fallback(db_r, image_path, cur_dir, conf, num_images)
+            largest = _largest(cur_recs)
+            if largest is None:
+                new_keep, n_ok, n_reg = keep, 0, 0
+            else:
+                new_keep, n_ok = _consistent_pairs(largest, pairs, names, keypoints, conf)
+                n_reg = int(largest.num_reg_images())
+            rounds.append({"round": r, "pairs_used": len(keep), "registered": n_reg, "consistent_pairs": n_ok,
+                           "contradicted_pairs": len(pairs) - len(new_keep)})
+            logger.info("re-check round %d: %d pairs used, %d images registered, %d of %d verified pairs "
+                        "consistent with the model", r, len(keep), n_reg, n_ok, len(pairs))
+            if best is None or n_reg >= best[0]:  # a later round wins unless it registers fewer images
+                if best is not None and best[4] != models_dir:
+                    shutil.rmtree(best[4], ignore_errors=True)
+                best = (n_reg, r, cur_recs, cur_fb, cur_dir, set(keep))
+            else:  # fewer images registered: keep the previous round and stop
+                shutil.rmtree(cur_dir, ignore_errors=True)
+                break
+            seen.append(keep)
+            if new_keep in seen:
+                break
+            keep = new_keep
+        _, kept_round, recs, fallback, kept_dir, kept_pairs = best
+        if kept_dir != models_dir:
+            shutil.rmtree(models_dir)
+            kept_dir.rename(models_dir)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    dropped = sorted((names[i], names[j]) for i, j in set(pairs) - kept_pairs)
+    if kept_round > 0:
+        logger.warning("re-check: kept round %d, mapped without %d verified pair(s) its predecessor's model "
+                       "contradicts", kept_round, len(dropped))
+    return recs, fallback, {"rounds": rounds, "kept_round": kept_round, "pairs_dropped": [list(p) for p in dropped]}
 
 
 def _incremental(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
@@ -504,7 +684,7 @@ def _distortion_diverged(recs: dict, options) -> list[dict[str, Any]]:
 
 
 # Files a mapping output may hold besides the database: what run_mapping owns and replaces.
-_MAP_OWNED = ("models", "models_distortion_refined", "sparse", "config.json", "timings.json", "metrics.json")
+_MAP_OWNED = ("models", "models_distortion_refined", "recheck", "sparse", "config.json", "timings.json", "metrics.json")
 
 
 def _read_record(output_path: Path) -> dict | None:
@@ -657,6 +837,9 @@ def add_cli(subparsers) -> None:
     m.add_argument("--no_distortion_fallback", dest="distortion_fallback", action="store_false", default=None,
                    help="incremental: keep the run even when its distortion diverges past COLMAP's bogus "
                    "limit (default: map again with the distortion fixed, MapConfig.distortion_fallback)")
+    m.add_argument("--recheck_rounds", type=int, default=None,
+                   help="incremental: times to re-check every verified pair against the model and map again "
+                   "without the contradicting ones (MapConfig.recheck_rounds, default 3; 0 = off)")
     m.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
     m.set_defaults(func=_cli_map)
 
@@ -669,7 +852,7 @@ def _cli_verify(args) -> int:
 
 
 def _cli_map(args) -> int:
-    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads", "distortion_fallback")
+    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads", "distortion_fallback", "recheck_rounds")
                  if getattr(args, k) is not None}
     mapper = args.mapper or MAP_PRESETS[args.preset].get("mapper", "incremental")
     if args.min_model_size is not None:

@@ -495,6 +495,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
     p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper, for SEM and the SIFT baseline")
+    p.add_argument("--recheck_rounds", type=int, help="mapping: re-check rounds of the verified pairs against the "
+                   "model, for SEM and the SIFT baseline (MapConfig.recheck_rounds; 0 = off)")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
     p.add_argument("--raw_matches", type=Path, help="use these dense matches (matches_raw.h5 layout) instead of "
                    "running SEM")
@@ -527,11 +529,13 @@ def conf_from_args(args) -> ReconstructConfig:
             over["database"][k] = getattr(args, k)
     if args.mapper is not None:
         over["map"]["mapper"] = args.mapper
+    if getattr(args, "recheck_rounds", None) is not None:
+        over["map"]["recheck_rounds"] = args.recheck_rounds
     if getattr(args, "min_num_inliers", None) is not None:
         over["verify"] = {"min_num_inliers": args.min_num_inliers}
     sift_over: dict = {k: v for k, v in over["database"].items()}
-    if args.mapper is not None:
-        sift_over["map"] = {"mapper": args.mapper}  # the same mapper for SIFT
+    if over["map"]:
+        sift_over["map"] = dict(over["map"])  # the same mapper settings for SIFT
     if sift_over:
         over["sift"] = sift_over  # the same cameras for SIFT
     return PRESETS.get_conf(args.preset, {k: v for k, v in over.items() if v})

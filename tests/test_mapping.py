@@ -368,3 +368,115 @@ def test_map_cli_no_distortion_fallback_is_recorded(synth, tmp_path):
         assert main(["map", "--database_path", str(db), "--image_path", str(synth["images"]),
                      "--output_path", str(out), *flag]) == 0
         assert json.loads((out / "config.json").read_text())["config"]["distortion_fallback"] is want
+
+
+# ----------------------------------------------------------------------------- re-checking pairs against the model
+
+
+def _inject_wrong_pair(db_path: Path, seed: int = 0) -> tuple[str, str]:
+    """Replace the verified inliers of one pair by a random pairing of its keypoints (a wrong pair that passed
+    verification, as SEM's matches of a symmetric object seen from opposite sides do)."""
+    import numpy as np
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        ims = sorted(db.read_all_images(), key=lambda im: im.name)
+        a, b = ims[1], ims[5]
+        n = min(db.read_keypoints(a.image_id).shape[0], db.read_keypoints(b.image_id).shape[0])
+    finally:
+        db.close()
+    rng = np.random.default_rng(seed)
+    m = np.stack([rng.permutation(n)[:120], rng.permutation(n)[:120]], 1).astype(np.uint32)
+    pid = pycolmap.image_pair_to_pair_id(a.image_id, b.image_id)
+    if a.image_id > b.image_id:
+        m = m[:, ::-1].copy()
+    con = sqlite3.connect(str(db_path))
+    try:
+        con.execute("UPDATE two_view_geometries SET rows = ?, cols = 2, data = ?, config = 3 WHERE pair_id = ?",
+                    (len(m), m.tobytes(), int(pid)))
+        con.commit()
+    finally:
+        con.close()
+    return a.name, b.name
+
+
+def _geometries(db_path: Path) -> list:
+    con = sqlite3.connect(str(db_path))
+    try:
+        return con.execute("SELECT pair_id, rows, data FROM two_view_geometries ORDER BY pair_id").fetchall()
+    finally:
+        con.close()
+
+
+def test_pair_consistency_tells_true_from_shuffled_matches(synth, tmp_path):
+    import numpy as np
+
+    from sem_sfm.mapping import pair_consistency
+
+    rec = pycolmap.Reconstruction(str(synth["gt"]))
+    ims = sorted(rec.images.values(), key=lambda im: im.name)
+    a, b = ims[0], ims[3]
+    # the true correspondences: observations of the same 3D points in both images
+    pa = {p.point3D_id: p.xy for p in a.points2D if p.has_point3D()}
+    pb = {p.point3D_id: p.xy for p in b.points2D if p.has_point3D()}
+    common = sorted(set(pa) & set(pb))
+    assert len(common) > 100
+    k0 = np.array([pa[i] for i in common], np.float64)
+    k1 = np.array([pb[i] for i in common], np.float64)
+    assert pair_consistency(rec, a.name, b.name, k0, k1, 4.0) == 1.0  # exact poses, exact points
+    shuffled = pair_consistency(rec, a.name, b.name, k0, k1[np.random.default_rng(0).permutation(len(k1))], 4.0)
+    assert shuffled < 0.2
+    assert pair_consistency(rec, a.name, "not-registered.png", k0, k1, 4.0) is None
+
+
+def test_recheck_maps_again_without_a_wrong_pair_and_keeps_the_database(synth, tmp_path):
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    wrong = _inject_wrong_pair(db)
+    before = _geometries(db)
+    out = tmp_path / "out"
+    run_mapping(db, synth["images"], out, MapConfig(random_seed=0))
+    rc = json.loads((out / "config.json").read_text())["recheck"]
+    assert rc["pairs_dropped"] == [sorted(wrong)]  # only the injected pair, found by the model of round 0
+    assert rc["rounds"][0]["contradicted_pairs"] == 1 and rc["kept_round"] == 1
+    assert all(r["registered"] == NUM_IMAGES for r in rc["rounds"])
+    assert _geometries(db) == before  # the database is read, never changed
+    assert not (out / "recheck").exists() and (out / "models" / "0" / "images.bin").is_file()
+    m = evaluate_model(out, synth["gt"])
+    assert m["num_registered"] == NUM_IMAGES and m["auc"]["5"] > 95.0
+    off = tmp_path / "off"
+    run_mapping(db, synth["images"], off, MapConfig(random_seed=0, recheck_rounds=0))
+    assert "recheck" not in json.loads((off / "config.json").read_text())
+
+
+def test_recheck_round_registering_fewer_images_is_not_kept(synth, tmp_path, monkeypatch):
+    import sem_sfm.mapping as M
+
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    _inject_wrong_pair(db)
+    real = M._incremental_with_fallback
+    calls = []
+
+    def fewer_later(database_path, image_path, models_dir, conf, num_images):
+        recs, fb = real(database_path, image_path, models_dir, conf, num_images)
+        calls.append(database_path)
+        if len(calls) > 1:  # a re-check round: pretend it lost three images
+            rec = _largest_rec(recs)
+            for frame_id in sorted(rec.reg_frame_ids())[:3]:
+                rec.deregister_frame(frame_id)
+        return recs, fb
+
+    monkeypatch.setattr(M, "_incremental_with_fallback", fewer_later)
+    out = tmp_path / "out"
+    run_mapping(db, synth["images"], out, MapConfig(random_seed=0))
+    rc = json.loads((out / "config.json").read_text())["recheck"]
+    assert len(calls) == 2 and calls[1] != db  # round 1 mapped the scratch copy
+    assert rc["kept_round"] == 0 and [r["registered"] for r in rc["rounds"]] == [NUM_IMAGES, NUM_IMAGES - 3]
+    assert rc["pairs_dropped"] == []  # round 0 used every pair
+    assert pycolmap.Reconstruction(str(out / "sparse" / "0")).num_reg_images() == NUM_IMAGES
+    assert not (out / "recheck").exists()
+
+
+def _largest_rec(recs):
+    return max(recs.values(), key=lambda r: r.num_reg_images())

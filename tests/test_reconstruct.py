@@ -228,3 +228,15 @@ def test_command_line_mapper_and_cameras_apply_to_sift_too():
     d = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out"]))
     assert d.sift.map.mapper == "incremental" and d.sift.map.random_seed == 0
     assert d.map.distortion_fallback and d.sift.map.distortion_fallback
+
+
+def test_recheck_rounds_flag_reaches_both_mappers():
+    import argparse
+
+    from sem_sfm.reconstruct import add_cli, conf_from_args
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    c = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out", "--recheck_rounds", "0"]))
+    assert c.map.recheck_rounds == c.sift.map.recheck_rounds == 0
+    assert conf_from_args(parser.parse_args(["reconstruct", "imgs", "out"])).sift.map.recheck_rounds == 3
