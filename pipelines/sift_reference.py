@@ -4,7 +4,8 @@
         [--runs 3] [--mapper incremental|global] [--overwrite]
 
 For each scene and run: ``run_sift`` with the reference settings (SIFT at max 1600 px, 8192
-features, exhaustive matching, one shared SIMPLE_RADIAL camera, incremental mapping), then
+features, exhaustive matching, one shared SIMPLE_RADIAL camera, COLMAP's incremental mapping without
+sem-sfm's distortion fallback and pair re-check), then
 ``evaluate_model`` against ``gt/colmap_text``. Prints one line per run, the median over runs,
 and the reference row. RANSAC and the mapper are randomised, so runs differ by about a point
 of AUC. Outputs go to ``OUTPUT/<scene>/run<i>`` (outside the repository).
@@ -42,7 +43,8 @@ def main(argv=None) -> int:
     if not DATA.is_dir():
         print(f"no data folder {DATA}", file=sys.stderr)
         return 1
-    conf = replace(SiftConfig(), map={"mapper": args.mapper})
+    # COLMAP's mapper as it is (the reference protocol): no distortion fallback, no pair re-check
+    conf = replace(SiftConfig(), map={"mapper": args.mapper, "distortion_fallback": False, "recheck_rounds": 0})
     for scene in args.scenes:
         rows = []
         for r in range(args.runs):

@@ -110,6 +110,8 @@ MAP_PRESETS = Presets(
         "default": {},  # COLMAP's incremental mapper with its defaults
         "global": {"mapper": "global"},  # GLOMAP global SfM
         "small": {"min_model_size": 3, "init_min_num_inliers": 50},  # scenes of a few images
+        # COLMAP's incremental mapper as it is: without the distortion fallback and the pair re-check
+        "colmap": {"distortion_fallback": False, "recheck_rounds": 0},
     },
 )
 
