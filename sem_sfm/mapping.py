@@ -96,8 +96,8 @@ class MapConfig:
     # an image the model did not register are kept). Wrong pairs that pass two-view verification (a symmetric
     # object seen from opposite sides, repeated structure) pull images into wrong poses; most other pairs then
     # disagree with them. A round replaces the previous result unless its largest model registers fewer
-    # images, which ends the rounds; they also end when a set of pairs repeats. The database itself is never changed (rounds map a
-    # scratch copy). See _recheck_pairs.
+    # images, which ends the rounds; they also end when a set of pairs repeats. The database itself is
+    # never changed (rounds map a scratch copy). See _recheck_pairs.
     recheck_rounds: int = 3
     recheck_max_error: float = 4.0  # pixels, in the second image: COLMAP's verification threshold
     recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
@@ -375,6 +375,9 @@ def _global_options(conf: MapConfig, image_path: Path):
 def _check_map_config(conf: MapConfig) -> None:
     if conf.mapper not in MAPPERS:
         raise SemSfmError(f"unknown mapper {conf.mapper!r} (known: {', '.join(MAPPERS)})")
+    if conf.recheck_rounds < 0 or not 0 < conf.recheck_min_ratio <= 1 or conf.recheck_max_error <= 0:
+        raise SemSfmError(f"recheck_rounds must be >= 0, recheck_min_ratio in (0, 1] and recheck_max_error > 0, "
+                          f"got {conf.recheck_rounds}, {conf.recheck_min_ratio}, {conf.recheck_max_error}")
     if conf.min_model_size < 1 or conf.global_min_model_size < 1:
         raise SemSfmError(f"min_model_size must be at least 1, got {conf.min_model_size}, "
                           f"{conf.global_min_model_size}")

@@ -219,7 +219,8 @@ def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", pres
     if not cv2.imwrite(str(tmp), pic[:, :, ::-1]):
         raise SemSfmError(f"match-pair: cannot write {output_path}")
     tmp.replace(output_path)
-    return {"num_matches": int(len(kp0)), "num_raw_matches": int(num_raw), "output_path": str(output_path), "weights": ident["weights"],
+    return {"num_matches": int(len(kp0)), "num_raw_matches": int(num_raw), "output_path": str(output_path),
+            "weights": ident["weights"],
             "fundamental_source": f_src, "keypoints0": kp0, "keypoints1": kp1, "confidence": confs,
             "fallbacks": out["fallbacks"]}
 

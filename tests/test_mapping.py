@@ -480,3 +480,11 @@ def test_recheck_round_registering_fewer_images_is_not_kept(synth, tmp_path, mon
 
 def _largest_rec(recs):
     return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+def test_bad_recheck_settings_are_refused(synth, tmp_path):
+    db = _copy_db(synth, tmp_path)
+    for bad in ({"recheck_rounds": -1}, {"recheck_min_ratio": 0.0}, {"recheck_max_error": 0.0}):
+        with pytest.raises(SemSfmError, match="recheck"):
+            run_mapping(db, synth["images"], tmp_path / "o", MapConfig(**bad))
+    assert not (tmp_path / "o").exists()
