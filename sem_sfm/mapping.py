@@ -97,7 +97,8 @@ class MapConfig:
     # object seen from opposite sides, repeated structure) pull images into wrong poses; most other pairs then
     # disagree with them. A round replaces the previous result unless its largest model registers fewer
     # images, which ends the rounds; they also end when a set of pairs repeats. The database itself is
-    # never changed (rounds map a scratch copy). See _recheck_pairs.
+    # never changed (rounds map a scratch copy of it: one more mapping and one database copy per round).
+    # See _recheck_pairs.
     recheck_rounds: int = 3
     recheck_max_error: float = 4.0  # pixels, in the second image: COLMAP's verification threshold
     recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
