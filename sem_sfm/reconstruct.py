@@ -357,7 +357,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
             raise NothingReconstructed(f"reconstruct: SEM found no usable match in any of the {n_pairs} pairs of "
                                        f"{image_path}: nothing to reconstruct (do the images overlap?)")
         st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
-        st.run("map", map_key, do_map, lambda r: str(r), watch=(sem_dir / "config.json",))
+        st.run("map", map_key, do_map, lambda r: _map_detail(r, sem_dir), watch=(sem_dir / "config.json",))
     except NothingReconstructed as e:
         error = e
         st.data["stages"].pop("map", None)
@@ -413,6 +413,23 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     if error is not None:
         raise error
     return st.data
+
+
+def _map_detail(sparse, map_dir: Path) -> str:
+    """The stage-table line of ``map``: the model path, and what the distortion fallback and re-check did."""
+    try:
+        rec = json.loads((map_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return str(sparse)
+    notes = []
+    fb = rec.get("distortion_fallback")
+    if fb:
+        notes.append(f"distortion diverged: kept the {fb['kept'].replace('_', '-')} run")
+    rc = rec.get("recheck")
+    if rc and rc.get("kept_round"):
+        notes.append(f"re-check: round {rc['kept_round']} kept, {len(rc['pairs_dropped'])} contradicted pair(s) "
+                     f"left out")
+    return str(sparse) + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def _own_output(fn):

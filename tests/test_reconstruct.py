@@ -240,3 +240,17 @@ def test_recheck_rounds_flag_reaches_both_mappers():
     c = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out", "--recheck_rounds", "0"]))
     assert c.map.recheck_rounds == c.sift.map.recheck_rounds == 0
     assert conf_from_args(parser.parse_args(["reconstruct", "imgs", "out"])).sift.map.recheck_rounds == 3
+
+
+def test_map_stage_line_says_what_the_mapper_did(tmp_path):
+    from sem_sfm.reconstruct import _map_detail
+
+    sparse = tmp_path / "sparse" / "0"
+    assert _map_detail(sparse, tmp_path) == str(sparse)  # no record (yet)
+    (tmp_path / "config.json").write_text(json.dumps({
+        "distortion_fallback": {"kept": "distortion_fixed"},
+        "recheck": {"kept_round": 2, "pairs_dropped": [["a.png", "b.png"], ["a.png", "c.png"]]}}))
+    line = _map_detail(sparse, tmp_path)
+    assert "kept the distortion-fixed run" in line and "round 2 kept, 2 contradicted pair(s)" in line
+    (tmp_path / "config.json").write_text(json.dumps({"recheck": {"kept_round": 0, "pairs_dropped": []}}))
+    assert _map_detail(sparse, tmp_path) == str(sparse)
