@@ -100,7 +100,7 @@ class MapConfig:
     # never changed (rounds map a scratch copy of it: one more mapping and one database copy per round).
     # See _recheck_pairs.
     recheck_rounds: int = 3
-    recheck_max_error: float = 4.0  # pixels, in the second image: COLMAP's verification threshold
+    recheck_max_error: float = 4.0  # pixels, symmetric epipolar distance: COLMAP's verification threshold
     recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
 
@@ -522,41 +522,35 @@ def _verified_pairs(database_path: Path, min_inliers: int):
     return pairs, names, keypoints
 
 
-def pair_consistency(rec, name0: str, name1: str, kp0: np.ndarray, kp1: np.ndarray,
-                     max_error: float) -> float | None:
+def _registered_ids(rec) -> dict[str, int]:
+    return {im.name: int(im.image_id) for im in rec.images.values() if im.has_pose}
+
+
+def pair_consistency(rec, name0: str, name1: str, kp0: np.ndarray, kp1: np.ndarray, max_error: float,
+                     registered: dict[str, int] | None = None) -> float | None:
     """Share of matches ``kp0 (M, 2) <-> kp1 (M, 2)`` (COLMAP pixel coordinates of images ``name0`` and ``name1``)
-    that lie within ``max_error`` pixels of the epipolar lines of the model ``rec``'s poses, measured in image 1
-    (distortion removed with the model's cameras). Without a baseline (the same centre) the rotation's transfer
-    error is used. ``None`` when an image is not registered in ``rec``."""
-    ims = {im.name: im for im in rec.images.values() if im.has_pose}
-    a, b = ims.get(name0), ims.get(name1)
-    if a is None or b is None or len(kp0) == 0:
+    whose symmetric epipolar distance under the model ``rec``'s poses is below ``max_error`` pixels (points
+    undistorted with the model's cameras; :mod:`sem_sfm.triangulate`'s known-pose geometry). ``None`` when an image
+    is not registered in ``rec``. ``registered``: ``{name: image_id}`` of ``rec``'s registered images, if known."""
+    from .triangulate import epipolar_distances, known_pose_geometry, undistorted_pixels
+
+    ids = registered if registered is not None else _registered_ids(rec)
+    i0, i1 = ids.get(name0), ids.get(name1)
+    if i0 is None or i1 is None or len(kp0) == 0:
         return None
-    Ta, Tb = a.cam_from_world(), b.cam_from_world()
-    Ra, Rb = np.asarray(Ta.rotation.matrix()), np.asarray(Tb.rotation.matrix())
-    R = Rb @ Ra.T
-    t = np.asarray(Tb.translation).reshape(3) - R @ np.asarray(Ta.translation).reshape(3)
-    ca, cb = rec.cameras[a.camera_id], rec.cameras[b.camera_id]
-    x0 = np.c_[np.asarray(ca.cam_from_img(kp0)), np.ones(len(kp0))]
-    x1 = np.c_[np.asarray(cb.cam_from_img(kp1)), np.ones(len(kp1))]
-    f = float(cb.mean_focal_length())
-    tn = float(np.linalg.norm(t))
-    if tn < 1e-12:
-        y = x0 @ R.T
-        d = np.linalg.norm(y[:, :2] / y[:, 2:] - x1[:, :2], axis=1) * f
-    else:
-        tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) / tn
-        lines = x0 @ (tx @ R).T
-        d = np.abs((x1 * lines).sum(1)) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12) * f
-    return float(np.mean(d < max_error))
+    _, F, _ = known_pose_geometry(rec, i0, i1)
+    x0 = undistorted_pixels(rec.cameras[rec.image(i0).camera_id], kp0)
+    x1 = undistorted_pixels(rec.cameras[rec.image(i1).camera_id], kp1)
+    return float(np.mean(epipolar_distances(F, x0, x1) < max_error))
 
 
 def _consistent_pairs(rec, pairs, names, keypoints, conf: MapConfig) -> tuple[set, int]:
     """Pairs to keep (consistent with ``rec``, or with an image it did not register) and how many are consistent."""
+    registered = _registered_ids(rec)
     keep, n_ok = set(), 0
     for (i, j), m in pairs.items():
         share = pair_consistency(rec, names[i], names[j], keypoints[i][m[:, 0]], keypoints[j][m[:, 1]],
-                                 conf.recheck_max_error)
+                                 conf.recheck_max_error, registered)
         if share is None:
             keep.add((i, j))
         elif share >= conf.recheck_min_ratio:
@@ -667,7 +661,7 @@ def _incremental(database_path: Path, image_path: Path, models_dir: Path, conf: 
 
 
 def _largest_size(recs: dict) -> int:
-    return max((int(r.num_reg_images()) for r in recs.values()), default=0)
+    return int(_largest(recs).num_reg_images()) if recs else 0
 
 
 def _distortion_diverged(recs: dict, options) -> list[dict[str, Any]]:

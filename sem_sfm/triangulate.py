@@ -119,7 +119,7 @@ def known_pose_geometry(model, image_id0: int, image_id1: int):
     return E, F, rel
 
 
-def _undistorted_pixels(camera, xy: np.ndarray) -> np.ndarray:
+def undistorted_pixels(camera, xy: np.ndarray) -> np.ndarray:
     """Keypoints ``(M,2)`` of a possibly distorted camera mapped to its ideal pinhole pixels."""
     if len(xy) == 0:
         return xy.reshape(0, 2)
@@ -143,7 +143,7 @@ def verify_with_poses(database_path: Path, model, conf: TriangulateConfig) -> di
         def keypoints(i):
             if i not in kps:
                 cam = model.cameras[model.image(i).camera_id]
-                kps[i] = _undistorted_pixels(cam, np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64))
+                kps[i] = undistorted_pixels(cam, np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64))
             return kps[i]
 
         with pycolmap.DatabaseTransaction(db):
