@@ -1,18 +1,19 @@
-"""Regenerate the rendered sample scenes (bit for bit from their seeds).
+"""Regenerate the rendered sample scenes from their seeds.
 
     python pipelines/make_sample_scenes.py --overwrite           # all scenes into sample_scenes/
     python pipelines/make_sample_scenes.py --scenes demo --output_path /tmp/scenes
-    python pipelines/make_sample_scenes.py --check               # regenerate into a temp dir, compare hashes
+    python pipelines/make_sample_scenes.py --check               # regenerate into a temp dir and compare
 
 Each scene folder gets ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and ``gt/scene.json``; the
 hand-written ``README.md`` beside them is left alone; an existing scene is replaced only with
-``--overwrite``. ``--check`` exits non-zero if any file differs.
+``--overwrite``. ``--check`` exits non-zero if any file differs: geometry files byte for byte,
+PNGs by their decoded pixels within the tolerances of :func:`sem_sfm.scenes.gt.scene_file_difference`
+(PNG bytes depend on the libpng / zlib that OpenCV bundles).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import sys
 import tempfile
 from pathlib import Path
@@ -20,19 +21,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sem_sfm.scenes.gt import scene_file_difference  # noqa: E402
 from sem_sfm.scenes.library import SCENES, write_scene  # noqa: E402
 
 GENERATED = ("images", "gt")
 
 
-def tree_hashes(root: Path) -> dict[str, str]:
-    """``{relative path: sha256}`` of the generated files of a scene folder."""
-    out = {}
-    for sub in GENERATED:
-        for p in sorted((root / sub).rglob("*")):
-            if p.is_file():
-                out[p.relative_to(root).as_posix()] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
+def generated_files(root: Path) -> list[str]:
+    """Relative paths of the generated files of a scene folder."""
+    return sorted(p.relative_to(root).as_posix() for sub in GENERATED for p in (root / sub).rglob("*") if p.is_file())
 
 
 def regenerate(name: str, target: Path, n_views: int | None = None) -> Path:
@@ -69,10 +66,11 @@ def main(argv=None) -> int:
     bad = 0
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.scenes:
-            fresh = tree_hashes(regenerate(name, Path(tmp) / name))
-            shipped = tree_hashes(out / name)
-            diff = sorted(k for k in fresh.keys() | shipped.keys() if fresh.get(k) != shipped.get(k))
-            print(f"{name}: {len(fresh)} files, {'identical' if not diff else f'{len(diff)} differ: ' + ', '.join(diff[:5])}")
+            fresh_root, shipped_root = regenerate(name, Path(tmp) / name), out / name
+            files = sorted(set(generated_files(fresh_root)) | set(generated_files(shipped_root)))
+            diff = [f"{k} ({why})" for k in files
+                    if (why := scene_file_difference(fresh_root / k, shipped_root / k)) is not None]
+            print(f"{name}: {len(files)} files, {'identical' if not diff else f'{len(diff)} differ: ' + ', '.join(diff[:5])}")
             bad += bool(diff)
     return 1 if bad else 0
 

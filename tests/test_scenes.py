@@ -29,7 +29,7 @@ from sem_sfm.scenes import (
     split_seeds,
     write_colmap_text,
 )
-from sem_sfm.scenes.gt import read_depth_png, write_depth_png
+from sem_sfm.scenes.gt import read_depth_png, scene_file_difference, write_depth_png
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLES = REPO / "sample_scenes"
@@ -288,8 +288,9 @@ def test_shipped_scene_is_complete(name):
         assert (g["depth"] > 0).mean() > 0.99  # closed rooms: every pixel sees a surface
 
 
-def test_shipped_scene_regenerates_bit_for_bit(tmp_path):
-    """One view of the hard scene (cheap textures) plus the whole GT model, regenerated from the seed."""
+def test_shipped_scene_regenerates(tmp_path):
+    """One view of the hard scene (cheap textures) plus the whole GT model, regenerated from the seed:
+    the geometry files byte for byte, the rendered image and depth map within the tolerances above."""
     from sem_sfm.scenes.library import write_scene
 
     root = SAMPLES / "hard"
@@ -298,7 +299,25 @@ def test_shipped_scene_regenerates_bit_for_bit(tmp_path):
     out = write_scene("hard", tmp_path / "hard", only=[0])
     for rel in ["images/view_000.png", "gt/depth/view_000.png", "gt/colmap_text/cameras.txt",
                 "gt/colmap_text/images.txt", "gt/colmap_text/points3D.txt", "gt/scene.json"]:
-        assert _sha(out / rel) == _sha(root / rel), rel
+        assert scene_file_difference(out / rel, root / rel) is None, (rel, scene_file_difference(out / rel, root / rel))
+
+
+def test_pixel_comparison_catches_another_render(tmp_path):
+    """The tolerant comparison is not blind: view 1 of the scene is not 'the same' as view 0, one
+    changed depth value is caught, and a geometry file is compared byte for byte."""
+    root = SAMPLES / "hard"
+    if not (root / "images" / "view_001.png").is_file():
+        pytest.skip(f"{root} not generated")
+    assert scene_file_difference(root / "images/view_001.png", root / "images/view_000.png")
+    assert scene_file_difference(root / "gt/depth/view_001.png", root / "gt/depth/view_000.png")
+    d = read_depth_png(root / "gt/depth/view_000.png")
+    ys, xs = np.nonzero(d > 0)
+    d[ys[0], xs[0]] += 0.05  # 50 mm
+    (tmp_path / "gt" / "depth").mkdir(parents=True)
+    write_depth_png(tmp_path / "gt" / "depth" / "view_000.png", d)
+    assert "depth differs" in scene_file_difference(tmp_path / "gt/depth/view_000.png", root / "gt/depth/view_000.png")
+    (tmp_path / "gt" / "scene.json").write_text((root / "gt" / "scene.json").read_text() + " ")
+    assert scene_file_difference(tmp_path / "gt/scene.json", root / "gt/scene.json") == "bytes differ"
 
 
 @pytest.mark.slow

@@ -229,3 +229,70 @@ def read_scene_gt(scene_path: str | Path, load_depth: bool = True) -> dict[str, 
             depth = read_depth_png(root / "gt" / "depth" / (Path(img.name).stem + ".png"))
         out[img.name] = {"K": K, "cam_from_world": T, "size": (cam.width, cam.height), "depth": depth}
     return dict(sorted(out.items()))
+
+
+# What "the same scene" means when a scene is regenerated from its seed. The geometry files
+# (cameras, poses, 3D points, scene.json) are text written by sem-sfm and must agree byte for byte.
+# PNG files are compared as decoded pixels, not as bytes: their compressed bytes depend on the
+# libpng / zlib build that OpenCV bundles (a new OpenCV gave another file hash for the same
+# pixels), and the renderer's blur and texture warps go through OpenCV kernels too.
+IMAGE_MAX_ABS_DIFF = 8  # 8-bit levels, at any pixel (a kernel change moves edge pixels by a few levels)
+IMAGE_MEAN_ABS_DIFF = 0.25  # 8-bit levels, over the whole image and its channels
+IMAGE_MAX_CHANGED_FRACTION = 0.01  # share of the pixel values that may differ at all
+DEPTH_MAX_ABS_DIFF_UNITS = 1  # DEPTH_UNIT_M units (1 mm), where both maps have a surface
+DEPTH_MAX_COVERAGE_CHANGE = 0.001  # share of pixels with a surface in one map only (silhouettes)
+
+
+def image_difference(a_path: str | Path, b_path: str | Path) -> str | None:
+    """``None`` if two rendered 8-bit images agree within the tolerances above, else why not."""
+    import cv2
+
+    a = cv2.imread(str(a_path), cv2.IMREAD_UNCHANGED)
+    b = cv2.imread(str(b_path), cv2.IMREAD_UNCHANGED)
+    if a is None or b is None:
+        return f"cannot read {a_path if a is None else b_path}"
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return f"shape/type {a.shape} {a.dtype} against {b.shape} {b.dtype}"
+    diff = np.abs(a.astype(np.int32) - b.astype(np.int32))
+    if diff.max() > IMAGE_MAX_ABS_DIFF:
+        return f"a pixel differs by {diff.max()} levels (> {IMAGE_MAX_ABS_DIFF})"
+    if diff.mean() > IMAGE_MEAN_ABS_DIFF:
+        return f"mean difference {diff.mean():.3f} levels (> {IMAGE_MEAN_ABS_DIFF})"
+    if (diff > 0).mean() > IMAGE_MAX_CHANGED_FRACTION:
+        return f"{(diff > 0).mean():.2%} of the pixel values differ (> {IMAGE_MAX_CHANGED_FRACTION:.0%})"
+    return None
+
+
+def depth_difference(a_path: str | Path, b_path: str | Path) -> str | None:
+    """``None`` if two uint16 depth PNGs agree within the tolerances above, else why not."""
+    import cv2
+
+    a = cv2.imread(str(a_path), cv2.IMREAD_ANYDEPTH)
+    b = cv2.imread(str(b_path), cv2.IMREAD_ANYDEPTH)
+    if a is None or b is None:
+        return f"cannot read {a_path if a is None else b_path}"
+    if a.shape != b.shape:
+        return f"shape {a.shape} against {b.shape}"
+    a, b = a.astype(np.int64), b.astype(np.int64)
+    coverage = ((a > 0) != (b > 0)).mean()
+    if coverage > DEPTH_MAX_COVERAGE_CHANGE:
+        return f"{coverage:.2%} of the pixels have a surface in one map only"
+    both = (a > 0) & (b > 0)
+    worst = int(np.abs(a - b)[both].max()) if both.any() else 0
+    if worst > DEPTH_MAX_ABS_DIFF_UNITS:
+        return f"depth differs by {worst} units of {DEPTH_UNIT_M} m"
+    return None
+
+
+def scene_file_difference(fresh: str | Path, shipped: str | Path) -> str | None:
+    """Compare one generated file of a scene with its shipped copy (the rules above): images under
+    ``images/`` and depth maps under ``gt/depth/`` by decoded pixels, every other file byte for byte."""
+    fresh, shipped = Path(fresh), Path(shipped)
+    if not fresh.is_file() or not shipped.is_file():
+        return f"missing {shipped if fresh.is_file() else fresh}"
+    parts = shipped.parts
+    if shipped.suffix.lower() == ".png" and "depth" in parts:
+        return depth_difference(fresh, shipped)
+    if shipped.suffix.lower() == ".png" and "images" in parts:
+        return image_difference(fresh, shipped)
+    return None if fresh.read_bytes() == shipped.read_bytes() else "bytes differ"
