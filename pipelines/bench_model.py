@@ -92,6 +92,8 @@ def _texture(w: int, h: int, seed: int):
 
 def worker(spec: dict) -> dict:
     """Run one measurement (in its own process) and return its figures."""
+    if spec["kind"] == "profile":
+        return profile_worker(spec)
     import torch
 
     torch.set_num_threads(spec["threads"])
@@ -229,6 +231,266 @@ def _epistage(spec: dict, dev) -> dict:
     }
 
 
+# ----------------------------------------------------------------------------- --profile: the shipped weights on demo pairs
+
+DEMO = ROOT / "sample_scenes" / "demo" / "images"
+#: stages timed inside SEM (sem_sfm/model/sem.py ``_stage``); "other" = the rest of the forward
+STAGES = ("sem.backbone", "sem.encode_tokens", "sem.multilevel", "sem.geometry", "sem.attention", "sem.matching",
+          "sem.fine")
+STAGE_LABELS = {
+    "sem.backbone": "backbone (ResNet-FPN)",
+    "sem.encode_tokens": "pos. enc. + initial self layers",
+    "sem.multilevel": "initial cross layers + fusion",
+    "sem.geometry": "epipolar iter.: anchors, F, band",
+    "sem.attention": "epipolar iter.: transformer",
+    "sem.matching": "matcher (dual softmax, T+1 passes)",
+    "sem.fine": "fine stage",
+}
+PER_IMAGE = ("sem.backbone", "sem.encode_tokens")
+
+
+def demo_pairs(n: int) -> list[tuple[str, str]]:
+    """``n`` of the demo's 120 exhaustive pairs, spread over the list (every image pair kind)."""
+    names = sorted(p.name for p in DEMO.glob("*.png"))
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    step = max(1, len(pairs) // n)
+    return pairs[::step][:n]
+
+
+def _demo_image(name: str, resize_max: int):
+    import cv2
+    import numpy as np
+    import torch
+
+    a = cv2.imread(str(DEMO / name), cv2.IMREAD_GRAYSCALE)
+    h, w = a.shape
+    if resize_max and max(h, w) != resize_max:
+        s = resize_max / max(h, w)
+        a = cv2.resize(a, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(a.astype(np.float32) / 255.0)[None, None]
+
+
+def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
+    """The machine's fp32 GEMM rate, GFLOP/s: best of ``repeats`` ``torch.matmul`` of two n x n matrices."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.matmul(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.matmul(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def count_flops(model, im0, im1) -> dict:
+    """FLOPs of one forward (torch.utils.flop_counter: matmuls, convolutions, attention; one thread, since the
+    counter sees only the calling thread's ops), in total and per SEM module."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    def sdpa_cpu(q, k, v, *args, **kwargs):
+        return sdpa_flop_count(q, k, v)
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fcm = FlopCounterMode(display=False, custom_mapping={
+            torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: sdpa_cpu})
+        with torch.inference_mode(), fcm:
+            model({"image0": im0, "image1": im1})
+    finally:
+        torch.set_num_threads(prev)
+    counts = {k: sum(v.values()) for k, v in fcm.get_flop_counts().items() if k != "Global"}
+    # exclusive FLOPs of each module (its own minus its direct children's), summed per part of SEM:
+    # backbone, init_global, init_local, init_fusion, iterations.<t>.<layer>, fine; "SEM" = functional ops
+    # outside any submodule (the matcher's GEMMs, the band plan, F estimation)
+    excl = dict(counts)
+    for k, v in counts.items():  # subtract each module from its nearest counted ancestor
+        parts = k.split(".")
+        for d in range(len(parts) - 1, 0, -1):
+            anc = ".".join(parts[:d])
+            if anc in excl:
+                excl[anc] -= v
+                break
+    per_part: dict[str, float] = {}
+    for k, v in excl.items():
+        parts = k.split(".")
+        part = "matcher + functional (SEM)" if len(parts) == 1 else (
+            ".".join(parts[1:4]) if parts[1] == "iterations" else parts[1])
+        per_part[part] = per_part.get(part, 0.0) + v
+    return {"total": fcm.get_total_flops(), "per_module": per_part}
+
+
+def profile_worker(spec: dict) -> dict:
+    """One thread count: per-pair path (forward) and cached path (encode once per image + match_encoded),
+    interleaved pair by pair, stage wall times and the thread's CPU time."""
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    from sem_sfm.match import EncodingCache, MatchConfig, load_model
+
+    torch.set_num_threads(spec["threads"])
+    model = load_model(MatchConfig(), "cpu")
+    pairs = [tuple(p) for p in spec["pairs"]]
+    imgs = {n: _demo_image(n, spec["resize_max"]) for p in pairs for n in p}
+    cache = EncodingCache(1 << 30)
+    res = {"threads": spec["threads"], "per_pair": [], "cached": [], "encodes": 0}
+
+    def timed(fn):
+        model.stage_times = {}
+        c0, t0 = time.thread_time(), time.perf_counter()
+        out = fn()
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        st, model.stage_times = model.stage_times, None
+        return out, {"wall": wall, "cpu_main_thread": cpu, "stages": st}
+
+    def cached(a, b):
+        encs = []
+        for n in (a, b):
+            k = cache.key(n, imgs[n], "cpu", False)
+            e = cache.get(k)
+            if e is None:
+                e = model.encode(imgs[n])
+                res["encodes"] += 1
+                cache.put(k, e, model.encoded_nbytes(e))
+            encs.append(e)
+        return model.match_encoded(*encs)
+
+    with torch.inference_mode():
+        model({"image0": imgs[pairs[0][0]], "image1": imgs[pairs[0][1]]})  # warm-up
+        for a, b in pairs:
+            o1, r1 = timed(lambda: model({"image0": imgs[a], "image1": imgs[b]}))
+            o2, r2 = timed(lambda: cached(a, b))
+            same = torch.equal(o1["matches_coarse"], o2["matches_coarse"]) and bool(
+                torch.allclose(o1["keypoints1"], o2["keypoints1"], rtol=1e-6, atol=1e-5))
+            r1["matches"] = int(o1["keypoints0"].shape[0])
+            r2["same_as_per_pair"] = same
+            res["per_pair"].append(r1)
+            res["cached"].append(r2)
+    if spec.get("flops"):
+        res["flops"] = count_flops(model, imgs[pairs[0][0]], imgs[pairs[0][1]])
+    res["matmul_peak_gflops"] = matmul_peak(spec["threads"])
+    return res
+
+
+def _mean(xs):
+    return sum(xs) / max(1, len(xs))
+
+
+def print_profile(r: dict, n_images: int, n_pairs: int) -> dict:
+    """Print one thread count's table; returns its figures (per pair, seconds)."""
+    pp, ca = r["per_pair"], r["cached"]
+    rows = []
+    tot_pp = _mean([x["wall"] for x in pp])
+    tot_ca = _mean([x["wall"] for x in ca])
+    print(f"\n## {r['threads']} thread(s): {len(pp)} demo pairs, seconds per pair (wall), same pair through both paths")
+    print(f"{'part':<38}{'per pair':>10}{'share':>8}{'cached':>10}")
+    figures = {}
+    for k in STAGES:
+        a = _mean([x["stages"].get(k, 0.0) for x in pp])
+        b = _mean([x["stages"].get(k, 0.0) for x in ca])
+        figures[k] = {"per_pair_path": a, "cached_path": b}
+        rows.append((STAGE_LABELS[k], a, b))
+    other_a = tot_pp - sum(v["per_pair_path"] for v in figures.values())
+    other_b = tot_ca - sum(v["cached_path"] for v in figures.values())
+    rows.append(("other (masks, extraction, glue)", other_a, other_b))
+    for label, a, b in rows:
+        print(f"{label:<38}{a:>10.3f}{a / tot_pp:>8.0%}{b:>10.3f}")
+    print(f"{'total':<38}{tot_pp:>10.3f}{'':>8}{tot_ca:>10.3f}")
+    cpu_pp = _mean([x["cpu_main_thread"] for x in pp])
+    print(f"main-thread CPU s/pair (per-pair path): {cpu_pp:.3f}; encodes in the cached path: {r['encodes']} "
+          f"for {len(ca)} pairs; cached == per-pair on {sum(x['same_as_per_pair'] for x in ca)}/{len(ca)} pairs")
+    # the demo run (n_pairs exhaustive pairs, n_images encodes): pair step per pair + encodes / pairs
+    enc = sum(figures[k]["per_pair_path"] for k in PER_IMAGE) / 2  # per image
+    pair_step = tot_ca - sum(figures[k]["cached_path"] for k in PER_IMAGE)
+    proj = pair_step + enc * n_images / n_pairs
+    print(f"per image encode {enc:.3f} s; pair step {pair_step:.3f} s; projected demo run ({n_pairs} pairs, "
+          f"{n_images} encodes): per-pair path {1 / tot_pp:.2f} pairs/s, cached {1 / proj:.2f} pairs/s")
+    return {"per_pair_s": tot_pp, "cached_s": tot_ca, "encode_per_image_s": enc, "pair_step_s": pair_step,
+            "projected_pairs_per_s_cached": 1 / proj, "pairs_per_s_per_pair_path": 1 / tot_pp, "stages": figures}
+
+
+def time_verification(db: Path) -> dict:
+    """COLMAP's verification of a database's matches (as `sem-sfm verify` runs it) on a scratch copy, timed,
+    with match counts and the verified pairs' inlier counts."""
+    import shutil
+    import sqlite3
+    import tempfile
+
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT))
+    from sem_sfm.mapping import VerifyConfig, verify
+
+    with tempfile.TemporaryDirectory(prefix="bench_verify_") as tmp:
+        copy = Path(tmp) / "database.db"
+        shutil.copy(db, copy)
+        con = sqlite3.connect(copy)
+        con.execute("DELETE FROM two_view_geometries")
+        con.commit()
+        rows = np.array([r[0] for r in con.execute("SELECT rows FROM matches")])
+        kps = np.array([r[0] for r in con.execute("SELECT rows FROM keypoints")])
+        con.close()
+        t0 = time.perf_counter()
+        verify(copy, conf=VerifyConfig())
+        seconds = time.perf_counter() - t0
+        con = sqlite3.connect(copy)
+        inl = {int(p): int(r) for p, r in con.execute("SELECT pair_id, rows FROM two_view_geometries")}
+        con.close()
+    ok = [v for v in inl.values() if v >= VerifyConfig().min_num_inliers]
+    return {"seconds": seconds, "pairs": int(len(rows)), "matches_per_pair_mean": float(rows.mean()),
+            "matches_per_pair_max": int(rows.max()), "keypoints_per_image_mean": float(kps.mean()),
+            "verified_pairs": len(ok), "inliers_mean": float(np.mean(ok)) if ok else 0.0,
+            "inlier_ratio_mean": float(np.mean(ok) / rows.mean()) if ok else 0.0, "inliers": inl}
+
+
+def profile_main(args) -> int:
+    import torch
+
+    pairs = demo_pairs(args.profile_pairs)
+    n_images, n_pairs = 16, 120
+    print(f"# SEM forward profile: shipped weights {DEFAULT_CHECKPOINT.name}, {len(pairs)} demo pairs at "
+          f"{args.resize_max} px; torch {torch.__version__}; load average at start {os.getloadavg()[0]:.1f}")
+    out = {"pairs": pairs, "threads": {}}
+    for threads in [int(t) for t in args.profile_threads.split(",")]:
+        spec = {"kind": "profile", "threads": threads, "pairs": pairs, "resize_max": args.resize_max,
+                "flops": threads == 1 or args.profile_threads.startswith(str(threads))}
+        r = _spawn(spec, args.timeout)
+        if "error" in r:
+            print(f"{threads} threads: ERROR {r['error']}")
+            continue
+        fig = print_profile(r, n_images, n_pairs)
+        fig["matmul_peak_gflops"] = r["matmul_peak_gflops"]
+        if "flops" in r:
+            out["flops"] = r["flops"]
+        fl = out.get("flops")
+        if fl:
+            gf = fl["total"] / 1e9
+            fig["gflops_per_s_per_pair_path"] = gf / fig["per_pair_s"]
+            parts = ", ".join(f"{k.split('.')[-1]} {v / 1e9:.1f}"
+                              for k, v in sorted(fl["per_module"].items(), key=lambda kv: -kv[1]))
+            print(f"FLOPs per pair at 640x480 (matmul/conv/attention, FlopCounterMode): {gf:.1f} GFLOP "
+                  f"({parts}); "
+                  f"achieved {fig['gflops_per_s_per_pair_path']:.1f} GFLOP/s; fp32 matmul peak measured "
+                  f"{r['matmul_peak_gflops']:.0f} GFLOP/s on {threads} thread(s): "
+                  f"{fig['gflops_per_s_per_pair_path'] / r['matmul_peak_gflops']:.1%} of peak")
+        out["threads"][threads] = fig
+        sys.stdout.flush()
+    for db in args.verify_database or []:
+        v = time_verification(Path(db))
+        print(f"\n# verification of {db}: {v['seconds']:.2f} s for {v['pairs']} pairs; {v['matches_per_pair_mean']:.0f} "
+              f"matches/pair (max {v['matches_per_pair_max']}), {v['keypoints_per_image_mean']:.0f} keypoints/image; "
+              f"{v['verified_pairs']} verified, mean {v['inliers_mean']:.0f} inliers "
+              f"(inlier ratio {v['inlier_ratio_mean']:.2f})")
+        out.setdefault("verification", {})[str(db)] = v
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
 def _spawn(spec: dict, timeout: float) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--_worker", json.dumps(spec)]
     try:
@@ -257,11 +519,21 @@ def main(argv=None) -> int:
     ap.add_argument("--no-epistage", dest="epistage", action="store_false")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per measurement")
     ap.add_argument("--json", type=Path, help="also write all results to this JSON file")
+    ap.add_argument("--profile", action="store_true",
+                    help="instead: profile the shipped weights on demo pairs (stages, per-pair vs cached path, "
+                         "FLOPs, matmul peak) on --profile_threads, and time --verify_database")
+    ap.add_argument("--profile_pairs", type=int, default=8, help="--profile: demo pairs")
+    ap.add_argument("--profile_threads", default="1,2", help="--profile: thread counts")
+    ap.add_argument("--resize_max", type=int, default=640, help="--profile: longest image side")
+    ap.add_argument("--verify_database", action="append", type=Path,
+                    help="--profile: also time COLMAP's verification of this database's matches (scratch copy)")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._worker:
         print(json.dumps(worker(json.loads(args._worker))))
         return 0
+    if args.profile:
+        return profile_main(args)
     import torch
 
     dev = args.device

@@ -62,7 +62,8 @@ def main(argv=None) -> int:
 
     from eval_pairs import SEMMatcher, _grey, rendered_pairs
     from sem_sfm.config import replace
-    from sem_sfm.match import MatchConfig, resize_gray
+    from sem_sfm.images import resize_gray
+    from sem_sfm.match import MatchConfig
 
     torch.set_num_threads(args.threads)
     size = tuple(args.size)

@@ -68,7 +68,8 @@ class SEMMatcher:
         self.match, self.device, self.torch = match, device, torch
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray, short_side: int | None = None):
-        from sem_sfm.match import filter_matches, forward_best_rotation, resize_gray, resized_size, to_original
+        from sem_sfm.images import resize_gray, resized_size
+        from sem_sfm.match import filter_matches, forward_best_rotation, to_original
 
         torch, mc = self.torch, self.match
         ims, sizes = [], []

@@ -14,6 +14,7 @@ import logging
 import sys
 
 from . import __version__
+from .cli_args import resolve_path_arguments
 from .config import ConfigError
 from .errors import SemSfmError
 
@@ -50,9 +51,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_args(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> argparse.Namespace:
+    """``argv`` parsed as :func:`main` does (paths of :func:`add_path_arguments` resolved)."""
+    parser = parser or build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if getattr(args, "_path_args", None):  # positional or --flag paths (add_path_arguments)
+        if any(e.startswith("-") for e in extra):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        resolve_path_arguments(args, extra)
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(argv, parser)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="[%(asctime)s %(name)s] %(message)s",

@@ -4,9 +4,12 @@ Every read and write of a COLMAP database in sem-sfm goes through this module (p
 ``Database`` API, pycolmap 4.2).
 
 * :func:`create_database` registers the images (ids 1..n in sorted name order), their cameras,
-  and the rigs/frames COLMAP 4 needs for mapping, using pycolmap's own image reader
-  (``pycolmap.import_images``): EXIF focal-length prior where present, else
-  ``default_focal_length_factor * max(width, height)``, as COLMAP does. No features.
+  and the rigs/frames COLMAP 4 needs for mapping (one rig per camera, one frame per image),
+  using pycolmap's own image reader (``pycolmap.import_images``): EXIF focal-length prior where
+  present, else ``default_focal_length_factor * max(width, height)``, as COLMAP does. No features.
+  Cameras (:func:`plan_cameras`): ``AUTO`` (default) groups images as COLMAP's reader does, by
+  size and EXIF make, model and focal length; a folder without any EXIF camera whose images all
+  have one size gets one shared camera (rendered scenes, video frames, calibrated data sets).
 * :func:`import_features` writes keypoints from ``features.h5`` (pixel-centre origin, shifted
   by +0.5 to COLMAP's pixel-corner origin) and the raw matches of ``matches.h5`` for every pair
   of a pairs file (or every pair in ``matches.h5``), in one transaction.
@@ -27,17 +30,20 @@ import numpy as np
 
 from .config import Presets, from_dict, to_dict, write_config_json
 from .errors import SemSfmError
-from .images import list_images, read_image
+from .images import ImageScan, read_image, scan_for, usable_names
 
 logger = logging.getLogger(__name__)
 
-CAMERA_MODES = ("SINGLE", "PER_FOLDER", "PER_IMAGE")
+CAMERA_MODES = ("AUTO", "SINGLE", "PER_FOLDER", "PER_IMAGE")
 KEYPOINT_SHIFT = 0.5  # pixel-centre origin (sem-sfm, hloc) -> pixel-corner origin (COLMAP)
 
 
 @dataclass(frozen=True)
 class DatabaseConfig:
-    camera_mode: str = "SINGLE"  # SINGLE: one camera for all | PER_FOLDER: one per sub-folder | PER_IMAGE
+    # AUTO: a camera per image size x EXIF make/model/focal length, as COLMAP's reader (images
+    # without a complete EXIF camera get one each, unless none has one and all share one size:
+    # then one shared camera) | SINGLE: one camera for all | PER_FOLDER: one per sub-folder | PER_IMAGE
+    camera_mode: str = "AUTO"
     camera_model: str = "SIMPLE_RADIAL"  # any COLMAP camera model name (PINHOLE, OPENCV, ...)
     camera_params: str | None = None  # "f,cx,cy[,k...]" in the model's parameter order; None = EXIF / default
     default_focal_length_factor: float = 1.2  # focal = factor * max(w, h) for images without EXIF focal length
@@ -47,6 +53,7 @@ PRESETS = Presets(
     DatabaseConfig,
     {
         "default": {},
+        "single": {"camera_mode": "SINGLE"},
         "per_folder": {"camera_mode": "PER_FOLDER"},
         "per_image": {"camera_mode": "PER_IMAGE"},
     },
@@ -114,6 +121,81 @@ def check_config(conf: DatabaseConfig) -> None:
             )
 
 
+def _sizes_of(image_path: Path, names: Sequence[str], scan: ImageScan | None) -> dict[str, tuple[int, int]]:
+    from .images import image_size
+
+    sizes = dict(scan.sizes) if scan is not None else {}
+    return {n: tuple(sizes[n]) if n in sizes else image_size(image_path / n) for n in names}
+
+
+def plan_cameras(image_path: str | os.PathLike, names: Sequence[str], camera_mode: str,
+                 scan: ImageScan | None = None) -> str:
+    """The camera mode to give COLMAP's image reader for ``camera_mode`` on these images.
+
+    ``AUTO`` is COLMAP's own AUTO (a camera per image size x EXIF make/model/focal length, a
+    camera of its own for an image without all three), except for a folder where no image has a
+    complete EXIF camera and all have one size: those share one camera (``SINGLE``): a rendered
+    scene, video frames or a calibrated data set, where COLMAP would make one camera per image.
+    Other modes are passed on as they are. ``scan``: a :func:`sem_sfm.images.scan_images` of
+    ``image_path`` (read when not given).
+    """
+    if camera_mode != "AUTO":
+        return camera_mode
+    from .images import scan_images
+
+    image_path = Path(image_path)
+    scan = scan if scan is not None else scan_images(image_path)
+    if any(scan.exif.get(n) is not None and scan.exif[n].key is not None for n in names):
+        return "AUTO"
+    return "SINGLE" if len(set(_sizes_of(image_path, names, scan).values())) <= 1 else "AUTO"
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def describe_cameras(camera_mode: str, colmap_mode: str, names: Sequence[str], camera_of: dict[str, int],
+                     sizes: dict[str, tuple[int, int]], scan: ImageScan | None) -> str:
+    """``"3 cameras (AUTO: 2 sizes x 2 EXIF cameras; ...)"``: how many cameras, and why."""
+    n = len(set(camera_of.values()))
+    head = _plural(n, "camera")
+    if camera_mode == "AUTO":
+        if colmap_mode == "SINGLE":
+            return f"{head} (AUTO: one size, no EXIF camera: shared)"
+        exif = scan.exif if scan is not None else {}
+        keyed = [m for m in names if exif.get(m) is not None and exif[m].key is not None]
+        bare = len(names) - len(keyed)
+        parts = []
+        if keyed:
+            parts.append(f"{_plural(len({sizes[m] for m in keyed}), 'size')} x "
+                         f"{_plural(len({exif[m].key for m in keyed}), 'EXIF camera')}")
+        if bare:
+            what = "image" if bare == 1 else "images"
+            if keyed:
+                parts.append(f"{bare} {what} without EXIF camera: one each")
+            else:
+                parts.append(f"no EXIF camera, {_plural(len(set(sizes.values())), 'size')}: one per image")
+        expected = len({(exif[m].key, sizes[m]) for m in keyed}) + bare
+        if expected != n:  # COLMAP's reader saw EXIF that sem-sfm's (JPEG only) does not, e.g. in a TIFF
+            parts.append(f"COLMAP's reader grouped by EXIF of non-JPEG files: {expected} expected")
+        return f"{head} (AUTO: {'; '.join(parts)})"
+    if camera_mode == "PER_FOLDER":
+        folders = {m.rsplit("/", 1)[0] if "/" in m else "." for m in names}
+        return f"{head} (PER_FOLDER: {_plural(len(folders), 'folder')})"
+    return f"{head} ({camera_mode})"
+
+
+def camera_summary(database_path: str | os.PathLike) -> str | None:
+    """The camera line :func:`create_database` recorded for ``database_path`` (``None`` if none)."""
+    import json
+
+    try:
+        rec = json.loads(config_path_for(database_path).read_text())
+    except (OSError, ValueError):
+        return None
+    return (rec.get("cameras") or {}).get("summary")
+
+
 def config_path_for(database_path: str | os.PathLike) -> Path:
     """Where :func:`create_database` records its configuration: ``<database>.config.json``."""
     p = Path(database_path)
@@ -133,12 +215,16 @@ def create_database(
     conf: DatabaseConfig | None = None,
     image_list: Sequence[str] | None = None,
     overwrite: bool = False,
+    scan: ImageScan | None = None,
 ) -> Path:
     """Create a COLMAP database holding the images of ``image_path`` and their cameras.
 
-    ``image_list``: image names to include (default: all of :func:`list_images`). Image ids are
-    1..n in sorted name order. The database is built in a temporary file and moved into place
-    only when complete, so an existing database is never damaged; it is replaced only with
+    ``image_list``: image names to include (default: all usable images of the scan). ``scan``: a
+    :func:`sem_sfm.images.scan_images` of ``image_path`` already made (names, sizes, EXIF),
+    read again when not given. Cameras follow ``conf.camera_mode`` (:func:`plan_cameras`); how
+    many were made and why is logged and recorded in ``<database>.config.json`` (``cameras``,
+    :func:`camera_summary`). Image ids are 1..n in sorted name order. The database is built in a
+    temporary file and moved into place only when complete, so an existing database is never damaged; it is replaced only with
     ``overwrite=True``. Raises :class:`SemSfmError` for a missing/empty folder, a file that is
     not a decodable image, images of different sizes in one SINGLE/PER_FOLDER camera, or an
     existing output. Returns ``database_path``.
@@ -147,7 +233,8 @@ def create_database(
     conf = conf or DatabaseConfig()
     check_config(conf)
     image_path, database_path = Path(image_path), Path(database_path)
-    names = list_images(image_path)
+    scan = scan_for(image_path, scan)  # one walk of the folder when run on its own
+    names = list(usable_names(scan, image_path))  # raises for a folder without a usable image
     if image_list is not None:
         missing = sorted(set(image_list) - set(names))
         if missing:
@@ -167,18 +254,23 @@ def create_database(
         camera_params=conf.camera_params or "",
         default_focal_length_factor=conf.default_focal_length_factor,
     )
+    colmap_mode = plan_cameras(image_path, names, conf.camera_mode, scan)
     try:
         pycolmap.Database.open(str(tmp)).close()
         logger.info("database: reading %d images of %s", len(names), image_path)
         with _quiet_colmap():
             pycolmap.import_images(
-                str(tmp), str(image_path), camera_mode=pycolmap.CameraMode(conf.camera_mode),
+                str(tmp), str(image_path), camera_mode=pycolmap.CameraMode.__members__[colmap_mode],
                 image_names=names, options=options,
             )
         with open_database(tmp) as db:
             images = {im.name: im for im in db.read_all_images()}
             cameras = {c.camera_id: c for c in db.read_all_cameras()}
+            num_rigs, num_frames = db.num_rigs(), db.num_frames()
         _check_imported(image_path, names, images, conf)
+        if num_frames != len(names) or num_rigs != len(cameras):  # pragma: no cover - COLMAP's reader makes them
+            raise SemSfmError(f"internal error: {database_path} has {num_rigs} rigs and {num_frames} frames for "
+                              f"{len(cameras)} cameras and {len(names)} images")
         ids = [images[n].image_id for n in names]
         if ids != list(range(1, len(names) + 1)):  # pragma: no cover - pycolmap sorts by name
             raise SemSfmError(f"internal error: image ids of {database_path} are not in name order")
@@ -191,13 +283,25 @@ def create_database(
             tmp.unlink()
         _remove_sqlite_side_files(tmp)
     priors = sum(bool(c.has_prior_focal_length) for c in cameras.values())
+    camera_of = {n: int(images[n].camera_id) for n in names}
+    sizes = _sizes_of(image_path, names, scan)
+    summary = describe_cameras(conf.camera_mode, colmap_mode, names, camera_of, sizes, scan)
+    groups = []
+    for cid in sorted(cameras):
+        members = [n for n in names if camera_of[n] == cid]
+        cam, exif = cameras[cid], scan.exif.get(members[0]) if members else None
+        groups.append({"camera_id": int(cid), "width": int(cam.width), "height": int(cam.height),
+                       "exif": exif.as_dict() if exif is not None else None,
+                       "prior_focal_length": bool(cam.has_prior_focal_length),
+                       "focal_length_px": float(cam.params[0]), "num_images": len(members), "images": members})
     write_config_json(
         config_path_for(database_path), conf, image_path=str(image_path), num_images=len(names),
         num_cameras=len(cameras), num_cameras_with_exif_focal=priors,
+        cameras={"mode": conf.camera_mode, "colmap_mode": colmap_mode, "summary": summary, "groups": groups},
     )
     logger.info(
-        "database: %s with %d images, %d %s camera(s) (%d with EXIF focal length)",
-        database_path, len(names), len(cameras), conf.camera_model, priors,
+        "database: %s with %d images, %s, model %s (%d with EXIF focal length)",
+        database_path, len(names), summary, conf.camera_model, priors,
     )
     return database_path
 
@@ -222,7 +326,8 @@ def _check_imported(image_path: Path, names: list[str], images: dict, conf: Data
                 raise SemSfmError(
                     f"images {image_path / a} ({per[a][0]}x{per[a][1]}) and {image_path / b} "
                     f"({per[b][0]}x{per[b][1]}) differ in size but share one camera "
-                    f"(camera_mode {conf.camera_mode}); use --camera_mode PER_IMAGE"
+                    f"(camera_mode {conf.camera_mode}); use --camera_mode AUTO (the default: a camera "
+                    f"per size and EXIF camera) or PER_IMAGE"
                 )
     raise SemSfmError(f"COLMAP could not read image(s) {', '.join(str(image_path / n) for n in missing[:5])}")
 
@@ -439,7 +544,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--image_path", required=True, help="image folder")
     p.add_argument("--database_path", required=True, help="database file to create")
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
-    p.add_argument("--camera_mode", default=None, choices=CAMERA_MODES, help="cameras shared by (default SINGLE)")
+    p.add_argument("--camera_mode", default=None, choices=CAMERA_MODES,
+                   help="cameras shared by: AUTO (default) = a camera per image size x EXIF make/model/focal "
+                   "length, as COLMAP (one shared camera when no image has EXIF and all have one size); "
+                   "SINGLE = one for all; PER_FOLDER; PER_IMAGE")
     p.add_argument("--camera_model", default=None, help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument(
         "--camera_params", default=None,

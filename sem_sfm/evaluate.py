@@ -392,6 +392,9 @@ def table_rows(metrics: Mapping[str, Any]) -> list[tuple[str, str]]:
         ("mean track length", _fmt(metrics.get("mean_track_length"), "f2")),
         ("mean reproj. error (px)", _fmt(metrics.get("mean_reprojection_error"), "f3")),
     ]
+    mixed = metrics.get("mixed_tracks")  # SEM+SIFT (sem_sfm.hybrid.model_track_sources)
+    if isinstance(mixed, Mapping) and "mixed" in mixed:
+        rows.append(("tracks mixing SEM and SIFT", f"{mixed['mixed']} ({100 * mixed.get('mixed_share', 0):.1f}%)"))
     auc = metrics.get("auc")
     if auc:
         for t, a in auc.items():

@@ -38,6 +38,8 @@ import numpy as np
 
 from .config import Presets, config_hash, from_dict, to_dict, write_config_json
 from .errors import NothingReconstructed, SemSfmError
+from .geometry import epipolar_distances, known_pose_geometry, undistorted_pixels
+from .images import ImageScan, scan_for
 
 logger = logging.getLogger(__name__)
 
@@ -530,10 +532,8 @@ def pair_consistency(rec, name0: str, name1: str, kp0: np.ndarray, kp1: np.ndarr
                      registered: dict[str, int] | None = None) -> float | None:
     """Share of matches ``kp0 (M, 2) <-> kp1 (M, 2)`` (COLMAP pixel coordinates of images ``name0`` and ``name1``)
     whose symmetric epipolar distance under the model ``rec``'s poses is below ``max_error`` pixels (points
-    undistorted with the model's cameras; :mod:`sem_sfm.triangulate`'s known-pose geometry). ``None`` when an image
+    undistorted with the model's cameras; :mod:`sem_sfm.geometry`'s known-pose geometry). ``None`` when an image
     is not registered in ``rec``. ``registered``: ``{name: image_id}`` of ``rec``'s registered images, if known."""
-    from .triangulate import epipolar_distances, known_pose_geometry, undistorted_pixels
-
     ids = registered if registered is not None else _registered_ids(rec)
     i0, i1 = ids.get(name0), ids.get(name1)
     if i0 is None or i1 is None or len(kp0) == 0:
@@ -756,21 +756,26 @@ def write_timings(output_path: Path, timings: dict[str, float]) -> Path:
 
 
 def run_mapping(database_path: str | Path, image_path: str | Path, output_path: str | Path,
-                conf: MapConfig | None = None, overwrite: bool = False) -> Path:
+                conf: MapConfig | None = None, overwrite: bool = False, scan: ImageScan | None = None) -> Path:
     """Reconstruct the verified database; returns ``output_path/sparse/0`` (the largest model).
 
     ``database_path`` must hold verified pairs (:func:`verify`); ``image_path`` is the image
     folder (used for point colours). All models are kept in ``output_path/models/<i>``.
     Raises :class:`NothingReconstructed` when no model is built, :class:`SemSfmError` for a
     missing input or a non-empty ``output_path`` that is not this stage's finished output with
-    the same settings (unless ``overwrite``).
+    the same settings (unless ``overwrite``). ``scan``: the :func:`sem_sfm.images.scan_images` of
+    ``image_path`` made earlier in the same run (``sem-sfm reconstruct``), checked to be of that folder.
+    Mapping never lists the folder (COLMAP reads the database's images from it for point colours);
+    without a scan it is only checked to exist.
     """
     conf = conf or MapConfig()
     _check_map_config(conf)
     database_path, image_path, output_path = Path(database_path), Path(image_path), Path(output_path)
     if not database_path.is_file():
         raise SemSfmError(f"database {database_path} does not exist")
-    if not image_path.is_dir():
+    if scan is not None:
+        scan_for(image_path, scan)  # a scan of this folder (so it exists)
+    elif not image_path.is_dir():
         raise SemSfmError(f"image folder {image_path} does not exist")
     from .safety import output_lock
 

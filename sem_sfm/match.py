@@ -44,7 +44,7 @@ import numpy as np
 
 from .config import Presets, atomic_write_text, to_dict
 from .errors import SemSfmError
-from .images import read_image
+from .images import ImageScan, decode_gray, resize_gray, resized_size, scan_for, upright_to_stored, usable_names
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +89,10 @@ class MatchConfig:
     # the chosen turn once at full size (five passes, four of them small: about half the time of four full-size
     # passes at 640 px); 0, or images already this small: compare at full size and keep the best pass
     rotation_search_size: int = 320
+    # SEM's per-image encodings (backbone and the other image-only layers) kept in memory so that an image matched
+    # against many others is encoded once; least recently used dropped beyond this many MiB (0 = no cache, every
+    # pair encodes both images). Changes no match (tests/test_feature_cache.py), so it is not part of the record
+    feature_cache_mb: int = 1024
 
 
 PRESETS = Presets(
@@ -137,12 +141,12 @@ def model_identity(conf: MatchConfig) -> dict:
 def stage_record(conf: MatchConfig) -> dict:
     """The configuration recorded in ``matches_raw.h5`` (what must agree for a cache to be reused).
 
-    ``device``, ``batch_size`` and ``num_threads`` do not change the matches and are left out, so
+    ``device``, ``batch_size``, ``num_threads`` and ``feature_cache_mb`` do not change the matches and are left out, so
     a run started on a GPU can be finished on the CPU; ``rotation_search_size`` only counts when
     ``rotation_search`` is on.
     """
     d = to_dict(conf)
-    for k in ("device", "batch_size", "num_threads"):
+    for k in ("device", "batch_size", "num_threads", "feature_cache_mb"):
         d.pop(k)
     d.pop("checkpoint")
     if not conf.rotation_search:
@@ -184,26 +188,6 @@ def resolve_device(name: str) -> str:
     return name
 
 
-def resized_size(width: int, height: int, resize_max: int, upsample: bool = False) -> tuple[int, int]:
-    """``(w, h)`` with the longest side ``resize_max`` (aspect kept, at least 1); smaller images keep their size
-    unless ``upsample``."""
-    if resize_max <= 0 or max(width, height) == resize_max or (max(width, height) < resize_max and not upsample):
-        return width, height
-    s = resize_max / max(width, height)
-    return max(1, int(round(width * s))), max(1, int(round(height * s)))
-
-
-def resize_gray(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``img`` resized to ``size = (w, h)``: area averaging when shrinking, bilinear when enlarging."""
-    import cv2
-
-    h, w = img.shape[:2]
-    if (w, h) == tuple(size):
-        return img
-    interp = cv2.INTER_AREA if size[0] * size[1] < w * h else cv2.INTER_LINEAR
-    return cv2.resize(img, tuple(size), interpolation=interp)
-
-
 def signal_mask(image: np.ndarray, points: np.ndarray, min_std: float, window: int = 8) -> np.ndarray:
     """Which points sit on image signal: ``(K,)`` bool, False where the ``window`` x ``window`` neighbourhood of
     the point has an intensity standard deviation below ``min_std`` grey levels.
@@ -236,46 +220,6 @@ def to_original(points: np.ndarray, size_resized: tuple[int, int], size_orig: tu
     out[:, 0] = (points[:, 0] + 0.5) * sx - 0.5
     out[:, 1] = (points[:, 1] + 0.5) * sy - 0.5
     return out
-
-
-_ORIENTATIONS = (  # the 8 EXIF orientations as numpy transforms of the stored (raw) pixel array
-    lambda a: a,
-    lambda a: a[:, ::-1],
-    lambda a: a[::-1, ::-1],
-    lambda a: a[::-1, :],
-    lambda a: a.T,
-    lambda a: np.rot90(a, -1),
-    lambda a: a.T[::-1, ::-1],
-    lambda a: np.rot90(a, 1),
-)
-
-
-def decode_gray(path: Path, apply_orientation: bool) -> np.ndarray:
-    """Gray uint8 pixels ``(H, W)`` of an image, with or without its EXIF orientation applied
-    (:func:`sem_sfm.images.read_image`; an undecodable file raises :class:`SemSfmError`)."""
-    return np.ascontiguousarray(read_image(path, grayscale=True, apply_orientation=apply_orientation))
-
-
-def upright_to_stored(stored: np.ndarray, upright: np.ndarray, what: str = "image") -> np.ndarray:
-    """Affine ``A (2,3)`` mapping pixel-centre coordinates of the EXIF-upright image (what SEM
-    sees) to those of the image as stored in the file, the frame COLMAP uses for cameras and
-    keypoints. The orientation is found by comparing the two decodes (no EXIF parsing needed).
-    """
-    ident = np.array([[1.0, 0, 0], [0, 1.0, 0]])
-    if stored.shape == upright.shape and np.array_equal(stored, upright):
-        return ident
-    h, w = upright.shape[:2]
-    rh, rw = stored.shape[:2]
-    ys, xs = np.mgrid[0:rh, 0:rw]
-    for f in _ORIENTATIONS[1:]:
-        cand = f(stored)
-        if cand.shape == upright.shape and np.array_equal(cand, upright):
-            gx, gy = f(xs), f(ys)  # stored coordinates of every upright pixel
-            p00 = np.array([gx[0, 0], gy[0, 0]], float)
-            p10 = np.array([gx[0, 1], gy[0, 1]], float) if w > 1 else p00 + [1, 0]
-            p01 = np.array([gx[1, 0], gy[1, 0]], float) if h > 1 else p00 + [0, 1]
-            return np.stack([p10 - p00, p01 - p00, p00], axis=1)
-    raise SemSfmError(f"match: cannot relate the EXIF-oriented {what} to its stored pixels")
 
 
 class _ImageCache:
@@ -316,6 +260,86 @@ class _ImageCache:
         if len(self.items) > self.capacity:
             self.items.popitem(last=False)
         return item
+
+
+class EncodingCache:
+    """SEM's per-image encodings (:meth:`sem_sfm.model.SEM.encode`), least recently used dropped first, bounded
+    by bytes: each image of a run goes through the backbone once, not once per pair.
+
+    The key of an entry is the image name plus what the encoding is a function of: a digest of the exact pixels
+    fed to SEM (so the resize, ``upsample``, the EXIF-upright decode, a rotation-search turn and the shrunk copies
+    of the rotation search are all part of it), their shape, dtype, the device and whether autocast is on. An
+    entry is never reused for anything but those pixels.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.items: OrderedDict[tuple, tuple[dict, int]] = OrderedDict()
+        self.nbytes = 0
+        self.lookups = self.computed = 0  # get() calls; put() calls (encodings computed)
+
+    @staticmethod
+    def key(name: str, image, device: str, amp: bool) -> tuple:
+        """The cache key of ``image`` (a ``(1, h, w)`` or ``(1, 1, h, w)`` tensor) of ``name``."""
+        a = image.detach().cpu().contiguous().numpy()
+        return (name, hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest(), tuple(a.shape), str(a.dtype),
+                str(device), bool(amp))
+
+    def get(self, key: tuple):
+        self.lookups += 1
+        item = self.items.get(key)
+        if item is None:
+            return None
+        self.items.move_to_end(key)
+        return item[0]
+
+    def put(self, key: tuple, enc: dict, nbytes: int) -> None:
+        self.computed += 1
+        if key in self.items or nbytes > self.max_bytes:
+            return
+        self.items[key] = (enc, nbytes)
+        self.nbytes += nbytes
+        while self.nbytes > self.max_bytes:
+            _, (_, nb) = self.items.popitem(last=False)
+            self.nbytes -= nb
+
+    def clear(self) -> None:
+        self.items.clear()
+        self.nbytes = 0
+
+
+def encode_cached(model, cache: EncodingCache | None, names: Sequence[str], images, device: str, amp: bool) -> dict:
+    """The stacked encodings ``(B, ...)`` of ``images (B, 1, h, w)`` named ``names``, through ``cache`` (None = none)."""
+    import torch
+
+    encs = []
+    with torch.inference_mode(), torch.autocast(device.split(":")[0], enabled=amp):
+        for name, img in zip(names, images):
+            key = None if cache is None else cache.key(name, img, device, amp)
+            enc = None if cache is None else cache.get(key)
+            if enc is None:
+                enc = model.encode(img[None].to(device))
+                if cache is not None:
+                    cache.put(key, enc, model.encoded_nbytes(enc))
+            encs.append(enc)
+        return model.stack_encoded(encs)
+
+
+def pair_orders(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """``pairs`` reordered so that each image's pairs come together (sorted by the first appearance of the
+    earlier-seen image of each pair, then of the other), which lets a bounded per-image cache hit. Pairs are
+    independent: the order changes no result."""
+    first: dict[str, int] = {}
+    for a, b in pairs:
+        first.setdefault(a, len(first))
+        first.setdefault(b, len(first))
+
+    def rank(i_p):
+        i, (a, b) = i_p
+        ra, rb = first[a], first[b]
+        return (min(ra, rb), max(ra, rb), i)
+
+    return [p for _, p in sorted(enumerate(pairs), key=rank)]
 
 
 #: the in-plane rotations tried by ``rotation_search`` (quarter turns of image 1)
@@ -407,6 +431,37 @@ def filter_matches(image0: np.ndarray, image1: np.ndarray, kp0: np.ndarray, kp1:
     return keep
 
 
+def mask_filter(masks, name0: str, name1: str, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:
+    """``(K,)`` bool: matches of a pair whose two endpoints (original-image pixels as stored, pixel-centre
+    origin) both lie on pixels their image's mask keeps (:class:`sem_sfm.images.MaskSet`; an image
+    without a mask keeps every point)."""
+    from .images import points_in_mask
+
+    return points_in_mask(masks.get(name0), kp0) & points_in_mask(masks.get(name1), kp1)
+
+
+def mask_raw_matches(raw_path: str | Path, output_path: str | Path, mask_path: str | Path, image_path: str | Path,
+                     scan: ImageScan | None = None) -> Path:
+    """A copy of the dense matches of ``raw_path`` (``matches_raw.h5`` layout, e.g. another matcher's) without
+    the matches that :func:`mask_filter` drops, in ``output_path`` (replaced); returns it."""
+    from . import h5io
+    from .images import MaskSet
+
+    raw_path, output_path = Path(raw_path), Path(output_path)
+    masks = MaskSet(mask_path, image_path, scan)
+    pairs = h5io.list_raw_pairs(raw_path)
+    masks.check({n for p in pairs for n in p})
+    attrs = h5io.read_attrs(raw_path)
+    if output_path.exists():
+        output_path.unlink()
+    with h5io.open_h5(output_path, "a") as f:
+        for a, b in pairs:
+            k0, k1, sc = h5io.read_raw_matches(raw_path, a, b)
+            on = mask_filter(masks, a, b, k0, k1)
+            h5io.write_raw_matches(f, a, b, k0[on], k1[on], sc[on], attrs)
+    return output_path
+
+
 def _apply(a: np.ndarray, pts: np.ndarray) -> np.ndarray:
     if np.array_equal(a, [[1, 0, 0], [0, 1, 0]]):
         return pts
@@ -454,26 +509,39 @@ def run_match(
     conf: MatchConfig | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    scan: ImageScan | None = None,
+    mask_path: str | Path | None = None,
 ) -> Path:
     """Match every pair of ``pairs_path`` with SEM into ``output_path`` (``matches_raw.h5``).
 
     Resumable and cached (see the module docstring). Returns ``output_path``. Also writes
     ``<output_path stem>.json`` beside it: the configuration, per-run timing (pairs/s) and SEM's
-    fallback counts.
+    fallback counts. ``scan``: the :func:`sem_sfm.images.scan_images` of ``image_path`` made earlier
+    in the same run (``sem-sfm reconstruct``); without it the folder is scanned here.
+
+    ``mask_path``: COLMAP-style masks (``MASK_PATH/<image name>.png``, zero = ignore, the image's
+    size; an image without one is not masked): a match with an endpoint on a masked-out pixel is
+    dropped. The masks' identity (names and content hashes) is part of the file's record, so
+    other masks recompute the pairs.
     """
     from . import h5io
-    from .images import list_images
     from .pairs import read_pairs
 
     conf = conf or MatchConfig()
     image_path, pairs_path, output_path = Path(image_path), Path(pairs_path), Path(output_path)
-    names = list_images(image_path)
+    scan = scan_for(image_path, scan)
+    names = usable_names(scan, image_path)
     pairs = read_pairs(pairs_path, names)
     if conf.batch_size < 1:
         raise SemSfmError(f"match: batch_size must be >= 1, got {conf.batch_size}")
     if conf.resize_max < 0:
         raise SemSfmError(f"match: resize_max must be >= 0, got {conf.resize_max}")
     record = stage_record(conf)
+    from .images import MaskSet, mask_identity
+
+    masks_ident = mask_identity(mask_path, {n for p in pairs for n in p})
+    if masks_ident is not None:  # no mask file at all: the same matches as without masks
+        record = {**record, "masks": masks_ident}
     _prepare_output(output_path, record, overwrite)
     output_path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -492,6 +560,12 @@ def run_match(
     if done:
         logger.info("match: resuming, %d of %d pairs already done", len(done), len(pairs))
 
+    masks = MaskSet(mask_path if masks_ident is not None else None, image_path, scan)
+    if masks.path is not None:  # a bad mask stops the run before any matching
+        n_masked = masks.check({n for p in todo for n in p})
+        logger.info("match: %d of the images have a mask in %s", n_masked, masks.path)
+    n_dropped_by_masks = 0
+
     import torch  # only now: a finished cache is checked without loading torch
     from tqdm import tqdm
 
@@ -506,7 +580,7 @@ def run_match(
         return cache.get(name)[2]
 
     groups: OrderedDict[tuple, list] = OrderedDict()
-    for p in todo:
+    for p in pair_orders(todo):  # each image's pairs together: the encoding cache hits
         groups.setdefault((size_of(p[0]), size_of(p[1])), []).append(p)
     batches = [g[i : i + conf.batch_size] for g in groups.values() for i in range(0, len(g), conf.batch_size)]
 
@@ -520,16 +594,97 @@ def run_match(
     from .safety import concat_outputs
 
     guard = OomFallback(model, device)
+    enc_cache = EncodingCache(conf.feature_cache_mb << 20) if conf.feature_cache_mb > 0 else None
+
+    def forward(names0, names1, a, c):
+        """SEM on ``a``/``c`` (B, 1, h, w) of images ``names0``/``names1``: each image encoded once per run
+        (``enc_cache``); out of memory: the guard's path (smaller batches, then the CPU)."""
+        if enc_cache is None:
+            return guard(a, c, use_amp)
+        from .safety import is_out_of_memory
+
+        try:
+            e0 = encode_cached(model, enc_cache, names0, a, guard.device, use_amp)
+            e1 = encode_cached(model, enc_cache, names1, c, guard.device, use_amp)
+            with torch.inference_mode(), torch.autocast(guard.device.split(":")[0], enabled=use_amp):
+                return model.match_encoded(e0, e1)
+        except Exception as e:  # noqa: BLE001 - filtered just below
+            if not is_out_of_memory(e):
+                raise
+        enc_cache.clear()
+        return guard(a, c, use_amp)
+
+    # CPU: pairs side by side, one per thread (each single-threaded inside): SEM is many small ops, and a pair
+    # per core beats splitting each pair's ops over the cores (sem_sfm.model.epipolar.for_blocks)
+    par = torch.get_num_threads() if (guard.device == "cpu" and enc_cache is not None and not conf.rotation_search) else 1
+    ahead: dict[int, dict] = {}
+
+    def images_of(batch):
+        return (torch.stack([cache.get(a)[0] for a, _ in batch]), torch.stack([cache.get(b)[0] for _, b in batch]))
+
+    def next_out(bi: int, batch, im0, im1) -> dict:
+        """The output of ``batches[bi]``; with ``par`` > 1 computed with the next ones, ``par`` at a time."""
+        if bi in ahead:
+            return ahead.pop(bi)
+        chunk = list(range(bi, min(len(batches), bi + 4 * par)))
+        if par <= 1 or len(chunk) < 2 or guard.device != "cpu":
+            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+        from .model.epipolar import for_blocks
+
+        ims = {i: images_of(batches[i]) for i in chunk}
+        missing, seen = [], set()  # the chunk's images not yet encoded: encoded side by side first
+        for i in chunk:
+            for names, im in (([a for a, _ in batches[i]], ims[i][0]), ([b for _, b in batches[i]], ims[i][1])):
+                for n, t in zip(names, im):
+                    key = enc_cache.key(n, t, guard.device, use_amp)
+                    if key not in enc_cache.items and key not in seen:
+                        seen.add(key)
+                        missing.append((key, t))
+        encs: list = [None] * len(missing)
+
+        def encode(_, j):
+            encs[j] = model.encode(missing[j][1][None])
+
+        from .safety import is_out_of_memory
+
+        try:
+            with torch.inference_mode():
+                for_blocks(list(range(len(missing))), lambda: None, encode, par)
+        except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
+            if not is_out_of_memory(e):
+                raise
+            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+        for (key, _), e in zip(missing, encs):
+            enc_cache.put(key, e, model.encoded_nbytes(e))
+        pair_in = {i: (encode_cached(model, enc_cache, [a for a, _ in batches[i]], ims[i][0], guard.device, use_amp),
+                       encode_cached(model, enc_cache, [b for _, b in batches[i]], ims[i][1], guard.device, use_amp))
+                   for i in chunk}
+        outs: dict[int, dict] = {}
+
+        def match(_, i):
+            outs[i] = model.match_encoded(*pair_in[i])
+
+        try:
+            with torch.inference_mode():
+                for_blocks(chunk, lambda: None, match, par)
+        except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
+            if not is_out_of_memory(e):
+                raise
+            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+        ahead.update(outs)
+        return ahead.pop(bi)
+
     bar = tqdm(total=len(pairs), initial=len(done), unit="pair", desc="match", disable=not progress,
                dynamic_ncols=True)
     try:
-        for batch in batches:
-            im0 = torch.stack([cache.get(a)[0] for a, _ in batch])  # (B, 1, h0, w0)
-            im1 = torch.stack([cache.get(b)[0] for _, b in batch])  # (B, 1, h1, w1)
+        for bi, batch in enumerate(batches):
+            im0, im1 = images_of(batch)  # (B, 1, h0, w0), (B, 1, h1, w1)
             if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
                 outs = []
                 for b in range(len(batch)):
-                    o, k = forward_best_rotation(lambda a, c: guard(a, c, use_amp), im0[b : b + 1], im1[b : b + 1],
+                    names = ([batch[b][0]], [batch[b][1]])
+                    o, k = forward_best_rotation(lambda a, c, names=names: forward(*names, a, c), im0[b : b + 1],
+                                                 im1[b : b + 1],
                                                  search_size=conf.rotation_search_size)
                     rot_counts[90 * k] = rot_counts.get(90 * k, 0) + 1
                     outs.append(o)
@@ -537,7 +692,8 @@ def run_match(
                 for b, o in enumerate(outs[1:], 1):
                     out = concat_outputs(out, o, b)
             else:
-                out = guard(im0, im1, use_amp)  # to the device; out of memory: smaller batches, then the CPU
+                # to the device; out of memory: smaller batches, then the CPU
+                out = next_out(bi, batch, im0, im1)
             for k, v in out.get("fallbacks", {}).items():
                 fallbacks[k] = fallbacks.get(k, 0) + int(v)
             kp0 = out["keypoints0"].float().cpu().numpy()
@@ -550,12 +706,17 @@ def run_match(
                     sel = np.flatnonzero(bidx == b)
                     sel = sel[filter_matches(im0[b, 0].numpy(), im1[b, 0].numpy(), kp0[sel], kp1[sel], conf_[sel],
                                              std[sel], conf)]
-                    if conf.max_matches > 0 and len(sel) > conf.max_matches:
-                        sel = sel[np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]]
                     _, o0, r0, a0 = cache.get(n0)
                     _, o1, r1, a1 = cache.get(n1)
                     k0 = _apply(a0, to_original(kp0[sel], r0, o0))
                     k1 = _apply(a1, to_original(kp1[sel], r1, o1))
+                    if masks.path is not None:  # before the cap: max_matches counts kept matches
+                        on = mask_filter(masks, n0, n1, k0, k1)
+                        n_dropped_by_masks += int((~on).sum())
+                        sel, k0, k1 = sel[on], k0[on], k1[on]
+                    if conf.max_matches > 0 and len(sel) > conf.max_matches:
+                        top = np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]
+                        sel, k0, k1 = sel[top], k0[top], k1[top]
                     h5io.write_raw_matches(f, n0, n1, k0, k1, conf_[sel].astype(np.float32), attrs)
                     n_matches += len(sel)
             bar.update(len(batch))
@@ -573,8 +734,12 @@ def run_match(
         "seconds_this_run": round(elapsed, 3),
         "pairs_per_second": round(len(todo) / elapsed, 4) if elapsed > 0 else None,
         "fallbacks_this_run": fallbacks,
+        "matches_dropped_by_masks_this_run": n_dropped_by_masks if masks.path is not None else None,
         "rotations_chosen_this_run": {str(k): v for k, v in sorted(rot_counts.items())} if conf.rotation_search else None,
         "out_of_memory_fallbacks": guard.events,  # batch splits / moves to the CPU (sem_sfm.safety)
+        # per-image encodings computed / reused from the in-memory cache (EncodingCache)
+        "encodings_computed_this_run": None if enc_cache is None else enc_cache.computed,
+        "encodings_reused_this_run": None if enc_cache is None else enc_cache.lookups - enc_cache.computed,
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
@@ -593,7 +758,8 @@ def add_cli(subparsers) -> None:
     )
     p.add_argument("--image_path", required=True, type=Path, help="image folder")
     p.add_argument("--pairs_path", type=Path, help="pairs file (name0 name1 per line); optional with --database_path")
-    p.add_argument("--output_path", required=True, type=Path, help="matches_raw.h5 to write")
+    p.add_argument("--output_path", type=Path, help="matches_raw.h5 to write (required); with --database_path: "
+                   "SEM's work folder, by default DATABASE_PATH.sem-sfm beside the database")
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--resize_max", type=int, help="longest image side fed to SEM (0 = original)")
@@ -602,11 +768,13 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
     p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")
     add_match_filter_args(p)
+    p.add_argument("--mask_path", type=Path, default=None,
+                   help="masks, as COLMAP: MASK_PATH/<image name>.png of the image's size, zero = ignore; matches "
+                   "with an endpoint on an ignored pixel are dropped (an image without a mask file is not masked)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    from .workflow import add_match_database_args  # --database_path: SEM into an existing COLMAP database
-
-    add_match_database_args(p)
-    p.set_defaults(func=_cli)
+    # --database_path (SEM into an existing COLMAP database) and its flags are added to this parser by
+    # sem_sfm.workflow.add_cli, which sits above this module (sem_sfm.cli registers it after this one)
+    p.set_defaults(func=_cli, _match_parser=p)
 
 
 #: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
@@ -633,17 +801,24 @@ def _overrides(args, keys: Sequence[str]) -> dict:
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 
 
-def _cli(args) -> int:
-    conf = PRESETS.get_conf(
+def conf_from_args(args) -> MatchConfig:
+    """The :class:`MatchConfig` of ``sem-sfm match``'s flags (also used by :mod:`sem_sfm.workflow`'s
+    ``--database_path`` mode)."""
+    return PRESETS.get_conf(
         args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads",
                                        *MATCH_FILTER_ARGS))
     )
-    if getattr(args, "database_path", None) is not None:  # see sem_sfm.workflow
-        from .workflow import cli_match_into_database
 
-        return cli_match_into_database(args, conf)
+
+def _cli(args) -> int:
+    """``sem-sfm match`` into ``matches_raw.h5`` (``--database_path`` is dispatched by :mod:`sem_sfm.workflow`)."""
+    if args.output_path is None:  # optional only with --database_path (sem_sfm.workflow)
+        args._match_parser.error("the following arguments are required: --output_path "
+                                 "(unless --database_path matches into a COLMAP database)")
+    conf = conf_from_args(args)
     if args.pairs_path is None:
         raise SemSfmError("match: --pairs_path is required (unless --database_path matches into a database)")
-    out = run_match(args.image_path, args.pairs_path, args.output_path, conf, overwrite=args.overwrite)
+    out = run_match(args.image_path, args.pairs_path, args.output_path, conf, overwrite=args.overwrite,
+                    mask_path=getattr(args, "mask_path", None))
     print(f"wrote {out}")
     return 0

@@ -146,9 +146,8 @@ def match_pair(image0_path, image1_path, output_path, checkpoint: str = "", pres
     import cv2
     import torch
 
-    from .images import read_image
-    from .match import (MatchConfig, filter_matches, load_model, model_identity, resized_size, resolve_device,
-                        to_original)
+    from .images import read_image, resized_size
+    from .match import MatchConfig, filter_matches, load_model, model_identity, resolve_device, to_original
 
     output_path = Path(output_path)
     if output_path.suffix.lower() != ".png":

@@ -228,8 +228,12 @@ def main(
     pairs_path: str | Path | None = None,
     overwrite: bool = False,
     image_list: Sequence[str] | None = None,
+    mask_path: str | Path | None = None,
 ) -> Path:
     """Write the pairs of the images in ``image_path`` to ``output_path``; returns the path.
+
+    ``mask_path``: COLMAP-style masks (``MASK_PATH/<image name>.png``, zero = ignore), given to a
+    mode that takes them (``retrieval``: masked pixels are not pooled); other modes ignore them.
 
     ``image_list`` restricts the images (default: all of :func:`list_images`). If the output
     exists and was made by the same config from the same images and input pairs file, it is
@@ -260,13 +264,25 @@ def main(
         "pairs_path": str(pairs_path) if pairs_path else None,
         "pairs_sha1": source,
     }
+    fn = _MODES[conf.mode]
+    extra = {}
+    if mask_path is not None:
+        import inspect
+
+        if "mask_path" in inspect.signature(fn).parameters:
+            from .images import mask_identity
+
+            extra = {"mask_path": mask_path}
+            record["masks"] = mask_identity(mask_path, names)
+        else:
+            logger.info("pairs: masks do not change %s pairs (--mask_path ignored)", conf.mode)
     cpath = config_path_for(output_path)
     if output_path.exists():
         if not overwrite:
             try:
                 old = json.loads(cpath.read_text())
                 same = old.get("config") == to_dict(conf) and all(
-                    old.get(k) == record[k] for k in ("images_sha1", "pairs_sha1")
+                    old.get(k) == record.get(k) for k in ("images_sha1", "pairs_sha1", "masks")
                 )
             except (OSError, ValueError):
                 same = False
@@ -277,7 +293,7 @@ def main(
                 f"output {output_path} exists and was not made with this configuration; "
                 "pass --overwrite to replace it"
             )
-    pairs = unique_pairs(_MODES[conf.mode](names, conf, image_path, pairs_path))
+    pairs = unique_pairs(fn(names, conf, image_path, pairs_path, **extra))
     write_pairs(output_path, pairs)
     write_config_json(cpath, conf, num_pairs=len(pairs), **record)
     logger.info("pairs: wrote %d %s pairs of %d images to %s", len(pairs), conf.mode, len(names), output_path)
@@ -293,7 +309,8 @@ def _cli(args: argparse.Namespace) -> int:
     if args.pairs_path is not None and "mode" not in overrides:
         overrides["mode"] = "file"
     conf = from_dict(PairsConfig, {**to_dict(base), **overrides})
-    main(conf, args.image_path, output_path, pairs_path=args.pairs_path, overwrite=args.overwrite)
+    main(conf, args.image_path, output_path, pairs_path=args.pairs_path, overwrite=args.overwrite,
+         mask_path=getattr(args, "mask_path", None))
     return 0
 
 
@@ -312,5 +329,8 @@ def add_cli(subparsers) -> None:
         "--loop_closure_every", type=int, default=None, help="sequential: pair every N-th image with each other (0 = off)"
     )
     p.add_argument("--pairs_path", default=None, help="input pairs file (mode 'file')")
+    p.add_argument("--mask_path", default=None,
+                   help="mode retrieval: masks as COLMAP (MASK_PATH/<image name>.png, zero = ignore); masked "
+                   "pixels are left out of the global descriptors")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
     p.set_defaults(func=_cli)

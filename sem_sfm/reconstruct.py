@@ -34,6 +34,8 @@ from typing import Any, Callable
 from .config import Presets, atomic_write_text, config_hash, to_dict
 from .database import DatabaseConfig
 from .errors import NothingReconstructed, SemSfmError
+from .hybrid import FEATURE_MODES, HybridConfig
+from .images import ImageScan
 from .mapping import MapConfig, VerifyConfig
 from .match import MatchConfig
 from .sift import SiftConfig
@@ -46,8 +48,8 @@ SUMMARY = "reconstruct.json"
 # What this command writes in OUTPUT_PATH (and removes with --overwrite); nothing else is touched.
 OWNED = (
     "pairs.txt", "pairs.txt.config.json", "global_descriptors.h5", "matches_raw.h5", "matches_raw.json",
-    "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db.import.json", "database.db-journal",
-    "database.db-wal", "database.db-shm", "sem", "sift", "comparison.txt", SUMMARY,
+    "matches_raw_masked.h5", "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db.import.json", "database.db-journal",
+    "database.db-wal", "database.db-shm", "sem", "sift", "hybrid", "comparison.txt", SUMMARY,
 )
 
 
@@ -84,6 +86,12 @@ class ReconstructConfig:
     # the SIFT baseline (--with-sift): COLMAP's defaults, seeded like SEM's stages
     sift: SiftConfig = field(default_factory=lambda: SiftConfig(verify=VerifyConfig(random_seed=0),
                                                                 map=MapConfig(random_seed=0)))
+    # sem (SEM's matches) | sem+sift (also COLMAP's SIFT features, sem_sfm.hybrid: the model in hybrid/model;
+    # SEM's own model is still made, for the comparison)
+    features: str = "sem"
+    # sem+sift: how SEM's matches are snapped to the SIFT baseline's keypoints (the rest merged with `tracks`;
+    # verified with `verify` and mapped with `map`, as SEM's)
+    hybrid: HybridConfig = field(default_factory=HybridConfig)
 
 
 PRESETS = Presets(
@@ -154,7 +162,7 @@ def _mtime(p: Path) -> int | None:
         return None
 
 
-def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: ReconstructConfig):
+def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: ReconstructConfig, mask_path=None):
     from . import pairs as P
 
     pc = conf.pairs
@@ -173,7 +181,8 @@ def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: 
         rconf = RetrievalConfig(num_neighbours=pc.num_neighbours, device=conf.match.device,
                                 checkpoint=conf.match.checkpoint, preset=conf.match.preset,
                                 num_threads=conf.match.num_threads)
-        pairs = pairs_retrieval(image_path, names, rconf, cache_path=output_path / "global_descriptors.h5")
+        pairs = pairs_retrieval(image_path, names, rconf, cache_path=output_path / "global_descriptors.h5",
+                                mask_path=mask_path)
     else:
         if not pc.pairs_path:
             raise SemSfmError("reconstruct: pairs mode 'file' needs --pairs_path")
@@ -225,13 +234,24 @@ def reconstruct(
     with_sift: bool = False,
     overwrite: bool = False,
     raw_matches_path: str | Path | None = None,
+    scan: ImageScan | None = None,
+    mask_path: str | Path | None = None,
 ) -> dict:
     """Run pairs -> match -> tracks -> database -> verify -> map -> evaluate (-> SIFT) into ``output_path``.
+
+    The image folder is scanned once (:func:`sem_sfm.images.scan_images`: names, sizes, EXIF,
+    readability, skipped files with reasons) and that scan is handed to every stage, which then
+    neither lists nor checks the folder again; ``scan``: one the caller already made of ``image_path``.
 
     ``raw_matches_path``: dense matches already computed, in ``matches_raw.h5`` layout (an
     earlier ``sem-sfm match``, or any other dense matcher written with
     :func:`sem_sfm.h5io.write_raw_matches`); SEM is then not run and the pairs of that file that
     are in the pairs list are merged.
+
+    ``mask_path``: COLMAP-style masks (``MASK_PATH/<image name>.png``, zero = ignore, the image's
+    size; an image without one is not masked): matches with an endpoint on an ignored pixel are
+    dropped before the tracks (also from ``raw_matches_path``), retrieval pairs do not pool
+    ignored pixels, and the SIFT baseline gets the same masks. Changed masks recompute those stages.
 
     Returns the summary dict also written to ``output_path/reconstruct.json``: ``stages``
     (key, seconds), ``metrics`` (``{"SEM": evaluate_model dict, "SIFT": ...}``), ``model_path``
@@ -239,33 +259,41 @@ def reconstruct(
     Raises :class:`NothingReconstructed` if SEM's matches give no model (after the earlier stages
     are saved, so a re-run with other settings reuses them).
     """
-    from .images import list_images, scan_images
+    from .images import scan_for, skipped_note, usable_names
     from .safety import output_lock
 
     conf = conf or ReconstructConfig()
+    if conf.features not in FEATURE_MODES:
+        raise SemSfmError(f"reconstruct: unknown features {conf.features!r} ({' | '.join(FEATURE_MODES)})")
     image_path, output_path = Path(image_path), Path(output_path)
-    names = list_images(image_path)
+    scan = scan_for(image_path, scan)  # the run's only scan of the folder
+    names = usable_names(scan, image_path)
     if len(names) < 2:
-        from .images import skipped_note
-
         raise SemSfmError(f"reconstruct: {image_path} holds {len(names)} usable image; at least 2 are needed"
-                          + skipped_note(image_path))
+                          + skipped_note(scan))
     if reference_path is not None and not Path(reference_path).exists():
         raise SemSfmError(f"reference model {reference_path} does not exist")
+    from .images import check_mask_path
+
+    mask_path = check_mask_path(mask_path)
     with output_lock(output_path, "sem-sfm reconstruct"):  # one run per output folder (sem_sfm.safety)
         _check_output(output_path, overwrite)
-        return _reconstruct(image_path, output_path, names, scan_images(image_path).summary(), conf,
-                            reference_path, with_sift, raw_matches_path)
+        return _reconstruct(image_path, output_path, names, scan, conf, reference_path, with_sift, raw_matches_path,
+                            mask_path)
 
 
-def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_scan: dict,
-                 conf: ReconstructConfig, reference_path, with_sift: bool, raw_matches_path=None) -> dict:
+def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: ImageScan,
+                 conf: ReconstructConfig, reference_path, with_sift: bool, raw_matches_path=None,
+                 mask_path=None) -> dict:
     from . import database as D
     from . import mapping as M
     from .evaluate import evaluate_model
+    from .images import mask_identity
     from .match import run_match, stage_record
     from .tracks import read_track_summary, run_tracks
 
+    masks_ident = mask_identity(mask_path, names)  # None: no mask file (the same as no masks)
+    masks_key = {"masks": masks_ident} if masks_ident is not None else {}
     output_path.mkdir(parents=True, exist_ok=True)
     st = _Stages(output_path, conf)
     t_all = time.perf_counter()
@@ -277,10 +305,11 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         resolved = "exhaustive" if len(names) <= conf.pairs.exhaustive_max_images else "retrieval"
     pairs_key = config_hash({"pairs": to_dict(conf.pairs), "images": names, "resolved": resolved,
                              # retrieval pairs depend on the weights; other modes do not
-                             "match_model": stage_record(conf.match)["model"] if resolved == "retrieval" else None})
+                             "match_model": stage_record(conf.match)["model"] if resolved == "retrieval" else None,
+                             **(masks_key if resolved == "retrieval" else {})})
 
     def do_pairs(reuse):
-        mode, pairs = _compute_pairs(image_path, output_path, names, conf)
+        mode, pairs = _compute_pairs(image_path, output_path, names, conf, mask_path)
         changed = _write_if_changed(pairs_path, pairs)
         return mode, len(pairs), changed
 
@@ -291,11 +320,11 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     if raw_matches_path is None:
 
         def do_match(reuse):
-            run_match(image_path, pairs_path, raw_path, conf.match)
+            run_match(image_path, pairs_path, raw_path, conf.match, scan=scan, mask_path=mask_path)
             info_path = raw_path.with_suffix(".json")
             return json.loads(info_path.read_text()) if info_path.is_file() else {}
 
-        match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key})
+        match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key, **masks_key})
         st.run("match", match_key, do_match,
                lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
                          f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)", watch=(raw_path,))
@@ -307,9 +336,22 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         if not raw_path.is_file():
             raise SemSfmError(f"reconstruct: raw matches file {raw_path} does not exist")
         sig = _source_signature(raw_path, h5io.list_raw_pairs(raw_path))
-        match_key = config_hash({"external": sig, "pairs": pairs_key})
-        st.run("match", match_key, lambda reuse: len(sig["pairs"]),
-               lambda r: f"given: {raw_path} ({r} pairs), SEM not run")
+        match_key = config_hash({"external": sig, "pairs": pairs_key, **masks_key})
+        if masks_ident is None:
+            st.run("match", match_key, lambda reuse: len(sig["pairs"]),
+                   lambda r: f"given: {raw_path} ({r} pairs), SEM not run")
+        else:  # the given matches without those on masked pixels
+            from .match import mask_raw_matches
+
+            given, raw_path = raw_path, output_path / "matches_raw_masked.h5"
+
+            def do_mask(reuse):
+                if not (reuse and raw_path.is_file()):
+                    mask_raw_matches(given, raw_path, mask_path, image_path, scan)
+                return len(sig["pairs"])
+
+            st.run("match", match_key, do_mask,
+                   lambda r: f"given: {given} ({r} pairs, masked: {raw_path.name}), SEM not run", watch=(raw_path,))
     # ---- tracks -------------------------------------------------------------------------------
     tracks_dir = output_path / "tracks"
 
@@ -327,7 +369,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     def do_database(reuse):
         if reuse and db_path.is_file():
             return "reused"
-        D.create_database(image_path, db_path, conf.database, image_list=names, overwrite=True)
+        D.create_database(image_path, db_path, conf.database, image_list=names, overwrite=True, scan=scan)
         for side in (M.verify_record_path(db_path),):
             if side.exists():
                 side.unlink()
@@ -335,7 +377,8 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         return "imported"
 
     # (not the database file itself: opening it with pycolmap touches it)
-    st.run("database", db_key, do_database, lambda r: r, watch=(D.config_path_for(db_path),))
+    st.run("database", db_key, do_database, lambda r: f"{r}, {D.camera_summary(db_path) or 'cameras not recorded'}",
+           watch=(D.config_path_for(db_path),))
     # ---- verify + map (a failure here still lets SIFT run for the comparison) ----------------------
     verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
     sem_dir = output_path / "sem"
@@ -350,7 +393,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
 
     def do_map(reuse):
-        return _own_output(lambda ow: M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=ow))
+        return _own_output(lambda ow: M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=ow, scan=scan))
 
     try:
         if not (tinfo.get("tracks") or {}).get("tracks"):  # every pair failed: say so, not "no matches in the database"
@@ -367,16 +410,22 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
     if error is None:
         metrics["SEM"] = st.run("evaluate", map_key, lambda s: evaluate_model(sem_dir, reference_path),
                                 lambda m: _metric_line(m))
+    sift_dir = output_path / "sift"
+    sift_key = config_hash({"sift": to_dict(conf.sift), "pairs": pairs_key, "images": names, **masks_key})
+    # ---- SEM + SIFT (--features sem+sift): the SIFT baseline's features, SEM's matches snapped to them -----
+    hybrid_model = None
+    if conf.features == "sem+sift":
+        hybrid_model = _hybrid_stages(st, image_path, output_path, names, scan, conf, raw_path, pairs_path,
+                                      match_key, sift_dir, sift_key, mask_path, reference_path, metrics)
     # ---- SIFT on the same pairs ---------------------------------------------------------------------
     if with_sift:
         from .sift import run_sift
 
-        sift_dir = output_path / "sift"
-        sift_key = config_hash({"sift": to_dict(conf.sift), "pairs": pairs_key, "images": names})
-
         def do_sift(reuse):
             try:
-                return _own_output(lambda ow: run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=ow))
+                return _own_output(lambda ow: run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=ow,
+                                                       mask_path=mask_path,
+                                                       scan=scan))
             except NothingReconstructed as e:
                 logger.warning("SIFT reconstructed nothing: %s", e)
                 return None
@@ -387,6 +436,9 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
             metrics["SIFT"] = evaluate_model(sift_dir, reference_path)
     if error is not None:  # SEM's column of the comparison: nothing registered
         metrics = {"SEM": _failed_metrics(len(names), reference_path, metrics.get("SIFT")), **metrics}
+    if conf.features == "sem+sift" and hybrid_model is None:  # the hybrid's column: nothing registered
+        metrics["SEM+SIFT"] = _failed_metrics(len(names), reference_path, metrics.get("SIFT"))
+        metrics = {k: metrics[k] for k in ("SEM", "SEM+SIFT", "SIFT") if k in metrics}
     if "SEM" in metrics:  # SEM's own stage times (as computed, also when reused from the cache)
         tm = {k: st.data["stages"][k]["compute_seconds"] for k in ("pairs", "match", "tracks", "database",
                                                                    "verify", "map") if k in st.data["stages"]}
@@ -394,10 +446,13 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         metrics["SEM"]["timings"] = tm
     st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}
     st.data["model_path"] = str(sem_dir / "sparse" / "0") if error is None else None
+    if conf.features == "sem+sift":  # the hybrid's model is the result of this mode
+        st.data["model_path"] = str(hybrid_model / "sparse" / "0") if hybrid_model is not None else None
+        st.data["hybrid_description"] = _hybrid_description(conf)
     st.data["stage_table"] = [[n, round(s, 3), d] for n, s, d in st.rows]
     st.data["total_seconds"] = round(time.perf_counter() - t_all, 3)
     st.data["pairs_mode"] = mode
-    st.data["images"] = image_scan  # usable count, skipped files with reasons (sem_sfm.images)
+    st.data["images"] = scan.summary()  # usable count, skipped files with reasons (sem_sfm.images)
     st.data["num_pairs"] = n_pairs
     if metrics:
         from .evaluate import format_table
@@ -410,9 +465,118 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], image_sc
         st.data.pop("table", None)
     st.data["error"] = str(error) if error is not None else None
     st.save()
-    if error is not None:
+    if error is not None and (conf.features != "sem+sift" or hybrid_model is None):
         raise error
     return st.data
+
+
+def _hybrid_description(conf: ReconstructConfig) -> str:
+    from .hybrid import describe
+
+    return describe(conf.hybrid)
+
+
+def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: list[str], scan: ImageScan,
+                   conf: ReconstructConfig, raw_path: Path, pairs_path: Path, match_key: str, sift_dir: Path,
+                   sift_key: str, mask_path, reference_path, metrics: dict) -> Path | None:
+    """``--features sem+sift``: SIFT extraction and matching (the SIFT baseline's own, in ``sift/``), the
+    hybrid (``hybrid/``: :func:`sem_sfm.hybrid.run_hybrid`), its database, verification and mapping
+    (``hybrid/model``), evaluated into ``metrics["SEM+SIFT"]`` with the tracks mixing the two sources.
+    Returns the mapping output folder, or None when nothing was reconstructed."""
+    from . import database as D
+    from . import mapping as M
+    from .evaluate import evaluate_model
+    from .hybrid import model_track_sources, read_hybrid_summary, run_hybrid
+    from .sift import run_sift
+
+    def do_features(reuse):
+        return _own_output(lambda ow: run_sift(image_path, sift_dir, pairs_path, conf.sift, overwrite=ow, scan=scan,
+                                               features_only=True, mask_path=mask_path))
+
+    sift_db = st.run("sift_features", sift_key, do_features, lambda r: f"SIFT keypoints and matches in {r}",
+                     watch=(sift_dir / "config.json",))
+    hybrid_dir = output_path / "hybrid"
+
+    def do_hybrid(reuse):
+        run_hybrid(raw_path, sift_db, hybrid_dir, conf.hybrid, conf.tracks, pairs=_read(pairs_path, names))
+        return read_hybrid_summary(hybrid_dir)
+
+    hkey = config_hash({"hybrid": to_dict(conf.hybrid), "tracks": to_dict(conf.tracks), "match": match_key,
+                        "sift": sift_key})
+    hinfo = st.run("hybrid", hkey, do_hybrid,
+                   lambda r: f"{r['stats']['sem_snapped']} of {r['stats']['sem_raw_matches']} SEM matches snapped "
+                             f"to SIFT, {r['stats']['matches']} matches ({r['stats']['matches_both']} both), "
+                             f"{r['tracks']['tracks']} tracks ({r['tracks']['mixed']} mixed)",
+                   watch=(hybrid_dir / "hybrid.json",))
+    db_path = hybrid_dir / "database.db"
+    db_key = config_hash({"database": to_dict(conf.database), "images": names, "hybrid": hinfo["hash"]})
+
+    def do_database(reuse):
+        if reuse and db_path.is_file():
+            return "reused"
+        D.create_database(image_path, db_path, conf.database, image_list=names, overwrite=True, scan=scan)
+        side = M.verify_record_path(db_path)
+        if side.exists():
+            side.unlink()
+        D.import_features(db_path, hybrid_dir / "features.h5", hybrid_dir / "matches.h5")
+        return "imported"
+
+    st.run("hybrid_database", db_key, do_database, lambda r: r, watch=(D.config_path_for(db_path),))
+    verify_key = config_hash({"verify": to_dict(conf.verify), "database": db_key})
+    model_dir = hybrid_dir / "model"
+    map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
+
+    def do_verify(reuse):
+        if reuse and M.verify_record_path(db_path).is_file():
+            return "reused"
+        M.verify(db_path, None, conf.verify, overwrite=True)
+        rec = json.loads(M.verify_record_path(db_path).read_text())
+        return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
+
+    try:
+        if not hinfo["stats"]["matches"]:
+            raise NothingReconstructed("reconstruct: SEM+SIFT found no match in any pair: nothing to reconstruct")
+        st.run("hybrid_verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
+        st.run("hybrid_map", map_key,
+               lambda reuse: _own_output(lambda ow: M.run_mapping(db_path, image_path, model_dir, conf.map,
+                                                                  overwrite=ow, scan=scan)),
+               lambda r: _map_detail(r, model_dir), watch=(model_dir / "config.json",))
+    except NothingReconstructed as e:
+        logger.warning("SEM+SIFT reconstructed nothing: %s", e)
+        st.data["stages"].pop("hybrid_map", None)
+        st.save()
+        return None
+
+    def do_evaluate(reuse):
+        m = evaluate_model(model_dir, reference_path)
+        m["mixed_tracks"] = model_track_sources(model_dir / "sparse" / "0", hybrid_dir)
+        return m
+
+    m = st.run("hybrid_evaluate", map_key, do_evaluate,
+               lambda m: _metric_line(m) + f", {m['mixed_tracks']['mixed']} tracks mix SEM and SIFT")
+    stages = st.data["stages"]
+    tm = {k: stages[k]["compute_seconds"] for k in ("pairs", "match") if k in stages}
+    tm.update(_sift_feature_seconds(sift_dir, stages.get("sift_features", {}).get("compute_seconds", 0.0)))
+    for k in ("hybrid", "hybrid_database", "hybrid_verify", "hybrid_map"):
+        if k in stages:
+            tm[k.replace("hybrid_", "") if k != "hybrid" else "snap+merge"] = stages[k]["compute_seconds"]
+    tm["total"] = sum(tm.values())
+    m["timings"] = tm
+    metrics["SEM+SIFT"] = m
+    return model_dir
+
+
+def _sift_feature_seconds(sift_dir: Path, fallback: float) -> dict:
+    """The SIFT baseline's extraction and matching times (as computed, also when its run was reused)."""
+    for name, key in (("config.json", "feature_timings"), ("timings.json", None)):
+        try:
+            rec = json.loads((sift_dir / name).read_text())
+        except (OSError, ValueError):
+            continue
+        rec = rec.get(key) if key else rec
+        if isinstance(rec, dict) and "extraction" in rec and "matching" in rec:
+            return {"sift extraction": float(rec["extraction"]), "sift matching": float(rec["matching"])}
+    return {"sift features": float(fallback)}
 
 
 def _map_detail(sparse, map_dir: Path) -> str:
@@ -484,8 +648,9 @@ def add_cli(subparsers) -> None:
         description="Reconstruct an image folder with SEM matches and COLMAP. Every stage is cached in "
         "OUTPUT_PATH and reused on a re-run; an interrupted matching run resumes.",
     )
-    p.add_argument("image_path", type=Path, help="image folder")
-    p.add_argument("output_path", type=Path, help="output folder (created; caches live here)")
+    from .cli_args import add_path_arguments  # IMAGE_PATH OUTPUT_PATH or --image_path/--output_path
+
+    add_path_arguments(p, ("image_path", "image folder"), ("output_path", "output folder (created; caches live here)"))
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
     p.add_argument("--pairs", choices=PAIR_MODES, help="pair selection (default auto: exhaustive up to 40 images, "
                    "else retrieval)")
@@ -508,17 +673,26 @@ def add_cli(subparsers) -> None:
                    "many pixels (0 = drop such matches)")
     p.add_argument("--min_num_inliers", type=int, help="verification: inliers a pair needs (default "
                    f"{SEM_MIN_NUM_INLIERS} for SEM's dense matches; the SIFT baseline keeps COLMAP's 15)")
-    p.add_argument("--camera_mode", choices=["SINGLE", "PER_FOLDER", "PER_IMAGE"], help="cameras of the database")
+    p.add_argument("--camera_mode", choices=["AUTO", "SINGLE", "PER_FOLDER", "PER_IMAGE"],
+                   help="cameras of the database (and of the SIFT baseline): AUTO (default) = a camera per image "
+                   "size x EXIF make/model/focal length, as COLMAP (one shared camera when no image has EXIF and "
+                   "all have one size); SINGLE; PER_FOLDER; PER_IMAGE")
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
     p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper, for SEM and the SIFT baseline")
     p.add_argument("--recheck_rounds", type=int, help="mapping: re-check rounds of the verified pairs against the "
                    "model, for SEM and the SIFT baseline (MapConfig.recheck_rounds; 0 = off)")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
+    p.add_argument("--mask_path", type=Path, help="masks, as COLMAP: MASK_PATH/<image name>.png of the image's size, "
+                   "zero = ignore (SEM's matches there are dropped, retrieval does not pool them, SIFT gets them "
+                   "too); an image without a mask file is not masked")
     p.add_argument("--raw_matches", type=Path, help="use these dense matches (matches_raw.h5 layout) instead of "
                    "running SEM")
     p.add_argument("--with-sift", dest="with_sift", action="store_true",
                    help="also run COLMAP's SIFT pipeline on the same pairs and print the comparison")
+    p.add_argument("--features", choices=FEATURE_MODES, default=None,
+                   help="sem (default): SEM's matches; sem+sift: also COLMAP's SIFT keypoints and matches, SEM's "
+                   "matches snapped to them (sem_sfm.hybrid; with --with-sift the table shows SEM, SEM+SIFT, SIFT)")
     p.add_argument("--overwrite", action="store_true", help="recompute everything in OUTPUT_PATH")
     p.set_defaults(func=_cli)
 
@@ -555,6 +729,8 @@ def conf_from_args(args) -> ReconstructConfig:
         sift_over["map"] = dict(over["map"])  # the same mapper settings for SIFT
     if sift_over:
         over["sift"] = sift_over  # the same cameras for SIFT
+    if getattr(args, "features", None) is not None:
+        over["features"] = args.features
     return PRESETS.get_conf(args.preset, {k: v for k, v in over.items() if v})
 
 
@@ -570,7 +746,8 @@ def _cli(args) -> int:
     conf = conf_from_args(args)
     try:
         info = reconstruct(args.image_path, args.output_path, conf, args.reference_model,
-                           with_sift=args.with_sift, overwrite=args.overwrite, raw_matches_path=args.raw_matches)
+                           with_sift=args.with_sift, overwrite=args.overwrite, raw_matches_path=args.raw_matches,
+                           mask_path=getattr(args, "mask_path", None))
     except NothingReconstructed:
         summary = Path(args.output_path) / SUMMARY
         if summary.is_file():
@@ -588,6 +765,8 @@ def _cli(args) -> int:
     if info.get("table"):
         print()
         print(info["table"])
+    if info.get("hybrid_description"):
+        print(f"\n{info['hybrid_description']}")
     _print_skipped(info.get("images") or {})
     print(f"\nmodel: {info['model_path']}")
     return 0

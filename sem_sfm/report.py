@@ -14,7 +14,10 @@ the same pairs (``OUTPUT_PATH/pairs.txt``), then :func:`write_report` writes int
   viewpoints after a similarity alignment (to the ground truth when given), and the best and
   worst pairs with SEM's matches against SIFT's inlier matches;
 - ``report.html``: all of it in one self-contained page (figures embedded as base64 PNG, no
-  external resource), readable offline.
+  external resource), readable offline, with an interactive 3D view of the models (plotly; its
+  plotly.js, about 4.8 MB, embedded once in the page): each model's points (at most
+  ``max_points_3d``, a fixed-seed subset) and camera frusta, and the ground truth's cameras, all in
+  the alignment's target frame. ``metrics.json``'s ``view3d`` says what it shows and what is missing.
 
 The metric code lives in :mod:`sem_sfm.evaluate` only; this module reads models and databases
 and draws. A side that fails (no model, no verified pair, a crash in SEM) is reported as failed
@@ -53,7 +56,7 @@ logger = logging.getLogger(__name__)
 
 MADE_BY = "sem-sfm compare"
 REPORT_FILES = ("report.html", "metrics.json", "figures")
-COLOURS = {"SEM": "#d62728", "SIFT": "#1f77b4"}  # fixed colour per method in every figure
+COLOURS = {"SEM": "#d62728", "SIFT": "#1f77b4", "SEM+SIFT": "#2ca02c"}  # fixed colour per method in every figure
 _OTHER_COLOURS = ("#2ca02c", "#9467bd", "#8c564b", "#e377c2")
 
 
@@ -68,11 +71,16 @@ class ReportConfig:
     align_max_error: float = 0.05  # alignment inlier threshold, times the target's camera-centre spread
     heatmap_labels_max: int = 40  # image names written on the heat-map axes up to this many images
     cdf_min_error: float = 0.05  # left end of the pose-error CDF's log axis (degrees)
+    # The interactive 3D view (plotly, its plotly.js embedded once in the page):
+    view3d: bool = True  # add it to report.html
+    max_points_3d: int = 20000  # 3D points per model in it (random subset, fixed seed; ~0.3 MB per model)
+    frustum_size: float = 0.12  # frustum depth, times the RMS spread of the (ground truth's) camera centres
 
 
 PRESETS = Presets(ReportConfig, {
     "default": {},
-    "draft": {"dpi": 40, "max_points_drawn": 5000, "max_lines_drawn": 50},  # quick look, small page
+    "draft": {"dpi": 40, "max_points_drawn": 5000, "max_lines_drawn": 50,  # quick look, small page
+              "max_points_3d": 5000},
     "print": {"dpi": 150},  # sharper figures, larger page
 })
 
@@ -86,6 +94,7 @@ class Side:
     database_path: Path | None = None  # the database it was mapped from (for match counts)
     stage_times: dict[str, float] = field(default_factory=dict)  # seconds per stage
     error: str | None = None  # why there is no model
+    extra_metrics: dict = field(default_factory=dict)  # metrics of its own for the table (SEM+SIFT: mixed_tracks)
 
 
 # ----------------------------------------------------------------------------- run or reuse
@@ -151,8 +160,9 @@ def _error_line(e: BaseException) -> str:
 
 
 def _run_sem_and_sift(image_path: Path, output_path: Path, conf, reference_path, with_sift: bool,
-                      overwrite: bool) -> tuple[Side, Side | None]:
-    """SEM by ``reconstruct`` (and SIFT on its pairs); a failing SEM side does not stop SIFT."""
+                      overwrite: bool, scan=None) -> tuple[Side, Side | None]:
+    """SEM by ``reconstruct`` (and SIFT on its pairs); a failing SEM side does not stop SIFT.
+    ``scan``: the run's one :func:`sem_sfm.images.scan_images` of ``image_path``, handed to both."""
     from .reconstruct import ReconstructConfig, reconstruct
     from .sift import run_sift
 
@@ -161,7 +171,7 @@ def _run_sem_and_sift(image_path: Path, output_path: Path, conf, reference_path,
     sem = Side("SEM")
     try:
         reconstruct(image_path, output_path, conf, reference_path, with_sift=with_sift,
-                    overwrite=overwrite)
+                    overwrite=overwrite, scan=scan)
     except Exception as e:  # noqa: BLE001 - any failure of SEM's side is shown in the report
         if isinstance(e, SemSfmError) and not (output_path / "reconstruct.json").is_file():
             raise  # refused before anything ran (bad input, foreign output folder)
@@ -179,7 +189,7 @@ def _run_sem_and_sift(image_path: Path, output_path: Path, conf, reference_path,
     pairs_path = output_path / "pairs.txt"
     try:
         # Cached when reconstruct already ran it (same configuration, images and pairs).
-        model = run_sift(image_path, sift_dir, pairs_path if pairs_path.is_file() else None, conf.sift)
+        model = run_sift(image_path, sift_dir, pairs_path if pairs_path.is_file() else None, conf.sift, scan=scan)
         sift.model_path = Path(model)
     except Exception as e:  # noqa: BLE001
         logger.warning("SIFT's reconstruction failed: %s", _error_line(e))
@@ -188,6 +198,37 @@ def _run_sem_and_sift(image_path: Path, output_path: Path, conf, reference_path,
     if (sift_dir / "database.db").is_file():
         sift.database_path = sift_dir / "database.db"
     return sem, sift
+
+
+def _hybrid_side(output_path: Path) -> Side:
+    """The SEM+SIFT column (``--features sem+sift``): ``reconstruct``'s hybrid model in ``OUTPUT/hybrid/model``,
+    its stage times and mixed tracks from ``reconstruct.json``."""
+    side = Side("SEM+SIFT")
+    data = _read_json(output_path / "reconstruct.json") or {}
+    m = (data.get("metrics") or {}).get("SEM+SIFT") or {}
+    model = output_path / "hybrid" / "model" / "sparse" / "0"
+    if (model / "images.bin").is_file() and not m.get("failed"):
+        side.model_path = model
+    else:
+        side.error = "SEM+SIFT reconstructed nothing"
+    if (output_path / "hybrid" / "database.db").is_file():
+        side.database_path = output_path / "hybrid" / "database.db"
+    side.stage_times = {k: float(v) for k, v in (m.get("timings") or {}).items() if isinstance(v, (int, float))}
+    if m.get("mixed_tracks"):
+        side.extra_metrics = {"mixed_tracks": m["mixed_tracks"]}
+    return side
+
+
+def _hybrid_sentence(sides: Sequence[Side]) -> str | None:
+    """The report's one sentence on what SEM+SIFT is (from ``hybrid/hybrid.json``), when it is a column."""
+    for s in sides:
+        if s.label == "SEM+SIFT":
+            for cand in ([s.model_path.parents[2]] if s.model_path is not None else []) + \
+                        ([s.database_path.parent] if s.database_path is not None else []):
+                info = _read_json(cand / "hybrid.json") or {}
+                if info.get("description"):
+                    return str(info["description"])
+    return None
 
 
 def _check_report_output(output_path: Path, overwrite: bool) -> None:
@@ -219,12 +260,13 @@ def compare(
     it, else exhaustively). Returns the dictionary written to ``output_path/metrics.json``,
     with ``report_path``.
     """
-    from .images import list_images
+    from .images import scan_images, usable_names
 
     image_path, output_path = Path(image_path), Path(output_path)
     if not image_path.is_dir():
         raise SemSfmError(f"image folder {image_path} does not exist")
-    names = list_images(image_path)
+    scan = scan_images(image_path)  # the run's one scan of the folder, handed to every stage
+    names = usable_names(scan, image_path)
     if len(names) < 2:
         raise SemSfmError(f"compare: {image_path} holds {len(names)} image; at least 2 are needed")
     if reference_path is not None:
@@ -237,8 +279,9 @@ def compare(
     sift = side_from_path("SIFT", sift_model) if sift_model is not None else None
     if sem is None:
         sem, ran_sift = _run_sem_and_sift(image_path, output_path, conf, reference_path,
-                                          with_sift=sift is None, overwrite=overwrite)
+                                          with_sift=sift is None, overwrite=overwrite, scan=scan)
         sift = sift or ran_sift
+    hybrid = _hybrid_side(output_path) if getattr(conf, "features", "sem") == "sem+sift" else None
     if sift is None:
         from .reconstruct import ReconstructConfig
         from .sift import run_sift
@@ -248,13 +291,13 @@ def compare(
         sift_dir = output_path / "sift"
         try:
             sift.model_path = Path(run_sift(image_path, sift_dir, pairs_path if pairs_path.is_file() else None,
-                                            (conf or ReconstructConfig()).sift))
+                                            (conf or ReconstructConfig()).sift, scan=scan))
         except Exception as e:  # noqa: BLE001
             sift.error = _error_line(e)
         sift.stage_times = _timings_json(sift_dir, sift_dir)
         sift.database_path = sift_dir / "database.db" if (sift_dir / "database.db").is_file() else None
-    result = write_report(output_path, [sem, sift], image_path, reference_path, report_conf,
-                          pairs_path=output_path / "pairs.txt")
+    result = write_report(output_path, [sem, *([hybrid] if hybrid else []), sift], image_path, reference_path,
+                          report_conf, pairs_path=output_path / "pairs.txt", scan=scan)
     logger.info("report written to %s (%.1f s)", result["report_path"], time.perf_counter() - t0)
     return result
 
@@ -269,6 +312,27 @@ def camera_centres(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         if im.has_pose:
             out[im.name] = (np.asarray(im.projection_center(), dtype=np.float64).reshape(3),
                             np.asarray(im.viewing_direction(), dtype=np.float64).reshape(3))
+    return out
+
+
+def camera_corner_rays(model) -> dict[str, np.ndarray]:
+    """``name -> (4, 3)`` world directions of the rays through the image corners of every registered image.
+
+    Each ray is scaled to depth 1 along the camera's optical axis (``R^T (x, y, 1)`` with ``(x, y)`` the
+    corner's normalised coordinates), so ``centre + d * rays`` is the frustum's image plane at depth ``d``.
+    Corners in order: top-left, top-right, bottom-right, bottom-left (pixel-corner coordinates
+    ``(0, 0)``, ``(w, 0)``, ``(w, h)``, ``(0, h)``).
+    """
+    out = {}
+    for im in model.images.values():
+        if not im.has_pose:
+            continue
+        cam = model.cameras[im.camera_id]
+        w, h = float(cam.width), float(cam.height)
+        xy = np.asarray(cam.cam_from_img(np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)), np.float64)
+        rays = np.concatenate([xy.reshape(4, 2), np.ones((4, 1))], axis=1)
+        R = np.asarray(im.cam_from_world().rotation.matrix(), dtype=np.float64)
+        out[im.name] = rays @ R  # rows: R^T ray
     return out
 
 
@@ -708,6 +772,136 @@ def fig_models(sides, drawn, gt_draw, failed, conf, path: Path, frame_note: str)
     return _save(fig, path, conf.dpi)
 
 
+VIEW3D_DIV_ID = "view3d"
+GT_COLOUR = "#000000"
+
+
+def _frusta_polyline(centres: np.ndarray, rays: np.ndarray, depth: float, names: Sequence[str]):
+    """``x, y, z, text`` lists of one polyline drawing every camera's frustum (None: a gap).
+
+    A frustum is its centre ``C`` and the image corners ``c_i = C + depth * rays_i``: the 8 edges as
+    two strokes, ``c0 C c1 c0 c3 c2 c1`` and ``c2 C c3``. Every vertex carries its image's name.
+    """
+    xs: list = []
+    ys: list = []
+    zs: list = []
+    text: list = []
+    for C, R, name in zip(centres, rays, names):
+        c = C[None, :] + depth * R
+        path = [c[0], C, c[1], c[0], c[3], c[2], c[1], None, c[2], C, c[3], None]
+        for v in path:
+            if v is None:
+                xs.append(None), ys.append(None), zs.append(None), text.append("")
+            else:
+                xs.append(float(v[0])), ys.append(float(v[1])), zs.append(float(v[2])), text.append(name)
+    return xs, ys, zs, text
+
+
+def view3d_html(sides, drawn, gt_draw, failed, alignment, conf: ReportConfig,
+                frame_note: str) -> tuple[str | None, dict[str, Any]]:
+    """The interactive 3D view: ``(html fragment with plotly.js inline, info)``.
+
+    One plotly ``Scatter3d`` trace of points and one of camera frusta per drawn (aligned) model, and
+    the ground truth's frusta in black; all in the target frame of :func:`write_report`'s alignment.
+    At most ``conf.max_points_3d`` points per model (a fixed-seed subset). ``info`` (for metrics.json):
+    ``frame``, ``point_cap``, ``models`` (``{label: {num_points, num_points_shown, num_cameras}}``),
+    ``ground_truth`` (``{num_cameras}`` or None), ``not_shown`` (``{label: why}``), ``plotly_version``.
+    The fragment is None (and ``info["error"]`` says why) when plotly is missing or nothing can be drawn.
+    """
+    info: dict[str, Any] = {"frame": frame_note, "point_cap": conf.max_points_3d, "models": {},
+                            "ground_truth": None, "not_shown": {}}
+    for s in sides:
+        if s.label in drawn:
+            continue
+        if s.label in failed:
+            info["not_shown"][s.label] = f"built no model ({failed[s.label]})"
+        else:
+            why = (alignment.get(s.label) or {}).get("error", "not aligned")
+            info["not_shown"][s.label] = f"not aligned to the target frame ({why})"
+    try:
+        import plotly
+        import plotly.graph_objects as go
+    except ImportError as e:  # a declared dependency; without it the rest of the report still works
+        info["error"] = f"plotly is not installed ({e})"
+        return None, info
+    info["plotly_version"] = plotly.__version__
+    cams = [d["centres"] for d in drawn.values()] + ([gt_draw["centres"]] if gt_draw else [])
+    if not drawn and not gt_draw:
+        info["error"] = "no model to draw"
+        return None, info
+    allc = np.concatenate([c for c in cams if len(c)] or [np.zeros((1, 3))])
+    sc = gt_draw["centres"] if gt_draw and len(gt_draw["centres"]) else allc  # the ground truth's, when given
+    spread = float(np.sqrt(np.mean(np.sum((sc - sc.mean(0)) ** 2, axis=1))))
+    allp = [d["xyz3d"] for d in drawn.values() if len(d["xyz3d"]) > 10]
+    if spread <= 0:  # a single camera: size the frusta by the points instead
+        spread = float(np.mean([np.std(p, axis=0).max() for p in allp])) if allp else 1.0
+    depth = conf.frustum_size * (spread or 1.0)
+
+    traces = []
+    for k, s in enumerate(sides):
+        if s.label not in drawn:
+            continue
+        d, col = drawn[s.label], _colour(s.label, k)
+        P = np.asarray(d["xyz3d"], np.float32).reshape(-1, 3)
+        info["models"][s.label] = {"num_points": int(d["num_points"]), "num_points_shown": len(P),
+                                   "num_cameras": len(d["names"])}
+        shown = (f"{len(P)}" if len(P) == d["num_points"] else f"{len(P)} of {d['num_points']}")
+        traces.append(go.Scatter3d(
+            x=P[:, 0], y=P[:, 1], z=P[:, 2], mode="markers", name=f"{s.label}: {shown} points",
+            legendgroup=s.label, hoverinfo="skip", marker={"size": 1.6, "color": col, "opacity": 0.7},
+            meta={"model": s.label, "kind": "points", "num_total": int(d["num_points"])}))
+        x, y, z, t = _frusta_polyline(d["centres"], d["rays"], depth, d["names"])
+        traces.append(go.Scatter3d(
+            x=x, y=y, z=z, text=t, mode="lines", name=f"{s.label}: {len(d['names'])} cameras",
+            legendgroup=s.label, line={"color": col, "width": 3},
+            hovertemplate="%{text}<extra>" + html.escape(s.label) + "</extra>",
+            meta={"model": s.label, "kind": "cameras", "num_total": len(d["names"])}))
+    if gt_draw:
+        info["ground_truth"] = {"num_cameras": len(gt_draw["names"])}
+        x, y, z, t = _frusta_polyline(gt_draw["centres"], gt_draw["rays"], depth, gt_draw["names"])
+        traces.append(go.Scatter3d(
+            x=x, y=y, z=z, text=t, mode="lines", name=f"ground truth: {len(gt_draw['names'])} cameras",
+            legendgroup="ground truth", line={"color": GT_COLOUR, "width": 2},
+            hovertemplate="%{text}<extra>ground truth</extra>",
+            meta={"model": "ground truth", "kind": "cameras", "num_total": len(gt_draw["names"])}))
+
+    # Axis ranges: the cameras and the 2-98 % range of every model's points (far outliers do not
+    # shrink the scene), equal units on all axes; the initial view is the PNG's oblique one.
+    stack = np.concatenate([allc] + [np.percentile(p, [2, 98], axis=0) for p in allp])
+    lo, hi = stack.min(0), stack.max(0)
+    span = float(max(hi - lo)) or 1.0
+    mid = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2 + 0.1 * span, 0.05 * span)
+    ratio = half / half.max()
+    h1, h2, up = _view_frame(cams, [d["dirs"] for d in drawn.values()] + ([gt_draw["dirs"]] if gt_draw else []),
+                             [d["ups"] for d in drawn.values()] + ([gt_draw["ups"]] if gt_draw else []))
+    az, el = math.radians(45), math.radians(30)
+    # plotly's eye is in units of the scene box: closer for a flat scene, so that it fills the view
+    eye = (1.4 + 0.6 * float(np.mean(ratio))) * (math.cos(el) * (math.cos(az) * h1 + math.sin(az) * h2)
+                                                 + math.sin(el) * up)
+    axis = {"showbackground": True, "backgroundcolor": "#f7f7f7", "gridcolor": "#dddddd",
+            "zerolinecolor": "#cccccc"}
+    layout = go.Layout(
+        height=760, margin={"l": 0, "r": 0, "t": 40, "b": 0}, paper_bgcolor="white",
+        title={"text": f"Both models in one frame ({frame_note}); drag to rotate, scroll to zoom, "
+                       "click a legend entry to hide it", "font": {"size": 13}},
+        legend={"x": 0.01, "y": 0.98, "bgcolor": "rgba(255,255,255,0.8)", "itemsizing": "constant"},
+        scene={"aspectmode": "manual",
+               "aspectratio": {"x": float(ratio[0]), "y": float(ratio[1]), "z": float(ratio[2])},
+               "xaxis": {**axis, "range": [float(mid[0] - half[0]), float(mid[0] + half[0])], "title": {"text": "x"}},
+               "yaxis": {**axis, "range": [float(mid[1] - half[1]), float(mid[1] + half[1])], "title": {"text": "y"}},
+               "zaxis": {**axis, "range": [float(mid[2] - half[2]), float(mid[2] + half[2])], "title": {"text": "z"}},
+               "camera": {"up": dict(zip("xyz", map(float, up))), "eye": dict(zip("xyz", map(float, eye))),
+                          "center": {"x": 0, "y": 0, "z": 0}},
+               "dragmode": "orbit"})
+    fig = go.Figure(data=traces, layout=layout)
+    frag = fig.to_html(full_html=False, include_plotlyjs=True, div_id=VIEW3D_DIV_ID,
+                       default_width="100%", default_height="760px",
+                       config={"displaylogo": False, "responsive": True, "showSendToCloud": False,
+                               "toImageButtonOptions": {"filename": "sem_sfm_models_3d"}})
+    return frag, info
+
+
 def _draw_pair(ax, img0, img1, k0, k1, inl, max_lines: int, title: str):
     h = max(img0.shape[0], img1.shape[0])
     w0 = img0.shape[1]
@@ -798,8 +992,11 @@ def write_report(
     reference_path: str | Path | None = None,
     conf: ReportConfig | None = None,
     pairs_path: str | Path | None = None,
+    scan=None,
 ) -> dict[str, Any]:
     """Write ``report.html``, ``metrics.json`` and ``figures/*.png`` for ``sides`` into ``output_path``.
+
+    ``scan``: a :func:`sem_sfm.images.scan_images` of ``image_path`` already made (else it is listed here).
 
     Metrics come from :func:`sem_sfm.evaluate.compare_models` on the sides that have a model.
     Returns the ``metrics.json`` dictionary plus ``report_path``.
@@ -824,7 +1021,7 @@ def write_report(
         "metrics": {}, "reference": str(find_model_dir(reference_path)) if reference_path else None}
     metrics = cmp["metrics"]
     reference = load_model(reference_path) if reference_path is not None else None
-    names = list_images(image_path) if image_path.is_dir() else []
+    names = list(scan.names) if scan is not None else (list_images(image_path) if image_path.is_dir() else [])
     models = {s.label: load_model(s.model_path) for s in ok}
     for m in models.values():
         names += [im.name for im in m.images.values()]
@@ -866,6 +1063,10 @@ def write_report(
                 continue
         alignment[lab] = info
         xyz, rgb, _, _ = points[lab]
+        xyz3d = xyz  # the 3D view's subset: its own cap, the same fixed seed for every run of the report
+        if len(xyz) > conf.max_points_3d:
+            xyz3d = xyz[np.sort(np.random.default_rng(0).choice(len(xyz), max(conf.max_points_3d, 0),
+                                                                 replace=False))]
         if len(xyz) > conf.max_points_drawn:
             sel = rng.choice(len(xyz), conf.max_points_drawn, replace=False)
             xyz, rgb = xyz[sel], rgb[sel]
@@ -874,15 +1075,20 @@ def write_report(
         V = np.array([centres[lab][n][1] for n in cn]).reshape(-1, 3)
         ups = np.array([-np.asarray(m.images[i].cam_from_world().rotation.matrix())[1] for i in
                         m.reg_image_ids()]).reshape(-1, 3)
+        rays = camera_corner_rays(m)
         drawn[lab] = {"xyz": _sim3_apply(sim, xyz), "rgb": rgb, "centres": _sim3_apply(sim, C),
-                      "dirs": _sim3_rotate(sim, V), "ups": _sim3_rotate(sim, ups)}
+                      "dirs": _sim3_rotate(sim, V), "ups": _sim3_rotate(sim, ups),
+                      "names": cn, "num_points": len(points[lab][0]), "xyz3d": _sim3_apply(sim, xyz3d),
+                      "rays": _sim3_rotate(sim, np.array([rays[n] for n in cn]).reshape(-1, 3)).reshape(-1, 4, 3)}
     gt_draw = None
     if reference is not None:
         gc = sorted(target)
+        gt_rays = camera_corner_rays(reference)
         gt_draw = {"centres": np.array([target[n][0] for n in gc]).reshape(-1, 3),
                    "dirs": np.array([target[n][1] for n in gc]).reshape(-1, 3),
                    "ups": np.array([-np.asarray(im.cam_from_world().rotation.matrix())[1]
-                                    for im in reference.images.values() if im.has_pose]).reshape(-1, 3)}
+                                    for im in reference.images.values() if im.has_pose]).reshape(-1, 3),
+                   "names": gc, "rays": np.array([gt_rays[n] for n in gc]).reshape(-1, 4, 3)}
 
     matched_pairs: list[tuple[str, str]] = []
     have_pairs_file = False
@@ -911,6 +1117,8 @@ def write_report(
                   else f"aligned to {target_label} by a similarity on camera centres" if target_label
                   else "no model")
     figures["models"] = fig_models(sides, drawn, gt_draw, failed, conf, fig_dir / "models.png", frame_note)
+    view3d, view3d_info = (view3d_html(sides, drawn, gt_draw, failed, alignment, conf, frame_note)
+                           if conf.view3d else (None, {"error": "turned off (ReportConfig.view3d)"}))
 
     primary = "SEM" if "SEM" in models else (ok[0].label if ok else (labels[0] if labels else ""))
     examples = choose_example_pairs(matched_pairs, primary, pose_by_pair, counts, conf.num_example_pairs)
@@ -941,6 +1149,7 @@ def write_report(
         "per_image_median_pose_error": pose_by_image,
         "pair_matches": {lab: [[a, b, r, v] for (a, b), (r, v) in sorted(c.items())] for lab, c in counts.items()},
         "alignment": {"target": target_label, **alignment},
+        "view3d": view3d_info,
         "example_pairs": example_info,
         "figures": {k: str(v.relative_to(output_path)) for k, v in figures.items()},
         "report_config": to_dict(conf),
@@ -948,7 +1157,7 @@ def write_report(
     }
     write_metrics(output_path / "metrics.json", result)
     html_path = output_path / "report.html"
-    atomic_write_text(html_path, render_html(result, sides, figures, names))
+    atomic_write_text(html_path, render_html(result, sides, figures, names, view3d))
     result["report_path"] = str(html_path)
     return result
 
@@ -960,7 +1169,7 @@ def table_html(result: Mapping[str, Any], sides: Sequence[Side]) -> str:
     def rows_of(s: Side) -> list[tuple[str, str]]:
         m = result["metrics"].get(s.label)
         if m is not None:
-            return table_rows({**m, "timings": s.stage_times})
+            return table_rows({**m, **s.extra_metrics, "timings": s.stage_times})
         # a failed side: only the times of the stages it ran
         return [(f"time {k} (s)", f"{float(v):.1f}") for k, v in (s.stage_times or {}).items()
                 if isinstance(v, (int, float))]
@@ -1036,9 +1245,37 @@ _CAPTIONS = {
 }
 
 
+def _view3d_section(info: Mapping[str, Any], fragment: str | None) -> str:
+    """The 3D view's heading, caption (what is drawn, the point cap, what is missing) and plotly div."""
+    e = html.escape
+    out = ["<h2>The models in 3D (interactive)</h2>"]
+    shown = []
+    for lab, m in (info.get("models") or {}).items():
+        pts = (f"all {m['num_points']} points" if m["num_points_shown"] == m["num_points"]
+               else f"{m['num_points_shown']} of its {m['num_points']} points (a fixed random subset)")
+        shown.append(f"{e(lab)}: {m['num_cameras']} cameras, {pts}")
+    if (info.get("ground_truth") or {}).get("num_cameras") is not None:
+        shown.append(f"ground truth: {info['ground_truth']['num_cameras']} cameras (black)")
+    cap = (f"Points and camera frusta of every model in one frame ({e(str(info.get('frame', '')))}); "
+           f"at most {info.get('point_cap')} points per model. " + ("; ".join(shown) + ". " if shown else ""))
+    cap += "Drag to rotate, scroll to zoom, hover over a frustum for its image name."
+    out.append(f"<p class='cap'>{cap}</p>")
+    for lab, why in (info.get("not_shown") or {}).items():
+        out.append(f"<div class='banner'><b>{e(lab)} is not in the 3D view:</b> {e(why)}.</div>")
+    if fragment is None:
+        out.append(f"<p class='cap'>No 3D view: {e(str(info.get('error', 'nothing to draw')))}.</p>")
+    else:
+        out.append(f"<div class='view3d'>{fragment}</div>")
+    return "".join(out)
+
+
 def render_html(result: Mapping[str, Any], sides: Sequence[Side], figures: Mapping[str, Path],
-                names: Sequence[str]) -> str:
-    """The self-contained report page: inline CSS, figures as ``data:image/png;base64`` URIs."""
+                names: Sequence[str], view3d: str | None = None) -> str:
+    """The self-contained report page: inline CSS, figures as ``data:image/png;base64`` URIs.
+
+    ``view3d``: the interactive 3D view's fragment (:func:`view3d_html`, plotly.js inline, loads
+    nothing), placed after the models' PNG; ``result["view3d"]`` says what it shows or why it is absent.
+    """
     e = html.escape
     parts = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
              f"<title>SEM vs SIFT: {e(Path(result['image_path']).name)}</title><style>{_CSS}</style></head><body>"]
@@ -1051,6 +1288,9 @@ def render_html(result: Mapping[str, Any], sides: Sequence[Side], figures: Mappi
     for lab, msg in result["failed"].items():
         parts.append(f"<div class='banner'><b>{e(lab)} built no reconstruction.</b> {e(msg)}</div>")
     parts.append("<h2>Side by side</h2>")
+    sentence = _hybrid_sentence(sides)
+    if sentence:
+        parts.append(f"<p class='cap'>{e(sentence)}</p>")
     parts.append(table_html(result, sides))
     al = result.get("alignment") or {}
     al_lines = []
@@ -1078,6 +1318,8 @@ def render_html(result: Mapping[str, Any], sides: Sequence[Side], figures: Mappi
             continue
         parts.append(f"<h2>{title}</h2><p class='cap'>{e(_CAPTIONS[key])}</p>"
                      f"<img alt='{e(title)}' src='data:image/png;base64,{_b64(figures[key])}'>")
+        if key == "models":
+            parts.append(_view3d_section(result.get("view3d") or {}, view3d))
     ex = [k for k in figures if k.startswith("pair_")]
     parts.append("<h2>Example pairs: SEM's matches against SIFT's inlier matches</h2>")
     if not ex:
@@ -1106,9 +1348,12 @@ def add_cli(subparsers) -> None:
         "The older form --input_path A --input_path2 B prints the metrics of two existing models "
         "side by side.",
     )
-    p.add_argument("image_path", nargs="?", type=Path, help="image folder")
-    p.add_argument("output_path_pos", nargs="?", type=Path, metavar="output_path",
-                   help="output folder (SEM's and SIFT's outputs and the report)")
+    from .cli_args import add_path_arguments  # IMAGE_PATH OUTPUT_PATH or --image_path/--output_path
+
+    add_path_arguments(p, ("image_path", "image folder"),
+                       ("output_path", "output folder (SEM's and SIFT's outputs and the report)",
+                        "the same as the positional OUTPUT_PATH; with --input_path/--input_path2: write the "
+                        "comparison as JSON here"), required=False)  # not needed by the table-only form
     p.add_argument("--reference_model", default=None, help="ground-truth COLMAP model folder")
     p.add_argument("--sem_model", default=None, help="use this SEM model / sem-sfm output instead of running SEM")
     p.add_argument("--sift_model", default=None, help="use this SIFT model / output instead of running SIFT")
@@ -1119,6 +1364,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--device", default=None, help="SEM device: auto | cpu | cuda")
     p.add_argument("--resize_max", type=int, default=None, help="longest side of the images fed to SEM")
     p.add_argument("--checkpoint", default=None, help="SEM checkpoint")
+    p.add_argument("--features", default=None, choices=("sem", "sem+sift"),
+                   help="sem+sift: also SEM's matches snapped to COLMAP's SIFT features, a third column SEM+SIFT")
     p.add_argument("--overwrite", action="store_true", help="recompute everything in OUTPUT_PATH")
     g = p.add_argument_group("two existing models, table only (older form)")
     g.add_argument("--input_path", "--input_path1", dest="input_path", default=None,
@@ -1126,7 +1373,6 @@ def add_cli(subparsers) -> None:
     g.add_argument("--input_path2", default=None, help="second model folder or sem-sfm output folder")
     g.add_argument("--label1", default=None, help="column name of the first (default: folder name)")
     g.add_argument("--label2", default=None, help="column name of the second (default: folder name)")
-    g.add_argument("--output_path", default=None, help="write the comparison as JSON here")
     p.set_defaults(func=_cli)
 
 
@@ -1142,7 +1388,7 @@ class _Overrides(argparse.Namespace):
 def _reconstruct_conf(args):
     from .reconstruct import conf_from_args
 
-    keys = ("pairs", "pairs_path", "device", "resize_max", "checkpoint")
+    keys = ("pairs", "pairs_path", "device", "resize_max", "checkpoint", "features")
     return conf_from_args(_Overrides(**{k: getattr(args, k) for k in keys}, preset=args.preset))
 
 
@@ -1155,10 +1401,10 @@ def _cli(args) -> int:
         from .evaluate import _cli_compare
 
         return _cli_compare(args)
-    if args.image_path is None or args.output_path_pos is None:
-        raise SemSfmError("compare: IMAGE_PATH and OUTPUT_PATH are required "
-                          "(or --input_path A --input_path2 B for a table of two models)")
-    res = compare(args.image_path, args.output_path_pos, args.reference_model, _reconstruct_conf(args),
+    if args.image_path is None or args.output_path is None:
+        args._parser.error("the following arguments are required: IMAGE_PATH (or --image_path), OUTPUT_PATH "
+                           "(or --output_path); or --input_path A --input_path2 B for a table of two models")
+    res = compare(args.image_path, args.output_path, args.reference_model, _reconstruct_conf(args),
                   PRESETS.get_conf(args.report_preset), sem_model=args.sem_model,
                   sift_model=args.sift_model, overwrite=args.overwrite)
     from .evaluate import format_table

@@ -9,6 +9,10 @@ generalised-mean (GeM) pooling::
 optionally concatenated with the GeM of the 1/8 map (``levels="32+8"``). Pairs are every image
 with its ``num_neighbours`` most similar images by cosine similarity (made symmetric, unique).
 
+Masks (``mask_path``, COLMAP's ``MASK_PATH/<image name>.png``, zero = ignore): the mean of the
+GeM becomes a mean weighted by the unmasked fraction of each feature cell, so masked pixels do
+not contribute (a fully masked image falls back to the unmasked pooling, with a warning).
+
 Descriptors are cached in ``global_descriptors.h5`` (one dataset per image, the configuration and
 the weights' identity in ``attrs["config"]``; a different configuration starts a fresh file).
 
@@ -50,9 +54,23 @@ class RetrievalConfig:
 PRESETS = Presets(RetrievalConfig, {"default": {}, "wide": {"num_neighbours": 20}})
 
 
-def gem(x, p: float = 3.0, eps: float = 1e-6):
-    """GeM pooling of ``x (B, C, H, W)`` -> ``(B, C)``."""
-    return x.clamp(min=eps).pow(p).mean(dim=(-2, -1)).pow(1.0 / p)
+def gem(x, p: float = 3.0, eps: float = 1e-6, weight=None):
+    """GeM pooling of ``x (B, C, H, W)`` -> ``(B, C)``; ``weight (H, W)`` (or broadcastable): the mean over
+    the cells becomes the mean weighted by it (a mask's unmasked fraction per cell)."""
+    y = x.clamp(min=eps).pow(p)
+    if weight is None:
+        return y.mean(dim=(-2, -1)).pow(1.0 / p)
+    w = weight.to(y)
+    return ((y * w).sum(dim=(-2, -1)) / w.sum(dim=(-2, -1)).clamp(min=1e-12)).pow(1.0 / p)
+
+
+def cell_weights(mask, size: tuple[int, int], grid: tuple[int, int]):
+    """Unmasked fraction of each cell of a ``grid = (h, w)`` feature map of an image fed at ``size = (W, H)``,
+    from ``mask (H0, W0)`` bool (True = used) of the image at its own size: ``(h, w)`` float32."""
+    import cv2
+
+    m = cv2.resize(mask.astype(np.float32), tuple(size), interpolation=cv2.INTER_AREA)
+    return cv2.resize(m, (grid[1], grid[0]), interpolation=cv2.INTER_AREA)
 
 
 def _size32(w: int, h: int, resize_max: int) -> tuple[int, int]:
@@ -76,23 +94,31 @@ def compute_descriptors(
     conf: RetrievalConfig | None = None,
     cache_path: str | Path | None = None,
     progress: bool = True,
+    mask_path: str | Path | None = None,
 ) -> np.ndarray:
     """L2-normalised global descriptors ``(N, D) float32`` of ``names`` (rows in that order).
 
-    With ``cache_path`` descriptors are read from / added to that h5 file.
+    With ``cache_path`` descriptors are read from / added to that h5 file. ``mask_path``: masks
+    (module doc); their identity (names, content hashes) is part of the cache's record.
     """
     import cv2
     import h5py
     import torch
     from tqdm import tqdm
 
-    from .match import MatchConfig, decode_gray, load_model, resolve_device
+    from .images import MaskSet, decode_gray, mask_identity, mask_to_upright
+    from .match import MatchConfig, load_model, resolve_device
 
     conf = conf or RetrievalConfig()
     if conf.levels not in ("32", "32+8"):
         raise SemSfmError(f"retrieval: unknown levels {conf.levels!r} (32 | 32+8)")
     image_path = Path(image_path)
-    record = json.dumps(_record(conf), sort_keys=True)
+    masks_ident = mask_identity(mask_path, names)
+    rec = _record(conf)
+    if masks_ident is not None:  # no mask file at all: the same descriptors as without masks
+        rec["masks"] = masks_ident
+    masks = MaskSet(mask_path if masks_ident is not None else None, image_path)
+    record = json.dumps(rec, sort_keys=True)
     cached: dict[str, np.ndarray] = {}
     if cache_path is not None:
         cache_path = Path(cache_path)
@@ -111,6 +137,8 @@ def compute_descriptors(
                 logger.info("retrieval: %s has another configuration; recomputing", cache_path)
                 cache_path.unlink()
     todo = [n for n in names if n not in cached]
+    if todo and masks.path is not None:
+        masks.check(todo)  # a bad mask stops before any work
     if todo:
         device = resolve_device(conf.device)
         if conf.num_threads > 0:
@@ -127,12 +155,25 @@ def compute_descriptors(
                 w, h = _size32(img.shape[1], img.shape[0], conf.resize_max)
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
                 x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None].to(device)
+                mask = masks.get(n)
+                if mask is not None:
+                    mask = mask_to_upright(mask, image_path / n)
+                    if not mask.any():
+                        logger.warning("retrieval: the mask of %s hides every pixel; pooling the whole image", n)
+                        mask = None
                 with torch.inference_mode():
                     f32, f8, _ = backbone(x)
                     base = deep.get("x", f32)
-                    parts = [torch.nn.functional.normalize(gem(base, conf.gem_p), dim=-1)]
+
+                    def weight(fmap):
+                        if mask is None:
+                            return None
+                        wgt = cell_weights(mask, (w, h), tuple(fmap.shape[-2:]))
+                        return torch.from_numpy(wgt) if wgt.sum() > 0 else None
+
+                    parts = [torch.nn.functional.normalize(gem(base, conf.gem_p, weight=weight(base)), dim=-1)]
                     if conf.levels == "32+8":
-                        parts.append(torch.nn.functional.normalize(gem(f8, conf.gem_p), dim=-1))
+                        parts.append(torch.nn.functional.normalize(gem(f8, conf.gem_p, weight=weight(f8)), dim=-1))
                     d = torch.nn.functional.normalize(torch.cat(parts, -1), dim=-1)[0]
                 cached[n] = d.float().cpu().numpy()
                 if cache_path is not None:
@@ -166,17 +207,18 @@ def pairs_retrieval(
     names: Sequence[str],
     conf: RetrievalConfig | None = None,
     cache_path: str | Path | None = None,
+    mask_path: str | Path | None = None,
 ) -> list[tuple[str, str]]:
-    """Top-k retrieval pairs of the images ``names`` in ``image_path``."""
+    """Top-k retrieval pairs of the images ``names`` in ``image_path`` (``mask_path``: masked pixels are not pooled)."""
     conf = conf or RetrievalConfig()
-    desc = compute_descriptors(image_path, names, conf, cache_path)
+    desc = compute_descriptors(image_path, names, conf, cache_path, mask_path=mask_path)
     pairs = pairs_from_descriptors(list(names), desc, conf.num_neighbours)
     logger.info("retrieval: %d pairs for %d images (k=%d)", len(pairs), len(names), conf.num_neighbours)
     return pairs
 
 
-def _pairs_mode(names, pconf, image_path, pairs_path):
-    return pairs_retrieval(image_path, names, RetrievalConfig(num_neighbours=pconf.overlap))
+def _pairs_mode(names, pconf, image_path, pairs_path, mask_path=None):
+    return pairs_retrieval(image_path, names, RetrievalConfig(num_neighbours=pconf.overlap), mask_path=mask_path)
 
 
 try:  # register as a pairs mode of sem_sfm.pairs

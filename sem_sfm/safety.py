@@ -291,6 +291,40 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
                 tmp.unlink()
 
 
+# ----------------------------------------------------------------------------- Ctrl-C
+
+
+@contextlib.contextmanager
+def sigint_deferred(what: str) -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) back while the block runs, then raise :class:`KeyboardInterrupt`.
+
+    For short writes that must not be left half-done, e.g. the features written into a user's
+    COLMAP database (pycolmap's transaction commits whatever was written when it is left by an
+    exception). An error of the block itself propagates as usual. Only in the main thread (the
+    one Python delivers signals to); elsewhere the block runs unchanged.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+
+    def hold(signum, frame):  # noqa: ARG001 - signal handler signature
+        if not received:
+            logger.warning("interrupt received: finishing %s first", what)
+        received.append(signum)
+
+    previous = signal.signal(signal.SIGINT, hold)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+    if received:
+        raise KeyboardInterrupt
+
+
 # ----------------------------------------------------------------------------- out of memory
 
 

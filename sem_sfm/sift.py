@@ -27,12 +27,13 @@ from pathlib import Path
 
 from .config import Presets, config_hash, replace, to_dict, write_config_json
 from .errors import SemSfmError
-from .images import list_images
+from .images import ImageScan, scan_for, scan_images, skipped_note, usable_names
 from .mapping import (
     MapConfig,
     VerifyConfig,
     _check_map_config,
     _map,
+    _read_record,
     open_database,
     prepare_output,
     two_view_geometry_options,
@@ -60,7 +61,9 @@ class SiftConfig:
     estimate_affine_shape: bool = False  # affine-covariant SIFT (slower)
     domain_size_pooling: bool = False  # DSP-SIFT descriptors (slower)
     # --- images and cameras
-    camera_mode: str = "SINGLE"  # AUTO | SINGLE (one shared camera) | PER_FOLDER | PER_IMAGE
+    # AUTO: as sem_sfm.database (a camera per size x EXIF camera, as COLMAP; one shared camera when no
+    # image has EXIF and all have one size) | SINGLE (one shared camera) | PER_FOLDER | PER_IMAGE
+    camera_mode: str = "AUTO"
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model of the new camera(s)
     camera_params: str = ""  # "p1,p2,..." of camera_model; "" = EXIF focal or 1.2 * max(W, H)
     # --- matching
@@ -129,12 +132,14 @@ def _extraction_options(conf: SiftConfig):
     return o
 
 
-def _reader_options(conf: SiftConfig):
+def _reader_options(conf: SiftConfig, mask_path=None):
     import pycolmap
 
     o = pycolmap.ImageReaderOptions()
     o.camera_model = conf.camera_model
     o.camera_params = conf.camera_params
+    if mask_path is not None:
+        o.mask_path = str(mask_path)
     return o
 
 
@@ -154,14 +159,25 @@ def _matching_options(conf: SiftConfig):
 
 
 def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | Path | None = None,
-             conf: SiftConfig | None = None, overwrite: bool = False) -> Path:
+             conf: SiftConfig | None = None, overwrite: bool = False, scan: ImageScan | None = None,
+             features_only: bool = False, mask_path: str | Path | None = None) -> Path:
     """COLMAP's SIFT SfM of ``image_path`` into ``output_path``; returns ``output_path/sparse/0``.
+
+    ``features_only``: stop after extraction and matching and return ``output_path/database.db``
+    (SIFT keypoints, descriptors and unverified matches: what ``sem-sfm reconstruct --features
+    sem+sift`` combines with SEM's matches, :mod:`sem_sfm.hybrid`). ``config.json`` then records
+    ``features_complete`` with the two stages' times, and a later full run with the same settings
+    goes on from verification with these very features (its timings keep their extraction and
+    matching times); a finished full run also serves a ``features_only`` call.
 
     With ``pairs_path`` only those pairs are matched (``matching`` becomes ``"pairs"``; every
     name must be an image of ``image_path``). A finished output with the same configuration,
     images and pairs is returned as is; an unfinished one (same settings) is resumed; any
     other non-empty ``output_path`` is refused unless ``overwrite``, which replaces only
-    what this function writes there.
+    what this function writes there. ``scan``: the :func:`sem_sfm.images.scan_images` of
+    ``image_path`` made earlier in the same run (``sem-sfm reconstruct``); without it the folder is
+    scanned here. ``mask_path``: COLMAP's masks (``MASK_PATH/<image name>.png``, zero = no
+    feature there), given to COLMAP's reader; their identity is part of the cache key.
     """
     import pycolmap
 
@@ -169,7 +185,8 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
 
     conf = conf or SiftConfig()
     image_path, output_path = Path(image_path), Path(output_path)
-    names = list_images(image_path)
+    scan = scan_for(image_path, scan)
+    names = usable_names(scan, image_path)
     pairs = None
     if pairs_path is not None:
         pairs = read_pairs(pairs_path, names)
@@ -181,49 +198,100 @@ def run_sift(image_path: str | Path, output_path: str | Path, pairs_path: str | 
         raise SemSfmError("SIFT matching 'pairs' needs a pairs file (--pairs_path)")
     _check(conf)
     if len(names) < 2:
-        from .images import skipped_note
-
         raise SemSfmError(f"SIFT: {image_path} holds {len(names)} usable image; at least 2 are needed"
-                          + skipped_note(image_path))
+                          + skipped_note(scan))
     from .safety import output_lock
 
     with output_lock(output_path, "sem-sfm sift"):
-        return _run_sift(image_path, output_path, pairs_path, pairs, names, conf, overwrite)
+        return _run_sift(image_path, output_path, pairs_path, pairs, names, conf, overwrite, scan, features_only,
+                         mask_path=mask_path)
 
 
 def _run_sift(image_path: Path, output_path: Path, pairs_path, pairs, names: list[str], conf: SiftConfig,
-              overwrite: bool) -> Path:
+              overwrite: bool, scan: ImageScan, features_only: bool = False, mask_path=None) -> Path:
     import pycolmap
 
+    from .images import mask_identity
+
+    masks_ident = mask_identity(mask_path, names)  # None: no mask file, the same as no masks
     key = config_hash({"config": to_dict(conf), "images": names, "pairs": pairs,
-                       "image_path": str(image_path.resolve())})
+                       "image_path": str(image_path.resolve()),
+                       **({"masks": masks_ident} if masks_ident is not None else {})})
     state = prepare_output(output_path, key, "sift", overwrite, _SIFT_OWNED, keep=set())
     sparse = output_path / "sparse" / "0"
+    database_path = output_path / "database.db"
     if state == "cached":
         logger.info("%s is up to date (same configuration, images and pairs)", output_path)
-        return sparse
+        return database_path if features_only else sparse
+    # extraction and matching done by an earlier features_only call with the same key: not redone
+    previous = _read_record(output_path) if state == "resume" else None
+    done = (previous or {}).get("feature_timings") if (previous or {}).get("features_complete") else None
+    if done is not None and features_only and database_path.is_file():
+        return database_path
     output_path.mkdir(parents=True, exist_ok=True)
-    database_path = output_path / "database.db"
     record = dict(stage="sift", key=key, image_path=str(image_path),
                   pairs_path=str(pairs_path) if pairs_path else None, num_images=len(names),
                   pycolmap_version=pycolmap.__version__)
-    from .images import scan_images
-
-    record["skipped_images"] = scan_images(image_path).summary()["skipped"]  # what list_images left out
+    record["skipped_images"] = scan.summary()["skipped"]  # what the scan left out
+    if done is not None and database_path.is_file():
+        record.update(features_complete=True, feature_timings=done)
     write_config_json(output_path / "config.json", conf, complete=False, **record)
     if state == "resume":
         logger.info("resuming the unfinished SIFT run in %s", output_path)
     device = pycolmap.Device.__members__[conf.device]
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    if done is not None and database_path.is_file():
+        logger.info("SIFT features of %s reused (extracted and matched by an earlier run)", database_path)
+        timings.update(done)
+        t_start -= sum(done.values())  # the total counts them
+    else:
+        _extract_and_match(image_path, output_path, database_path, pairs, names, conf, scan, device, timings,
+                           mask_path=mask_path if masks_ident is not None else None)
+        if features_only:
+            record.update(features_complete=True,
+                          feature_timings={k: round(timings[k], 3) for k in ("extraction", "matching")})
+            write_config_json(output_path / "config.json", conf, complete=False, **record)
+            return database_path
+
+    t0 = time.perf_counter()
+    if not conf.guided_matching:
+        verify(database_path, None, conf.verify)
+    timings["verification"] = time.perf_counter() - t0
+
+    sparse, summary, map_timings = _map(database_path, image_path, output_path, conf.map)
+    timings.update(map_timings)
+    timings["total"] = time.perf_counter() - t_start
+    write_timings(output_path, timings)
+    record["num_images"] = summary.pop("num_images")
+    write_config_json(output_path / "config.json", conf, complete=True, **record, **summary)
+    logger.info("SIFT pipeline done in %.1f s: %s", timings["total"],
+                ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "total"))
+    return sparse
+
+
+def _extract_and_match(image_path: Path, output_path: Path, database_path: Path, pairs, names: list[str],
+                       conf: SiftConfig, scan: ImageScan, device, timings: dict, mask_path=None) -> None:
+    """SIFT extraction of ``names`` and matching (exhaustive or ``pairs``) into ``database_path``
+    (``mask_path``: COLMAP's masks, checked here first)."""
+    import pycolmap
+
+    if mask_path is not None:
+        from .images import MaskSet
+
+        MaskSet(mask_path, image_path, scan).check(names)  # a bad mask: sem-sfm's error, not COLMAP's log
 
     t0 = time.perf_counter()
     logger.info("SIFT extraction of %d images (max %d px, %d features)", len(names),
                 conf.max_image_size, conf.max_num_features)
+    from .database import plan_cameras
+
+    colmap_mode = plan_cameras(image_path, names, conf.camera_mode, scan)  # the cameras SEM's database gets
     pycolmap.extract_features(
         str(database_path), str(image_path), image_names=names,
-        camera_mode=pycolmap.CameraMode.__members__[conf.camera_mode],
-        reader_options=_reader_options(conf), extraction_options=_extraction_options(conf),
+        camera_mode=pycolmap.CameraMode.__members__[colmap_mode],
+        reader_options=_reader_options(conf, mask_path),
+        extraction_options=_extraction_options(conf),
         device=device,
     )
     timings["extraction"] = time.perf_counter() - t0
@@ -265,21 +333,6 @@ def _run_sift(image_path: Path, output_path: Path, pairs_path, pairs, names: lis
                                    device=device)
     timings["matching"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    if not conf.guided_matching:
-        verify(database_path, None, conf.verify)
-    timings["verification"] = time.perf_counter() - t0
-
-    sparse, summary, map_timings = _map(database_path, image_path, output_path, conf.map)
-    timings.update(map_timings)
-    timings["total"] = time.perf_counter() - t_start
-    write_timings(output_path, timings)
-    record["num_images"] = summary.pop("num_images")
-    write_config_json(output_path / "config.json", conf, complete=True, **record, **summary)
-    logger.info("SIFT pipeline done in %.1f s: %s", timings["total"],
-                ", ".join(f"{k} {v:.1f} s" for k, v in timings.items() if k != "total"))
-    return sparse
-
 
 def _keep_only_pairs(database_path: Path, pairs) -> None:
     """Delete the matches (and two-view geometries) of every pair not in ``pairs``."""
@@ -314,7 +367,7 @@ def add_cli(subparsers) -> None:
                    help="named SiftConfig (default %(default)s)")
     p.add_argument("--max_image_size", type=int, default=None, help="override (default 1600)")
     p.add_argument("--max_num_features", type=int, default=None, help="override (default 8192)")
-    p.add_argument("--camera_mode", choices=CAMERA_MODES, default=None, help="override (default SINGLE)")
+    p.add_argument("--camera_mode", choices=CAMERA_MODES, default=None, help="override (default AUTO: a camera per size x EXIF camera, as sem-sfm database)")
     p.add_argument("--camera_model", default=None, help="override (default SIMPLE_RADIAL)")
     p.add_argument("--mapper", choices=("incremental", "global"), default=None,
                    help="override the mapper (default incremental)")
@@ -336,10 +389,9 @@ def _cli(args) -> int:
     if args.mapper is not None:
         over.setdefault("map", {})["mapper"] = args.mapper
     conf = SIFT_PRESETS.get_conf(args.preset, over)
-    out = run_sift(args.image_path, args.output_path, args.pairs_path, conf, overwrite=args.overwrite)
-    from .images import scan_images
-
-    skipped = scan_images(args.image_path).skipped
+    scan = scan_images(args.image_path)  # once: run_sift works from it, and its skipped files are listed below
+    out = run_sift(args.image_path, args.output_path, args.pairs_path, conf, overwrite=args.overwrite, scan=scan)
+    skipped = scan.skipped
     if skipped:
         print(f"skipped {len(skipped)} file(s) of the image folder:")
         for name, reason in skipped:

@@ -45,6 +45,7 @@ import numpy as np
 
 from .config import Presets, config_hash, to_dict, write_config_json
 from .errors import NothingReconstructed, SemSfmError
+from .geometry import epipolar_distances, known_pose_geometry, undistorted_pixels
 
 logger = logging.getLogger(__name__)
 
@@ -84,48 +85,6 @@ def _check(conf: TriangulateConfig) -> None:
         raise SemSfmError("triangulate: error thresholds must be positive")
     if conf.min_num_inliers < 1:
         raise SemSfmError(f"triangulate: min_num_inliers must be at least 1, got {conf.min_num_inliers}")
-
-
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
-def epipolar_distances(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    """Symmetric epipolar distance (pixels): mean of the distances of ``x1 (M,2)`` to the line
-    ``F x0`` and of ``x0 (M,2)`` to ``F^T x1``, for ``x1^T F x0 = 0``."""
-    h0 = np.concatenate([x0, np.ones((len(x0), 1))], 1)
-    h1 = np.concatenate([x1, np.ones((len(x1), 1))], 1)
-    l1 = h0 @ F.T  # lines in image 1
-    l0 = h1 @ F  # lines in image 0
-    r = np.abs(np.sum(h1 * l1, 1))
-    return 0.5 * r * (1.0 / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-12)
-                      + 1.0 / np.maximum(np.hypot(l0[:, 0], l0[:, 1]), 1e-12))
-
-
-def known_pose_geometry(model, image_id0: int, image_id1: int):
-    """``(E, F, cam1_from_cam0)`` of two images of a model: ``x1^T F x0 = 0`` in COLMAP pixels.
-
-    Only for pinhole-like cameras the epipolar constraint is exact in pixels; for cameras with
-    distortion the points are undistorted with the camera model first (see :func:`verify_with_poses`).
-    """
-    A, B = model.image(image_id0), model.image(image_id1)
-    rel = B.cam_from_world() * A.cam_from_world().inverse()
-    R = np.asarray(rel.rotation.matrix())
-    t = np.asarray(rel.translation, np.float64)
-    E = _skew(t) @ R
-    K0 = np.asarray(model.cameras[A.camera_id].calibration_matrix())
-    K1 = np.asarray(model.cameras[B.camera_id].calibration_matrix())
-    F = np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
-    return E, F, rel
-
-
-def undistorted_pixels(camera, xy: np.ndarray) -> np.ndarray:
-    """Keypoints ``(M,2)`` of a possibly distorted camera mapped to its ideal pinhole pixels."""
-    if len(xy) == 0:
-        return xy.reshape(0, 2)
-    norm = np.asarray(camera.cam_from_img(np.ascontiguousarray(xy, np.float64)))  # (M, 2) normalised
-    K = np.asarray(camera.calibration_matrix())
-    return norm @ K[:2, :2].T + K[:2, 2]
 
 
 def verify_with_poses(database_path: Path, model, conf: TriangulateConfig) -> dict[str, int]:

@@ -20,9 +20,12 @@ that, the database is restored from the backup. Afterwards ``sem-sfm verify`` + 
 
 Command line (flags added to ``sem-sfm match``)::
 
-    sem-sfm match --database_path EXISTING.db --image_path DIR --output_path WORK_DIR \
+    sem-sfm match --database_path EXISTING.db --image_path DIR [--output_path WORK_DIR] \
         [--replace-features] [--pairs exhaustive|sequential|covisibility] [--reference_model MODEL]
         [--pairs_path pairs.txt] [--overlap 10] [--num_covisible 20] [SEM flags of sem-sfm match]
+
+Without ``--output_path`` SEM's cache is kept beside the database, in ``EXISTING.db.sem-sfm/``
+(:func:`work_folder_for`), like COLMAP's matchers, which need nothing but the database.
 
 Covisibility pairs: :func:`pairs_from_covisibility` pairs every image of a COLMAP model with the
 ``num_covisible`` images that observe the most 3D points in common with it (hloc's recipe); the
@@ -45,8 +48,10 @@ import numpy as np
 
 from .config import Presets, from_dict, to_dict, write_config_json
 from .errors import SemSfmError
+from .hybrid import FEATURE_MODES, HybridConfig
 from .match import MatchConfig
 from .pairs import Pair, register_pairs_mode, unique_pairs, write_pairs
+from .sift import SiftConfig
 from .tracks import TracksConfig
 
 logger = logging.getLogger(__name__)
@@ -64,6 +69,11 @@ class WorkflowConfig:
     num_covisible: int = 20  # covisibility: pair each image with its N most co-visible images of the model
     match: MatchConfig = field(default_factory=MatchConfig)  # SEM settings (sem_sfm.match)
     tracks: TracksConfig = field(default_factory=TracksConfig)  # dense matches -> keypoints (sem_sfm.tracks)
+    # sem: SEM's keypoints and matches | sem+sift: COLMAP's SIFT keypoints and matches of the same pairs (extracted
+    # into WORK/sift/) plus SEM's matches snapped to them (sem_sfm.hybrid), written into the database instead
+    features: str = "sem"
+    hybrid: HybridConfig = field(default_factory=HybridConfig)  # sem+sift: snapping and union
+    sift: SiftConfig = field(default_factory=SiftConfig)  # sem+sift: SIFT extraction and matching
 
 
 PRESETS = Presets(
@@ -371,16 +381,27 @@ def _compute_pairs(conf: WorkflowConfig, image_path: Path, output_path: Path, na
     return target, pairs
 
 
+#: suffix of the default work folder of :func:`match_into_database`: ``database.db`` -> ``database.db.sem-sfm``
+WORK_FOLDER_SUFFIX = ".sem-sfm"
+
+
+def work_folder_for(database_path: str | os.PathLike) -> Path:
+    """The default work folder (SEM's cache) of :func:`match_into_database`: ``<database>.sem-sfm``."""
+    p = Path(database_path)
+    return p.with_name(p.name + WORK_FOLDER_SUFFIX)
+
+
 def match_into_database(
     database_path: str | os.PathLike,
     image_path: str | os.PathLike,
-    output_path: str | os.PathLike,
+    output_path: str | os.PathLike | None,
     pairs_path: str | os.PathLike | None = None,
     conf: WorkflowConfig | None = None,
     reference_model: str | os.PathLike | None = None,
     replace_features: bool = False,
     raw_matches_path: str | os.PathLike | None = None,
     progress: bool = True,
+    mask_path: str | os.PathLike | None = None,
 ) -> Path:
     """Add SEM keypoints and matches for the images of an existing COLMAP database; returns it.
 
@@ -390,12 +411,16 @@ def match_into_database(
         output_path: work folder for ``pairs.txt``, ``matches_raw.h5``, ``features.h5``,
             ``matches.h5`` (hloc layout), ``tracks.json`` and ``match_into_database.json``.
             SEM's results there are cached and resumable (see :func:`sem_sfm.match.run_match`).
+            None: ``<database>.sem-sfm`` beside the database (:func:`work_folder_for`), as COLMAP's
+            matchers need no folder of their own.
         pairs_path: match these pairs (names must be images of the database); else ``conf.pairs``.
         conf: pairing, SEM and merge settings.
         reference_model: COLMAP model for ``conf.pairs == "covisibility"``.
         replace_features: allow replacing features already in the database (backed up first).
         raw_matches_path: dense matches already computed in ``matches_raw.h5`` layout (by an
             earlier ``sem-sfm match`` or another dense matcher); SEM is then not run.
+        mask_path: COLMAP-style masks (``MASK_PATH/<image name>.png``, zero = ignore) for SEM's
+            matches (:func:`sem_sfm.match.run_match`).
 
     Raises :class:`SemSfmError` for a missing database or image, an image whose size differs from
     its camera's, a database holding features without ``replace_features``, or bad pairs. The
@@ -406,7 +431,8 @@ def match_into_database(
     from .tracks import run_tracks
 
     conf = conf or WorkflowConfig()
-    database_path, image_path, output_path = Path(database_path), Path(image_path), Path(output_path)
+    database_path, image_path = Path(database_path), Path(image_path)
+    output_path = work_folder_for(database_path) if output_path is None else Path(output_path)
     if not database_path.is_file():
         raise SemSfmError(f"database {database_path} does not exist")
     if output_path.exists() and not output_path.is_dir():
@@ -424,6 +450,7 @@ def match_into_database(
             "(the database is backed up first)"
         )
     output_path.mkdir(parents=True, exist_ok=True)
+    logger.info("workflow: SEM's cache (pairs, dense matches, tracks) for %s: %s", database_path, output_path)
     pairs_file, pairs = _compute_pairs(
         conf, image_path, output_path, names,
         Path(pairs_path) if pairs_path is not None else None,
@@ -438,28 +465,44 @@ def match_into_database(
             raise SemSfmError(f"raw matches file {raw} does not exist")
         logger.info("workflow: using the dense matches of %s (SEM not run)", raw)
     else:
-        raw = run_match(image_path, pairs_file, output_path / "matches_raw.h5", conf.match, progress=progress)
+        raw = run_match(image_path, pairs_file, output_path / "matches_raw.h5", conf.match, progress=progress,
+                        mask_path=mask_path)
     timings["match"] = time.perf_counter() - t
     t = time.perf_counter()
-    run_tracks(raw, output_path, conf.tracks, pairs=pairs)
+    if conf.features not in FEATURE_MODES:
+        raise SemSfmError(f"unknown features {conf.features!r} ({' | '.join(FEATURE_MODES)})")
+    if conf.features == "sem+sift":  # SIFT of the same pairs (its own folder), SEM's matches snapped to it
+        from .hybrid import run_hybrid
+        from .sift import run_sift
+
+        sift_db = run_sift(image_path, output_path / "sift", pairs_file, conf.sift, features_only=True,
+                           mask_path=mask_path)
+        timings["sift"] = time.perf_counter() - t
+        t = time.perf_counter()
+        run_hybrid(raw, sift_db, output_path, conf.hybrid, conf.tracks, pairs=pairs, image_names=names)
+    else:
+        run_tracks(raw, output_path, conf.tracks, pairs=pairs)
     timings["tracks"] = time.perf_counter() - t
     features_h5, matches_h5 = output_path / "features.h5", output_path / "matches.h5"
 
     t = time.perf_counter()
     backup = None
-    if has_features:
-        backup = backup_database(database_path)
-        logger.warning("workflow: backed up %s to %s before replacing its features", database_path, backup)
-        print(f"backup of {database_path}: {backup}")
-    try:
+    from .safety import sigint_deferred
+
+    with sigint_deferred(f"writing SEM's features into {database_path}"):  # Ctrl-C: after the import
         if has_features:
-            clear_features(database_path)
-        import_features(database_path, features_h5, matches_h5, pairs_file)
-    except BaseException:
-        if backup is not None:
-            restore_database(backup, database_path)
-            logger.error("workflow: import failed; %s restored from %s", database_path, backup)
-        raise
+            backup = backup_database(database_path)
+            logger.warning("workflow: backed up %s to %s before replacing its features", database_path, backup)
+            print(f"backup of {database_path}: {backup}")
+        try:
+            if has_features:
+                clear_features(database_path)
+            import_features(database_path, features_h5, matches_h5, pairs_file)
+        except BaseException:
+            if backup is not None:
+                restore_database(backup, database_path)
+                logger.error("workflow: import failed; %s restored from %s", database_path, backup)
+            raise
     timings["import"] = time.perf_counter() - t
     if non_feature_digest(database_path) != digest:  # pragma: no cover - only feature tables are written
         raise SemSfmError(f"internal error: tables other than features of {database_path} changed; "
@@ -488,7 +531,8 @@ def add_match_database_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("matching into an existing COLMAP database")
     g.add_argument("--database_path", type=Path, default=None,
                    help="existing COLMAP database: add SEM keypoints/matches for its images (ids kept); "
-                   "--output_path is then a work folder and --pairs_path is optional")
+                   "--output_path is then SEM's work folder (cache), by default DATABASE_PATH.sem-sfm beside "
+                   "the database, and --pairs_path is optional")
     g.add_argument("--replace-features", dest="replace_features", action="store_true",
                    help="replace keypoints/matches already in the database (it is backed up first)")
     g.add_argument("--pairs", dest="pairs_mode", default=None,
@@ -498,23 +542,30 @@ def add_match_database_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--overlap", type=int, default=None, help="sequential: neighbours after each image (default 10)")
     g.add_argument("--raw_matches_path", type=Path, default=None,
                    help="use these dense matches (matches_raw.h5 layout) instead of running SEM")
+    g.add_argument("--features", dest="features", choices=FEATURE_MODES, default=None,
+                   help="sem (default): SEM's keypoints and matches; sem+sift: COLMAP's SIFT keypoints and matches of "
+                   "the same pairs plus SEM's matches snapped to them (sem_sfm.hybrid)")
 
 
 def cli_match_into_database(args: argparse.Namespace, match_conf: MatchConfig) -> int:
-    """``sem-sfm match --database_path ...``: called by :mod:`sem_sfm.match`'s CLI."""
+    """``sem-sfm match --database_path ...``: called by :func:`_cli_match` (this module's wrapper of
+    ``sem-sfm match``)."""
     over = {"match": to_dict(match_conf)}
     if args.pairs_mode is not None:
         over["pairs"] = args.pairs_mode
     elif args.reference_model is not None and args.pairs_path is None:
         over["pairs"] = "covisibility"
-    for k in ("num_covisible", "overlap"):
+    for k in ("num_covisible", "overlap", "features"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     conf = from_dict(WorkflowConfig, {**to_dict(WorkflowConfig()), **over})
+    work = Path(args.output_path) if args.output_path is not None else work_folder_for(args.database_path)
+    if args.output_path is None:
+        print(f"SEM's cache (pairs, dense matches, tracks; reused by a re-run): {work}")
     db = match_into_database(
-        args.database_path, args.image_path, args.output_path, pairs_path=args.pairs_path, conf=conf,
+        args.database_path, args.image_path, work, pairs_path=args.pairs_path, conf=conf,
         reference_model=args.reference_model, replace_features=args.replace_features,
-        raw_matches_path=args.raw_matches_path,
+        raw_matches_path=args.raw_matches_path, mask_path=getattr(args, "mask_path", None),
     )
     c = feature_counts(db)
     print(f"{db}: SEM keypoints for {c['keypoints']} images, {c['matches']} matched pairs; "
@@ -523,6 +574,23 @@ def cli_match_into_database(args: argparse.Namespace, match_conf: MatchConfig) -
 
 
 def add_cli(subparsers) -> None:
-    """No subcommand of its own: importing this module registers the ``covisibility`` pairs mode;
-    the database flags live on ``sem-sfm match``."""
-    return None
+    """No subcommand of its own: importing this module registers the ``covisibility`` pairs mode,
+    and this adds the database flags (:func:`add_match_database_args`) to ``sem-sfm match``, which
+    must be registered before (``sem_sfm.cli.STAGE_MODULES`` lists ``sem_sfm.match`` first).
+
+    The wiring lives here, not in :mod:`sem_sfm.match`, so that ``match`` (below) never imports
+    this module (above it: it runs ``run_match``)."""
+    p = subparsers.choices.get("match")
+    if p is None:
+        raise RuntimeError("sem_sfm.workflow.add_cli: register `sem-sfm match` (sem_sfm.match.add_cli) first")
+    add_match_database_args(p)
+    p.set_defaults(func=_cli_match)
+
+
+def _cli_match(args: argparse.Namespace) -> int:
+    """``sem-sfm match``: into a database with ``--database_path``, else :mod:`sem_sfm.match`'s own CLI."""
+    from . import match
+
+    if getattr(args, "database_path", None) is not None:
+        return cli_match_into_database(args, match.conf_from_args(args))
+    return match._cli(args)

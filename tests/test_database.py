@@ -102,13 +102,17 @@ def test_exif_focal_prior(tmp_path):
 
 def test_single_camera_with_different_sizes_is_refused(tmp_path):
     img = make_images(tmp_path / "images", ["a.png", "b.png"], size=lambda n: (64, 48) if n == "a.png" else (80, 48))
-    with pytest.raises(SemSfmError, match="differ in size.*PER_IMAGE"):
-        D.create_database(img, tmp_path / "db.db")
+    single = D.DatabaseConfig(camera_mode="SINGLE")
+    with pytest.raises(SemSfmError, match=r"a\.png \(64x48\) and .*b\.png \(80x48\) differ in size.*AUTO.*PER_IMAGE"):
+        D.create_database(img, tmp_path / "db.db", single)
     assert not (tmp_path / "db.db").exists()
     with pytest.raises(SemSfmError, match="differ in size"):  # also with given intrinsics
-        D.create_database(img, tmp_path / "db.db", D.DatabaseConfig(camera_params="50,32,24,0"))
+        D.create_database(img, tmp_path / "db.db", D.DatabaseConfig(camera_mode="SINGLE", camera_params="50,32,24,0"))
     D.create_database(img, tmp_path / "db.db", D.DatabaseConfig(camera_mode="PER_IMAGE"))
     assert len(D.image_ids(tmp_path / "db.db")) == 2
+    D.create_database(img, tmp_path / "auto.db")  # the default (AUTO): a camera per size
+    with D.open_database(tmp_path / "auto.db") as db:
+        assert sorted((c.width, c.height) for c in db.read_all_cameras()) == [(64, 48), (80, 48)]
 
 
 def test_overwrite_and_image_list(tmp_path):

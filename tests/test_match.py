@@ -20,7 +20,8 @@ torch = pytest.importorskip("torch")
 
 from sem_sfm import h5io  # noqa: E402
 from sem_sfm.errors import SemSfmError  # noqa: E402
-from sem_sfm.match import MatchConfig, resized_size, run_match, to_original  # noqa: E402
+from sem_sfm.images import resized_size  # noqa: E402
+from sem_sfm.match import MatchConfig, run_match, to_original  # noqa: E402
 from sem_sfm.pairs import write_pairs  # noqa: E402
 
 W, H = 256, 192
@@ -157,6 +158,44 @@ def test_foreign_output_is_not_overwritten(images, tmp_path):
     assert out.read_bytes() == before
 
 
+def test_match_works_from_a_given_scan_and_scans_alone_otherwise(images, tmp_path, monkeypatch):
+    """Handed a scan (as `reconstruct` does), run_match takes the image names from it and never walks the
+    folder; on its own it walks it once; a scan of another folder is refused."""
+    import shutil
+
+    from sem_sfm import images as images_mod
+    from sem_sfm.images import ImageScan, scan_images
+
+    root, names = images
+    walks = []
+    real_walk = images_mod._candidates
+    monkeypatch.setattr(images_mod, "_candidates", lambda *a, **k: walks.append(a[0]) or real_walk(*a, **k))
+    pp = tmp_path / "pairs.txt"
+    write_pairs(pp, [(names[0], names[1])])
+    out = tmp_path / "matches_raw.h5"
+    scan = scan_images(root)
+    assert len(walks) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        run_match(root, pp, out, _conf(), progress=False, scan=scan)
+        assert len(walks) == 1  # no second walk
+        assert h5io.list_raw_pairs(out) == [(names[0], names[1])]
+        # the names are the scan's: a scan without names[1] makes the pair unknown
+        partial = ImageScan(names=[names[0], names[2]], sizes={n: scan.sizes[n] for n in (names[0], names[2])},
+                            root=str(root))
+        with pytest.raises(SemSfmError, match=f"image '{names[1]}' is not among the 2 images"):
+            run_match(root, pp, out, _conf(), progress=False, scan=partial)
+        other = tmp_path / "other"
+        other.mkdir()
+        for n in names[:2]:
+            shutil.copy(root / n, other / n)
+        with pytest.raises(SemSfmError, match="image scan of .*other was handed to a stage of"):
+            run_match(root, pp, out, _conf(), progress=False, scan=scan_images(other))
+        assert len(walks) == 2
+        run_match(root, pp, out, _conf(), progress=False)  # on its own (cached result): one walk of its own
+    assert len(walks) == 3
+
+
 def test_missing_checkpoint_is_an_error(images, tmp_path):
     root, names = images
     with pytest.raises(SemSfmError, match="does not exist"):
@@ -215,7 +254,8 @@ def test_exif_orientation_maps_back_to_the_stored_frame(tmp_path, orientation):
     uses. Every upright pixel must map to the stored pixel holding the same value."""
     from PIL import Image
 
-    from sem_sfm.match import _apply, decode_gray, upright_to_stored
+    from sem_sfm.images import decode_gray, upright_to_stored
+    from sem_sfm.match import _apply
 
     rng = np.random.default_rng(orientation)
     raw = cv2.GaussianBlur((rng.random((40, 64, 3)) * 255).astype(np.uint8), (0, 0), 1.5)

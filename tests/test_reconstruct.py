@@ -170,6 +170,77 @@ def test_reconstruct_end_to_end_caches_and_refuses_foreign_output(scene, tmp_pat
     assert (foreign / "notes.txt").read_text() == "mine"
 
 
+def test_reconstruct_scans_the_image_folder_once(scene, tmp_path, monkeypatch):
+    """One `reconstruct` run (pairs, real SEM matching, database, verify, mapping and the SIFT baseline) walks the
+    image folder once and opens each file there once: every stage works from that one scan, and the files it
+    skipped are reported from it (by reconstruct and by the SIFT stage)."""
+    import shutil
+
+    from sem_sfm import h5io, images
+    from sem_sfm.errors import NothingReconstructed
+    from sem_sfm.mapping import MapConfig, VerifyConfig
+    from sem_sfm.match import MatchConfig
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+    from sem_sfm.sift import SiftConfig
+
+    root, gt = scene
+    img = tmp_path / "images"
+    img.mkdir()
+    names = sorted(gt)[:4]
+    for n in names:
+        shutil.copy(root / "images" / n, img / n)
+    (img / "notes.jpg").write_text("not a photo")
+    shutil.copy(img / names[0], img / "zz_copy.png")  # same bytes as names[0]: skipped as a duplicate
+    images._PROBE_CACHE.clear()  # every file is really opened, not served from an earlier test's probe
+    images._DIGEST_CACHE.clear()
+
+    walks, scans, probes = [], [], []
+    real_walk, real_scan, real_probe = images._candidates, images.scan_images, images._probe
+    monkeypatch.setattr(images, "_candidates", lambda *a, **k: walks.append(a[0]) or real_walk(*a, **k))
+    monkeypatch.setattr(images, "scan_images", lambda *a, **k: scans.append(a[0]) or real_scan(*a, **k))
+    monkeypatch.setattr(images, "_probe", lambda path: probes.append(Path(path).name) or real_probe(path))
+
+    seeded = {"random_seed": 0, "num_threads": 1}
+    conf = ReconstructConfig(
+        match=MatchConfig(resize_max=128, device="cpu", num_threads=1),
+        verify=VerifyConfig(**seeded), map=MapConfig(**seeded),
+        sift=SiftConfig(max_image_size=320, max_num_features=1024, num_threads=1,
+                        verify=VerifyConfig(**seeded), map=MapConfig(**seeded)))
+    out = tmp_path / "out"
+
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            try:
+                reconstruct(img, out, conf, with_sift=True)
+            except NothingReconstructed:  # SEM's map may fail on 4 tiny views; the stages still ran
+                pass
+        return json.loads((out / "reconstruct.json").read_text())
+
+    summary = run()
+    assert len(walks) == 1 and len(scans) == 1, (walks, scans)
+    assert sorted(probes) == sorted(names + ["notes.jpg", "zz_copy.png"])  # each file checked once, by the scan
+    # the stages really ran from that scan: SEM matched all 6 pairs of the 4 usable images, the database holds
+    # them, mapping and SIFT ran (SIFT records what the scan skipped)
+    assert len(h5io.list_raw_pairs(out / "matches_raw.h5")) == 6
+    assert json.loads((out / "database.db.config.json").read_text())["num_images"] == 4
+    for stage in ("pairs", "match", "tracks", "database", "sift"):
+        assert summary["stages"][stage]["complete"] and not summary["stages"][stage]["cached"], stage
+    assert (out / "sem" / "config.json").is_file()  # run_mapping was called (it writes its record first)
+    skipped = {s["name"]: s["reason"] for s in summary["images"]["skipped"]}
+    assert summary["images"]["num_images"] == 4
+    assert set(skipped) == {"notes.jpg", "zz_copy.png"}
+    assert skipped["zz_copy.png"] == f"duplicate: same bytes as {names[0]}"
+    sift_rec = json.loads((out / "sift" / "config.json").read_text())
+    assert {s["name"] for s in sift_rec["skipped_images"]} == set(skipped)
+
+    # a re-run that reuses every stage still scans once (to notice a changed folder), and only once
+    walks.clear(), scans.clear(), probes.clear()
+    again = run()
+    assert len(walks) == 1 and len(scans) == 1
+    assert again["stages"]["match"]["cached"] and again["stages"]["sift"]["cached"]
+
+
 @pytest.mark.slow
 def test_kill_during_matching_then_rerun_loses_nothing(scene, tmp_path):
     """kill -9 the real command while it matches; the re-run keeps every finished pair."""

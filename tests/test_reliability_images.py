@@ -209,7 +209,7 @@ def test_large_and_tiny_images_are_kept_and_reported(tmp_path):
     assert scan.names == ["small.png", "wide.png"]
     assert scan.large == ["wide.png"] and scan.sizes["wide.png"] == (8200, 70)
     assert scan.tiny == ["small.png"]
-    from sem_sfm.match import resized_size
+    from sem_sfm.images import resized_size
 
     assert resized_size(8200, 70, 640) == (640, 5)  # matching resizes before SEM
 

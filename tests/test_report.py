@@ -133,6 +133,12 @@ def test_report_metrics_equal_the_evaluators_and_page_is_self_contained(scene, t
         data = base64.b64decode(src.split(",", 1)[1])
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
         assert data == (out / rel).read_bytes()
+    # plotly.js (the 3D view's library) is inline once; its own text names map-tile and licence
+    # addresses it never loads for a 3D scatter, so the check of addresses skips it (tests/test_report_3d.py)
+    from plotly.offline import get_plotlyjs
+
+    assert page.count(get_plotlyjs()) == 1
+    page = page.replace(get_plotlyjs(), "")
     refs = re.findall(r"""(?:src|href)\s*=\s*['"]([^'"]*)['"]""", page)
     assert all(r.startswith("data:") for r in refs)
     assert not re.search(r"https?://|file:|@import|url\(", page)

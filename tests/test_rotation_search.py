@@ -17,12 +17,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from sem_sfm import h5io  # noqa: E402
+from sem_sfm.images import resized_size  # noqa: E402
 from sem_sfm.match import (  # noqa: E402
     MatchConfig,
     filter_matches,
     find_default_checkpoint,
     forward_best_rotation,
-    resized_size,
     rotate_image,
     run_match,
     unrotate_points,

@@ -82,7 +82,7 @@ def test_sift_on_pairs_of_fountain_subset(tmp_path, capsys):
 
     conf = json.loads((out / "config.json").read_text())
     assert conf["complete"] and conf["config"]["matching"] == "pairs"
-    assert conf["config"]["max_image_size"] == 800 and conf["config"]["camera_mode"] == "SINGLE"
+    assert conf["config"]["max_image_size"] == 800 and conf["config"]["camera_mode"] == "AUTO"  # one camera: no EXIF, one size
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings) == {"extraction", "matching", "verification", "mapping", "export", "total"}
     assert timings["total"] >= timings["extraction"] > 0

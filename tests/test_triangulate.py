@@ -21,7 +21,8 @@ import pytest
 
 from sem_sfm.cli import main as cli_main
 from sem_sfm.errors import SemSfmError
-from sem_sfm.triangulate import TriangulateConfig, epipolar_distances, known_pose_geometry, triangulate_model
+from sem_sfm.geometry import epipolar_distances, known_pose_geometry
+from sem_sfm.triangulate import TriangulateConfig, triangulate_model
 
 from workflow_scene import get_scene, gt_raw_matches, sift_database
 

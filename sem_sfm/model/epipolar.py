@@ -103,6 +103,20 @@ def fill_empty_rows(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(dim=-1, keepdim=True)
 
 
+def join_workers(threads) -> None:
+    """Wait until every started thread of ``threads`` has ended, even through further Ctrl-Cs
+    (the last KeyboardInterrupt is raised once all have ended)."""
+    interrupted = None
+    for t in threads:
+        while t.ident is not None and t.is_alive():
+            try:
+                t.join()
+            except KeyboardInterrupt as e:  # pressed again while the workers finish their block
+                interrupted = e
+    if interrupted is not None:
+        raise interrupted
+
+
 def for_blocks(starts, make_state, work, workers: int) -> list:
     """Run ``work(state, a)`` for every block start ``a``; returns the per-worker states.
 
@@ -112,6 +126,10 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
     shared machine each join waits for the most-delayed thread (measured for the matcher on 2
     cores shared with a training job: 2x to 30x slower than one thread, varying with the load). Here there is one join per pass, and a delayed thread simply takes
     fewer blocks. torch ops release the GIL, so the threads run in parallel.
+
+    Ctrl-C (or an error in one worker): no worker takes another block, and every worker has
+    finished before this returns or raises (:func:`join_workers`). A worker left running inside a
+    torch op would abort the process at exit instead of letting it end with status 130.
     """
     if workers <= 1 or len(starts) < 2:
         st = make_state()
@@ -126,12 +144,13 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
     states = [make_state() for _ in range(workers)]
     errors: list = []
     prev = torch.get_num_threads()
+    stop = threading.Event()  # set when the caller stops waiting (Ctrl-C) or a worker failed
 
     def run(st):
         try:
             torch.set_num_threads(1)  # this thread's OpenMP/MKL team
             with torch.inference_mode(inference), torch.no_grad():
-                while True:
+                while not stop.is_set():
                     with lock:
                         a = next(it, None)
                     if a is None:
@@ -139,15 +158,25 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
                     work(st, a)
         except BaseException as e:  # noqa: BLE001 - re-raised in the caller
             errors.append(e)
+            stop.set()  # the pass fails anyway: the other workers stop too
 
-    threads = [threading.Thread(target=run, args=(st,), daemon=True) for st in states]
+    # Not daemon threads, and joined on every path (see join_workers): Ctrl-C raises
+    # KeyboardInterrupt in the main thread while it waits in join(); daemon workers left inside a
+    # torch op were killed at interpreter exit (pthread_exit when they retook the GIL), and that
+    # unwinding through torch's C++ frames called std::terminate ("terminate called without an
+    # active exception", SIGABRT).
+    threads = [threading.Thread(target=run, args=(st,), name=f"sem-for_blocks-{i}") for i, st in enumerate(states)]
     try:
         for t in threads:
             t.start()
         for t in threads:
             t.join()
     finally:
-        torch.set_num_threads(prev)  # the workers' call also changed the process default
+        stop.set()
+        try:
+            join_workers(threads)
+        finally:
+            torch.set_num_threads(prev)  # the workers' call also changed the process default
     if errors:
         raise errors[0]
     return states

@@ -30,6 +30,7 @@ and cells of the padding never match.
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Mapping
 
 import torch
@@ -84,6 +85,30 @@ class ScaleFusion(nn.Module):
         if self.down is not None:
             f32 = f32 + self.down(F.avg_pool2d(f8, kernel_size=4, stride=4))
         return f32, f8 + u
+
+
+class _StageTimer:
+    """``torch.profiler.record_function(name)`` that also adds its wall seconds to ``times[name]`` and the
+    process's CPU seconds (all threads) to ``times[name + ":cpu"]``."""
+
+    __slots__ = ("name", "times", "rf", "t0", "c0")
+
+    def __init__(self, name: str, times: dict | None):
+        self.name, self.times = name, times
+        self.rf = torch.profiler.record_function(name)
+
+    def __enter__(self):
+        self.rf.__enter__()
+        if self.times is not None:
+            self.t0, self.c0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        if self.times is not None:
+            t = self.times
+            t[self.name] = t.get(self.name, 0.0) + time.perf_counter() - self.t0
+            t[self.name + ":cpu"] = t.get(self.name + ":cpu", 0.0) + time.process_time() - self.c0
+        return self.rf.__exit__(*exc)
 
 
 class IterationBlock(nn.Module):
@@ -461,7 +486,6 @@ class SEM(nn.Module):
 
     def _forward(self, data: Mapping[str, Any], workers: int = 1) -> dict[str, Any]:
         """:meth:`forward` with ``workers`` threads for its explicitly parallel parts."""
-        conf = self.conf
         img0, img1 = data["image0"], data["image1"]
         for name, img in (("image0", img0), ("image1", img1)):
             if not torch.is_tensor(img) or img.dim() != 4 or img.shape[1] != 1:
@@ -469,39 +493,130 @@ class SEM(nn.Module):
         if img0.shape[0] != img1.shape[0]:
             raise ValueError(f"SEM: image0 and image1 batch sizes differ ({img0.shape[0]} vs {img1.shape[0]})")
         B = img0.shape[0]
-        dev = img0.device
-        hw0, hw1 = tuple(img0.shape[-2:]), tuple(img1.shape[-2:])
         x0, x1 = self._pad(img0), self._pad(img1)
-        hw0_c = (x0.shape[-2] // 8, x0.shape[-1] // 8)
-        hw1_c = (x1.shape[-2] // 8, x1.shape[-1] // 8)
-        hw0_g = (x0.shape[-2] // 32, x0.shape[-1] // 32)
-        hw1_g = (x1.shape[-2] // 32, x1.shape[-1] // 32)
+        # ---- per-image part: backbone + tokens, one image batch at a time (exactly what encode does, so
+        # that forward and the cached per-image path of sem_sfm.match give the same bits) ----
+        with self._stage("sem.backbone"):
+            if workers > 1:  # one image per worker thread (see forward)
+                feats = [None, None]
+
+                def work(_, i):
+                    feats[i] = self.backbone((x0, x1)[i])
+
+                for_blocks([0, 1], lambda: None, work, workers)
+                (g0, c0, f2_0), (g1, c1, f2_1) = feats
+            else:
+                g0, c0, f2_0 = self.backbone(x0)
+                g1, c1, f2_1 = self.backbone(x1)
+        with self._stage("sem.encode_tokens"):
+            e0 = self._encode_tokens(tuple(img0.shape[-2:]), g0, c0, f2_0)
+            e1 = self._encode_tokens(tuple(img1.shape[-2:]), g1, c1, f2_1)
+        return self._match_encoded(e0, e1, data, workers)
+
+    # ------------------------------------------------------------------ per-image / per-pair split
+    def encode(self, image: torch.Tensor) -> dict[str, Any]:
+        """The per-image half of :meth:`forward`: everything that depends on one image only.
+
+        ``image (B, 1, H, W)`` -> an *encoding* dict: ``g`` (B, Lg, Cg) 1/32 tokens and ``c``
+        (B, L, C) 1/8 tokens (positional encoding and the initial self-attention layers applied),
+        ``f2`` (B, Cf, H/2, W/2) fine map, ``hw`` (H, W) input size. The backbone, the positional
+        encodings and the self layers of ``init_global`` / ``init_local`` see one image each, so
+        ``match_encoded(encode(a), encode(b))`` is ``forward({"image0": a, "image1": b})`` (same
+        values up to float rounding of the batched backbone), and an image matched against many
+        others is encoded once (``sem_sfm.match`` caches encodings). Threads as in :meth:`forward`.
+        """
+        if not torch.is_tensor(image) or image.dim() != 4 or image.shape[1] != 1:
+            raise ValueError(f"SEM: image must be a (B, 1, H, W) tensor, got {getattr(image, 'shape', type(image))}")
+
+        def run(workers: int):
+            with self._stage("sem.backbone"):
+                g, c, f2 = self.backbone(self._pad(image))
+            with self._stage("sem.encode_tokens"):
+                return self._encode_tokens(tuple(image.shape[-2:]), g, c, f2)
+
+        return self._threaded(image.device, run)
+
+    def match_encoded(self, enc0: Mapping[str, Any], enc1: Mapping[str, Any],
+                      data: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """The per-pair half of :meth:`forward`: match two encodings (:meth:`encode`) of equal batch size.
+
+        ``data`` may hold the optional inputs of :meth:`forward` (``gt_matches``, ``F``,
+        ``return_log_matrices``); the output is :meth:`forward`'s. Threads as in :meth:`forward`.
+        """
+        if enc0["c"].shape[0] != enc1["c"].shape[0]:
+            raise ValueError(f"SEM: encodings' batch sizes differ ({enc0['c'].shape[0]} vs {enc1['c'].shape[0]})")
+        return self._threaded(enc0["c"].device, lambda workers: self._match_encoded(enc0, enc1, data or {}, workers))
+
+    @staticmethod
+    def stack_encoded(encodings: list) -> dict[str, Any]:
+        """Encodings of images of one size (each of batch B_i) as one of batch sum(B_i)."""
+        hw = encodings[0]["hw"]
+        if any(e["hw"] != hw for e in encodings):
+            raise ValueError("SEM.stack_encoded: encodings of different image sizes")
+        if len(encodings) == 1:
+            return encodings[0]
+        return {"hw": hw, **{k: torch.cat([e[k] for e in encodings]) for k in ("g", "c", "f2")}}
+
+    @staticmethod
+    def encoded_nbytes(enc: Mapping[str, Any]) -> int:
+        """Bytes held by the tensors of an encoding (for caches bounded by size)."""
+        return sum(enc[k].element_size() * enc[k].nelement() for k in ("g", "c", "f2"))
+
+    def _threaded(self, device, fn):
+        """``fn(workers)`` with :meth:`forward`'s thread policy (CPU inference: workers, one intra-op thread)."""
+        workers = 1
+        if torch.device(device).type == "cpu" and not self.training and not torch.is_grad_enabled():
+            workers = torch.get_num_threads()
+        if workers <= 1:
+            return fn(1)
+        prev = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn(workers)
+        finally:
+            torch.set_num_threads(prev)
+
+    def _stage(self, name: str):
+        """A profiler range ``name``; also adds its wall and CPU seconds to ``self.stage_times`` when that is a
+        dict (``pipelines/bench_model.py --profile``)."""
+        return _StageTimer(name, getattr(self, "stage_times", None))
+
+    def _encode_tokens(self, hw: tuple[int, int], g: torch.Tensor, c: torch.Tensor, f2: torch.Tensor) -> dict:
+        """Backbone maps of one image batch -> its encoding (see :meth:`encode`)."""
+        B = g.shape[0]
+        dev = g.device
+        hw_g = tuple(g.shape[-2:])
+        hw_c = tuple(c.shape[-2:])
+        g = _to_tokens(self.pos32(g))  # (B, Lg, Cg)
+        c = _to_tokens(self.pos8(c))  # (B, L, C)
+        vg = _valid_cells(hw, hw_g, 32, dev)
+        v = _valid_cells(hw, hw_c, 8, dev)
+        mg = None if bool(vg.all()) else vg[None].expand(B, -1)
+        m = None if bool(v.all()) else v[None].expand(B, -1)
+        if self.init_global.self_layer is not None:
+            g = self.init_global.self_layer(g, g, mg, mg)
+        if self.init_local.self_layer is not None:
+            c = self.init_local.self_layer(c, c, m, m)
+        return {"g": g, "c": c, "f2": f2, "hw": tuple(hw)}
+
+    def _match_encoded(self, enc0: Mapping[str, Any], enc1: Mapping[str, Any], data: Mapping[str, Any],
+                       workers: int = 1) -> dict[str, Any]:
+        """The pair step of :meth:`forward` on two encodings, ``workers`` threads."""
+        conf = self.conf
+        g0, c0, f2_0, hw0 = enc0["g"], enc0["c"], enc0["f2"], tuple(enc0["hw"])
+        g1, c1, f2_1, hw1 = enc1["g"], enc1["c"], enc1["f2"], tuple(enc1["hw"])
+        B = c0.shape[0]
+        dev = c0.device
+        # padded grids: the 1/2 map is H_pad/2 x W_pad/2
+        hw0_c = (f2_0.shape[-2] // 4, f2_0.shape[-1] // 4)
+        hw1_c = (f2_1.shape[-2] // 4, f2_1.shape[-1] // 4)
+        hw0_g = (f2_0.shape[-2] // 16, f2_0.shape[-1] // 16)
+        hw1_g = (f2_1.shape[-2] // 16, f2_1.shape[-1] // 16)
         gen = None
         if not self.training:
             gen = torch.Generator(device=dev)
             gen.manual_seed(0)
-
-        # ---- backbone (one pass if both images have the same size) ----
-        _rf = torch.profiler.record_function
-        prof_bb = _rf("sem.backbone")
-        prof_bb.__enter__()
-        if workers > 1:  # one image per worker thread (see forward)
-            feats = [None, None]
-
-            def work(_, i):
-                feats[i] = self.backbone((x0, x1)[i])
-
-            for_blocks([0, 1], lambda: None, work, workers)
-            (g0, c0, f2_0), (g1, c1, f2_1) = feats
-        elif x0.shape == x1.shape:
-            g, c, f = self.backbone(torch.cat([x0, x1], dim=0))
-            (g0, g1), (c0, c1), (f2_0, f2_1) = g.split(B), c.split(B), f.split(B)
-        else:
-            g0, c0, f2_0 = self.backbone(x0)
-            g1, c1, f2_1 = self.backbone(x1)
-        g0, g1 = _to_tokens(self.pos32(g0)), _to_tokens(self.pos32(g1))  # (B, Lg, Cg)
-        c0, c1 = _to_tokens(self.pos8(c0)), _to_tokens(self.pos8(c1))  # (B, L, C), (B, S, C)
-        prof_bb.__exit__(None, None, None)
+        _rf = self._stage
 
         # ---- validity masks of the padded grids and cell locations ----
         v0 = _valid_cells(hw0, hw0_c, 8, dev)[None].expand(B, -1)  # (B, L)
@@ -518,8 +633,9 @@ class SEM(nn.Module):
 
         # ---- multi-level interaction ----
         with _rf("sem.multilevel"):
-            g0, g1 = self.init_global(g0, g1, mg0, mg1)
-            c0, c1 = self.init_local(c0, c1, m0, m1)
+            # the self layers of init_global / init_local ran in the encodings (per image)
+            g0, g1 = self._cross_only(self.init_global, g0, g1, mg0, mg1)
+            c0, c1 = self._cross_only(self.init_local, c0, c1, m0, m1)
             g0, g1, c0, c1 = self._fuse(self.init_fusion, g0, g1, c0, c1, hw0_c, hw1_c, hw0_g, hw1_g)
 
         gt = self._gt_tensor(data.get("gt_matches"), dev)
@@ -677,6 +793,12 @@ class SEM(nn.Module):
         return out
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _cross_only(block: SelfCrossBlock, f0, f1, m0, m1):
+        """The cross half of a :class:`SelfCrossBlock` (image 0 first, then image 1)."""
+        f0 = block.cross_layer(f0, f1, m0, m1)
+        return f0, block.cross_layer(f1, f0, m1, m0)
+
     @staticmethod
     def _pad(img: torch.Tensor) -> torch.Tensor:
         h, w = img.shape[-2:]

@@ -1,0 +1,237 @@
+"""Ctrl-C: every stage ends with exit status 130 and "sem-sfm: interrupted", never an abort.
+
+The abort this guards against (issue 19): Ctrl-C while SEM matched on the CPU raised
+KeyboardInterrupt in the main thread while it waited for the worker threads of
+``sem_sfm.model.epipolar.for_blocks``; those were daemon threads and kept running torch ops. At
+interpreter exit CPython kills a daemon thread that retakes the GIL with ``pthread_exit``, and
+that forced unwinding through torch's C++ frames (pybind11's ``gil_scoped_release`` destructor,
+noexcept) called ``std::terminate``: "terminate called without an active exception", SIGABRT.
+
+The subprocess tests send a real SIGINT to ``python -m sem_sfm`` while it matches (``reconstruct``
+with 2 CPU threads, so that the worker threads run) and while COLMAP maps (``map``), then re-run
+the same command and check that it resumes and finishes.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from sem_sfm.model.epipolar import for_blocks
+from sem_sfm.safety import LOCK_NAME, sigint_deferred
+
+from workflow_scene import get_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class Proc:
+    """``python -m sem_sfm ARGS`` with stderr collected as it comes (tqdm writes ``\\r`` updates)."""
+
+    def __init__(self, args, cwd: Path):
+        env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        self.p = subprocess.Popen([sys.executable, "-m", "sem_sfm", *map(str, args)], cwd=cwd, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.err = bytearray()
+        self.out = b""
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self):
+        while chunk := self.p.stderr.read1(65536):
+            self.err += chunk
+
+    def stderr(self) -> str:
+        return self.err.decode(errors="replace")
+
+    def wait_for(self, pattern: str, timeout: float) -> None:
+        t0 = time.time()
+        while not re.search(pattern, self.stderr()):
+            if self.p.poll() is not None:
+                raise AssertionError(f"exited ({self.p.returncode}) before {pattern!r}:\n{self.stderr()[-3000:]}")
+            if time.time() - t0 > timeout:
+                self.p.kill()
+                raise AssertionError(f"no {pattern!r} within {timeout} s:\n{self.stderr()[-3000:]}")
+            time.sleep(0.05)
+
+    def finish(self, timeout: float) -> int:
+        try:
+            self.out = self.p.stdout.read()
+            rc = self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            raise
+        self._t.join(5)
+        return rc
+
+
+def _interrupt(proc: Proc, timeout: float = 60) -> tuple[int, float]:
+    t = time.time()
+    proc.p.send_signal(signal.SIGINT)
+    rc = proc.finish(timeout)
+    return rc, time.time() - t
+
+
+def _assert_clean_interrupt(rc: int, err: str) -> None:
+    assert "terminate called" not in err and "Fatal Python error" not in err, err[-3000:]
+    assert rc == 130, (rc, err[-3000:])
+    assert err.rstrip().endswith("sem-sfm: interrupted"), err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+
+
+# ----------------------------------------------------------------------------- in process
+
+
+def test_for_blocks_stops_and_joins_its_workers_on_ctrl_c():
+    """A real SIGINT to the main thread while it waits for the workers: KeyboardInterrupt comes out
+    only after every worker has finished its block, and no worker takes another block."""
+    prev_threads = torch.get_num_threads()
+    done, started_after = [], []
+    raised_at = []
+    a = torch.randn(200, 200)
+
+    def work(_, i):
+        t = time.time()
+        if raised_at:
+            started_after.append(i)
+        for _ in range(20):  # a few ms of torch ops, GIL released
+            (a @ a).sum()
+        done.append((i, t, time.time()))
+
+    timer = threading.Timer(0.3, signal.pthread_kill, (threading.main_thread().ident, signal.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        try:
+            for_blocks(list(range(100000)), lambda: None, work, 2)
+        finally:
+            raised_at.append(time.time())
+    timer.join()
+    alive = [t.name for t in threading.enumerate() if t.name.startswith("sem-for_blocks")]
+    assert not alive, alive  # every worker ended before the interrupt reached the caller
+    assert 0 < len(done) < 100000 and not started_after
+    assert max(end for _, _, end in done) <= raised_at[0]
+    assert torch.get_num_threads() == prev_threads
+
+
+def test_for_blocks_error_in_a_worker_stops_the_others():
+    seen = []
+
+    def work(_, i):
+        seen.append(i)
+        if i == 3:
+            raise ValueError("block 3 failed")
+        time.sleep(0.001)
+
+    with pytest.raises(ValueError, match="block 3 failed"):
+        for_blocks(list(range(10000)), lambda: None, work, 2)
+    assert len(seen) < 100  # the other worker stopped instead of doing the remaining blocks
+    assert not [t for t in threading.enumerate() if t.name.startswith("sem-for_blocks")]
+
+
+def test_sigint_deferred_finishes_the_block_then_interrupts():
+    finished = []
+    with pytest.raises(KeyboardInterrupt):
+        with sigint_deferred("a test write"):
+            signal.raise_signal(signal.SIGINT)
+            time.sleep(0.05)  # a held-back signal does not cut the block short
+            finished.append(True)
+    assert finished == [True]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    with pytest.raises(OSError, match="disk full"):  # the block's own error wins
+        with sigint_deferred("a failing write"):
+            raise OSError("disk full")
+
+
+# ----------------------------------------------------------------------------- subprocess: matching
+
+
+@pytest.fixture(scope="module")
+def six_views(tmp_path_factory) -> Path:
+    """Six neighbouring views (22.5 degrees apart) of the demo scene."""
+    scene = get_scene(tmp_path_factory, every=1)
+    images = tmp_path_factory.mktemp("interrupt_views") / "images"
+    images.mkdir()
+    for n in scene["names"][:6]:
+        shutil.copy(scene["images"] / n, images / n)
+    return images
+
+
+def test_ctrl_c_while_reconstruct_matches_exits_130_and_resumes(six_views, tmp_path):
+    out = tmp_path / "out"
+    # 2 CPU threads: SEM's forward runs its worker threads (for_blocks); 9 pairs, ~0.5 s each
+    cmd = ["reconstruct", six_views, out, "--resize_max", "256", "--num_threads", "2",
+           "--pairs", "sequential", "--overlap", "2"]
+    proc = Proc(cmd, tmp_path)
+    proc.wait_for(r"match:.*\b1/9\b", timeout=180)  # SEM is matching, pairs are left
+    rc, seconds = _interrupt(proc)
+    err = proc.stderr()
+    _assert_clean_interrupt(rc, err)
+    assert seconds < 20, seconds
+    assert not (out / LOCK_NAME).exists()
+
+    from sem_sfm import h5io
+    from sem_sfm.pairs import read_pairs
+
+    assert len(read_pairs(out / "pairs.txt")) == 9
+    raw = out / "matches_raw.h5"
+    kept = h5io.list_raw_pairs(raw)
+    assert 1 <= len(kept) < 9, kept  # what was matched before the interrupt is in the cache
+
+    again = Proc(cmd, tmp_path)
+    rc2 = again.finish(300)
+    err2 = again.stderr()
+    assert rc2 == 0, err2[-3000:]
+    m = re.search(r"resuming, (\d+) of 9 pairs already done", err2)
+    assert m and int(m.group(1)) >= len(kept), err2[-3000:]
+    assert len(h5io.list_raw_pairs(raw)) == 9
+    assert "registered" in again.out.decode()
+
+
+# ----------------------------------------------------------------------------- subprocess: mapping
+
+
+def _synthetic_database(path: Path, frames: int = 24, points: int = 1500) -> Path:
+    """A database with keypoints, matches and verified two-view geometries of a synthetic scene."""
+    code = (
+        "import pycolmap, sys\n"
+        "pycolmap.set_random_seed(0)\n"
+        "o = pycolmap.SyntheticDatasetOptions()\n"
+        f"o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, {frames}, {points}\n"
+        "db = pycolmap.Database.open(sys.argv[1])\n"
+        "pycolmap.synthesize_dataset(o, db)\n"
+        "db.close()\n"
+    )
+    subprocess.run([sys.executable, "-c", code, str(path)], check=True, capture_output=True)
+    return path
+
+
+def test_ctrl_c_while_mapping_exits_130_and_resumes(tmp_path):
+    db = _synthetic_database(tmp_path / "synthetic.db")
+    images = tmp_path / "images"  # COLMAP reads images only for point colours
+    images.mkdir()
+    out = tmp_path / "map"
+    cmd = ["map", "--database_path", db, "--image_path", images, "--output_path", out, "--num_threads", "1"]
+    proc = Proc(cmd, tmp_path)
+    proc.wait_for(r"mapping \(registration steps\):.*\b[2-9]/24\b", timeout=120)  # COLMAP is registering
+    rc, seconds = _interrupt(proc)
+    _assert_clean_interrupt(rc, proc.stderr())
+    assert seconds < 10, seconds  # pycolmap's mapper notices the signal; no need to wait for it to finish
+    assert not (out / LOCK_NAME).exists() and not (out / "sparse").exists()
+
+    again = Proc(cmd, tmp_path)
+    rc2 = again.finish(300)
+    assert rc2 == 0, again.stderr()[-3000:]
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == 24
