@@ -94,6 +94,8 @@ def worker(spec: dict) -> dict:
     """Run one measurement (in its own process) and return its figures."""
     if spec["kind"] == "profile":
         return profile_worker(spec)
+    if spec["kind"] == "run_match":
+        return run_match_worker(spec)
     import torch
 
     torch.set_num_threads(spec["threads"])
@@ -270,19 +272,20 @@ def _demo_image(name: str, resize_max: int):
     return torch.from_numpy(a.astype(np.float32) / 255.0)[None, None]
 
 
-def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
-    """The machine's fp32 GEMM rate, GFLOP/s: best of ``repeats`` ``torch.matmul`` of two n x n matrices."""
+def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> tuple[float, float]:
+    """The machine's fp32 GEMM rate: best of ``repeats`` ``torch.matmul`` of two n x n matrices, in GFLOP per
+    wall second and per CPU second of the process (the latter robust on a shared machine)."""
     import torch
 
     torch.set_num_threads(threads)
     a, b = torch.randn(n, n), torch.randn(n, n)
     torch.matmul(a, b)
-    best = float("inf")
+    best = best_cpu = float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         torch.matmul(a, b)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best / 1e9
+        best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    return 2 * n**3 / best / 1e9, 2 * n**3 / max(best_cpu, 1e-9) / 1e9
 
 
 def count_flops(model, im0, im1) -> dict:
@@ -337,6 +340,7 @@ def profile_worker(spec: dict) -> dict:
     pairs = [tuple(p) for p in spec["pairs"]]
     imgs = {n: _demo_image(n, spec["resize_max"]) for p in pairs for n in p}
     cache = EncodingCache(1 << 30)
+    floor = MatchConfig().min_confidence
     res = {"threads": spec["threads"], "per_pair": [], "cached": [], "encodes": 0}
 
     def timed(fn):
@@ -357,22 +361,62 @@ def profile_worker(spec: dict) -> dict:
                 res["encodes"] += 1
                 cache.put(k, e, model.encoded_nbytes(e))
             encs.append(e)
-        return model.match_encoded(*encs)
+        return model.match_encoded(*encs, {"min_confidence": floor})
 
     with torch.inference_mode():
         model({"image0": imgs[pairs[0][0]], "image1": imgs[pairs[0][1]]})  # warm-up
         for a, b in pairs:
             o1, r1 = timed(lambda: model({"image0": imgs[a], "image1": imgs[b]}))
             o2, r2 = timed(lambda: cached(a, b))
-            same = torch.equal(o1["matches_coarse"], o2["matches_coarse"]) and bool(
-                torch.allclose(o1["keypoints1"], o2["keypoints1"], rtol=1e-6, atol=1e-5))
+            keep = o1["confidence"] >= floor  # what run_match keeps (and now all it refines)
+            same = torch.equal(o1["matches_coarse"][keep], o2["matches_coarse"]) and bool(
+                torch.allclose(o1["keypoints1"][keep], o2["keypoints1"], rtol=1e-6, atol=1e-5))
             r1["matches"] = int(o1["keypoints0"].shape[0])
             r2["same_as_per_pair"] = same
             res["per_pair"].append(r1)
             res["cached"].append(r2)
     if spec.get("flops"):
         res["flops"] = count_flops(model, imgs[pairs[0][0]], imgs[pairs[0][1]])
-    res["matmul_peak_gflops"] = matmul_peak(spec["threads"])
+    res["matmul_peak_gflops"], res["matmul_peak_gflops_per_cpu_s"] = matmul_peak(spec["threads"])
+    return res
+
+
+def run_match_worker(spec: dict) -> dict:
+    """``sem-sfm match`` (run_match) on the exhaustive pairs of the first ``n_images`` demo images: the per-pair
+    path (``feature_cache_mb=0``: both images encoded per pair, the pair's ops split over the threads) and the
+    default (each image encoded once, pairs side by side on the threads), alternated ``rounds`` times."""
+    import shutil
+    import tempfile
+
+    sys.path.insert(0, str(ROOT))
+    from sem_sfm.h5io import read_raw_matches
+    from sem_sfm.match import MatchConfig, run_match
+    import numpy as np
+
+    names = sorted(p.name for p in DEMO.glob("*.png"))[: spec["n_images"]]
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    res: dict = {"pairs": len(pairs), "threads": spec["threads"], "runs": []}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_run_match_"))
+    try:
+        (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        outs = {}
+        for r in range(spec["rounds"]):
+            for label, mb in (("per-pair path", 0), ("encodings cached, pairs side by side", 1024)):
+                out = tmp / f"{r}_{mb}" / "matches_raw.h5"
+                conf = MatchConfig(num_threads=spec["threads"], feature_cache_mb=mb, resize_max=spec["resize_max"])
+                c0, t0 = time.process_time(), time.perf_counter()
+                run_match(DEMO, tmp / "pairs.txt", out, conf, progress=False)
+                res["runs"].append({"path": label, "seconds": time.perf_counter() - t0,
+                                    "process_cpu_s": time.process_time() - c0})
+                outs[label] = out
+        a, b = outs.values()
+        n_same = 0
+        for p in pairs:
+            ka, kb = read_raw_matches(a, *p), read_raw_matches(b, *p)
+            n_same += all(x.shape == y.shape and np.allclose(x, y, rtol=1e-5, atol=1e-3) for x, y in zip(ka, kb))
+        res["pairs_with_same_matches"] = n_same
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return res
 
 
@@ -381,41 +425,48 @@ def _mean(xs):
 
 
 def print_profile(r: dict, n_images: int, n_pairs: int) -> dict:
-    """Print one thread count's table; returns its figures (per pair, seconds)."""
+    """Print one thread count's table; returns its figures (per pair, seconds). Wall seconds, and the process's CPU
+    seconds (all threads; on a machine shared with other jobs the robust figure: at one thread it is the wall time
+    of an idle core)."""
     pp, ca = r["per_pair"], r["cached"]
-    rows = []
-    tot_pp = _mean([x["wall"] for x in pp])
-    tot_ca = _mean([x["wall"] for x in ca])
-    print(f"\n## {r['threads']} thread(s): {len(pp)} demo pairs, seconds per pair (wall), same pair through both paths")
-    print(f"{'part':<38}{'per pair':>10}{'share':>8}{'cached':>10}")
+    tot = {p: _mean([x["wall"] for x in xs]) for p, xs in (("pp", pp), ("ca", ca))}
+    cpu = {p: _mean([sum(v for k, v in x["stages"].items() if k.endswith(":cpu")) for x in xs])
+           for p, xs in (("pp", pp), ("ca", ca))}
+    print(f"\n## {r['threads']} thread(s): {len(pp)} demo pairs, seconds per pair, the same pairs through both paths "
+          f"(per pair: forward; cached: encode once per image + match_encoded)")
+    print(f"{'part':<38}{'wall':>8}{'share':>7}{'CPU':>8}{'share':>7}   {'cached wall':>11}{'CPU':>8}")
     figures = {}
     for k in STAGES:
-        a = _mean([x["stages"].get(k, 0.0) for x in pp])
-        b = _mean([x["stages"].get(k, 0.0) for x in ca])
-        figures[k] = {"per_pair_path": a, "cached_path": b}
-        rows.append((STAGE_LABELS[k], a, b))
-    other_a = tot_pp - sum(v["per_pair_path"] for v in figures.values())
-    other_b = tot_ca - sum(v["cached_path"] for v in figures.values())
-    rows.append(("other (masks, extraction, glue)", other_a, other_b))
-    for label, a, b in rows:
-        print(f"{label:<38}{a:>10.3f}{a / tot_pp:>8.0%}{b:>10.3f}")
-    print(f"{'total':<38}{tot_pp:>10.3f}{'':>8}{tot_ca:>10.3f}")
-    cpu_pp = _mean([x["cpu_main_thread"] for x in pp])
-    print(f"main-thread CPU s/pair (per-pair path): {cpu_pp:.3f}; encodes in the cached path: {r['encodes']} "
-          f"for {len(ca)} pairs; cached == per-pair on {sum(x['same_as_per_pair'] for x in ca)}/{len(ca)} pairs")
+        f = {f"{p}_{m}": _mean([x["stages"].get(k + (":cpu" if m == "cpu" else ""), 0.0) for x in xs])
+             for p, xs in (("pp", pp), ("ca", ca)) for m in ("wall", "cpu")}
+        figures[k] = f
+        print(f"{STAGE_LABELS[k]:<38}{f['pp_wall']:>8.3f}{f['pp_wall'] / tot['pp']:>7.0%}{f['pp_cpu']:>8.3f}"
+              f"{f['pp_cpu'] / cpu['pp']:>7.0%}   {f['ca_wall']:>11.3f}{f['ca_cpu']:>8.3f}")
+    other = tot["pp"] - sum(v["pp_wall"] for v in figures.values())
+    print(f"{'other (masks, extraction, glue)':<38}{other:>8.3f}{other / tot['pp']:>7.0%}")
+    print(f"{'total':<38}{tot['pp']:>8.3f}{'':>7}{cpu['pp']:>8.3f}{'':>7}   {tot['ca']:>11.3f}{cpu['ca']:>8.3f}")
+    print(f"encodes in the cached path: {r['encodes']} for {len(ca)} pairs; cached == per-pair (matches kept by "
+          f"run_match) on {sum(x['same_as_per_pair'] for x in ca)}/{len(ca)} pairs")
     # the demo run (n_pairs exhaustive pairs, n_images encodes): pair step per pair + encodes / pairs
-    enc = sum(figures[k]["per_pair_path"] for k in PER_IMAGE) / 2  # per image
-    pair_step = tot_ca - sum(figures[k]["cached_path"] for k in PER_IMAGE)
-    proj = pair_step + enc * n_images / n_pairs
-    print(f"per image encode {enc:.3f} s; pair step {pair_step:.3f} s; projected demo run ({n_pairs} pairs, "
-          f"{n_images} encodes): per-pair path {1 / tot_pp:.2f} pairs/s, cached {1 / proj:.2f} pairs/s")
-    return {"per_pair_s": tot_pp, "cached_s": tot_ca, "encode_per_image_s": enc, "pair_step_s": pair_step,
-            "projected_pairs_per_s_cached": 1 / proj, "pairs_per_s_per_pair_path": 1 / tot_pp, "stages": figures}
+    res = {"per_pair_s": tot["pp"], "cached_s": tot["ca"], "per_pair_cpu_s": cpu["pp"], "cached_cpu_s": cpu["ca"],
+           "stages": figures}
+    for m in ("wall", "cpu"):
+        enc = sum(figures[k][f"pp_{m}"] for k in PER_IMAGE) / 2  # per image
+        step = (tot["ca"] if m == "wall" else cpu["ca"]) - sum(figures[k][f"ca_{m}"] for k in PER_IMAGE)
+        proj = step + enc * n_images / n_pairs
+        base = tot["pp"] if m == "wall" else cpu["pp"]
+        res[m] = {"encode_per_image_s": enc, "pair_step_s": step, "projected_pairs_per_s_cached": 1 / proj,
+                  "pairs_per_s_per_pair_path": 1 / base}
+        print(f"[{m}] per image encode {enc:.3f} s, pair step {step:.3f} s; demo run ({n_pairs} pairs, {n_images} "
+              f"encodes): per-pair path {1 / base:.2f} pairs/{'s' if m == 'wall' else 'CPU-s'}, cached {1 / proj:.2f}")
+    return res
 
 
 def time_verification(db: Path) -> dict:
-    """COLMAP's verification of a database's matches (as `sem-sfm verify` runs it) on a scratch copy, timed,
-    with match counts and the verified pairs' inlier counts."""
+    """COLMAP's verification of a database's matches, as `sem-sfm verify` runs it with the configuration recorded
+    beside it (``<db>.verify.json``; else the defaults), on scratch copies: with and without
+    ``VerifyConfig.size_trials_per_pair``, timed, with match counts and the outcome of every pair."""
+    import dataclasses
     import shutil
     import sqlite3
     import tempfile
@@ -423,28 +474,49 @@ def time_verification(db: Path) -> dict:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
+    from sem_sfm.config import from_dict
     from sem_sfm.mapping import VerifyConfig, verify
 
-    with tempfile.TemporaryDirectory(prefix="bench_verify_") as tmp:
-        copy = Path(tmp) / "database.db"
-        shutil.copy(db, copy)
-        con = sqlite3.connect(copy)
-        con.execute("DELETE FROM two_view_geometries")
-        con.commit()
-        rows = np.array([r[0] for r in con.execute("SELECT rows FROM matches")])
-        kps = np.array([r[0] for r in con.execute("SELECT rows FROM keypoints")])
-        con.close()
-        t0 = time.perf_counter()
-        verify(copy, conf=VerifyConfig())
-        seconds = time.perf_counter() - t0
-        con = sqlite3.connect(copy)
-        inl = {int(p): int(r) for p, r in con.execute("SELECT pair_id, rows FROM two_view_geometries")}
-        con.close()
-    ok = [v for v in inl.values() if v >= VerifyConfig().min_num_inliers]
-    return {"seconds": seconds, "pairs": int(len(rows)), "matches_per_pair_mean": float(rows.mean()),
-            "matches_per_pair_max": int(rows.max()), "keypoints_per_image_mean": float(kps.mean()),
-            "verified_pairs": len(ok), "inliers_mean": float(np.mean(ok)) if ok else 0.0,
-            "inlier_ratio_mean": float(np.mean(ok) / rows.mean()) if ok else 0.0, "inliers": inl}
+    rec = Path(str(db) + ".verify.json")
+    base = VerifyConfig()
+    if rec.is_file():
+        cfg = json.loads(rec.read_text())["config"]
+        base = from_dict(VerifyConfig, {k: v for k, v in cfg.items() if k in VerifyConfig.__dataclass_fields__})
+    res = {"config": dataclasses.asdict(base)}
+    for label, sized in (("COLMAP's options for every pair", False), ("trials sized per pair", True)):
+        conf = dataclasses.replace(base, size_trials_per_pair=sized)
+        with tempfile.TemporaryDirectory(prefix="bench_verify_") as tmp:
+            copy = Path(tmp) / "database.db"
+            con = sqlite3.connect(db)
+            con.execute(f"VACUUM INTO '{copy}'")  # a consistent copy, also of a database in WAL mode
+            con.close()
+            con = sqlite3.connect(copy)
+            con.execute("DELETE FROM two_view_geometries")
+            con.commit()
+            rows = np.array([r[0] for r in con.execute("SELECT rows FROM matches")])
+            kps = np.array([r[0] for r in con.execute("SELECT rows FROM keypoints")])
+            con.close()
+            t0 = time.perf_counter()
+            c0 = time.process_time()
+            verify(copy, conf=conf)
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            con = sqlite3.connect(copy)
+            out = {int(p): (int(c), int(r)) for p, c, r in
+                   con.execute("SELECT pair_id, config, rows FROM two_view_geometries")}
+            m = {int(p): int(r) for p, r in con.execute("SELECT pair_id, rows FROM matches")}
+            con.close()
+        ok = {p: v for p, v in out.items() if v[1] >= conf.min_num_inliers}
+        bad = [p for p in m if p not in ok]
+        res[label] = {"seconds": seconds, "process_cpu_s": cpu, "pairs": int(len(rows)),
+                      "matches_per_pair_mean": float(rows.mean()), "keypoints_per_image_mean": float(kps.mean()),
+                      "verified_pairs": len(ok), "inlier_ratio_verified": float(np.mean([ok[p][1] / m[p] for p in ok]))
+                      if ok else 0.0, "rejected_pairs": len(bad),
+                      "matches_per_rejected_pair": float(np.mean([m[p] for p in bad])) if bad else 0.0,
+                      "outcome": {str(p): v for p, v in out.items()}}
+    a, b = (res[k]["outcome"] for k in ("COLMAP's options for every pair", "trials sized per pair"))
+    res["same_outcome"] = a == b
+    res["pairs_differing"] = sum(1 for p in set(a) | set(b) if a.get(p) != b.get(p))
+    return res
 
 
 def profile_main(args) -> int:
@@ -464,27 +536,52 @@ def profile_main(args) -> int:
             continue
         fig = print_profile(r, n_images, n_pairs)
         fig["matmul_peak_gflops"] = r["matmul_peak_gflops"]
+        fig["matmul_peak_gflops_per_cpu_s"] = r["matmul_peak_gflops_per_cpu_s"]
         if "flops" in r:
             out["flops"] = r["flops"]
         fl = out.get("flops")
         if fl:
             gf = fl["total"] / 1e9
             fig["gflops_per_s_per_pair_path"] = gf / fig["per_pair_s"]
+            fig["gflops_per_cpu_s_per_pair_path"] = gf / fig["per_pair_cpu_s"]
             parts = ", ".join(f"{k.split('.')[-1]} {v / 1e9:.1f}"
                               for k, v in sorted(fl["per_module"].items(), key=lambda kv: -kv[1]))
             print(f"FLOPs per pair at 640x480 (matmul/conv/attention, FlopCounterMode): {gf:.1f} GFLOP "
                   f"({parts}); "
                   f"achieved {fig['gflops_per_s_per_pair_path']:.1f} GFLOP/s; fp32 matmul peak measured "
                   f"{r['matmul_peak_gflops']:.0f} GFLOP/s on {threads} thread(s): "
-                  f"{fig['gflops_per_s_per_pair_path'] / r['matmul_peak_gflops']:.1%} of peak")
+                  f"{fig['gflops_per_s_per_pair_path'] / r['matmul_peak_gflops']:.1%} of peak; per CPU-second "
+                  f"{fig['gflops_per_cpu_s_per_pair_path']:.1f} GFLOP against a matmul peak of "
+                  f"{r['matmul_peak_gflops_per_cpu_s']:.0f} GFLOP per CPU-second "
+                  f"({fig['gflops_per_cpu_s_per_pair_path'] / r['matmul_peak_gflops_per_cpu_s']:.1%})")
         out["threads"][threads] = fig
         sys.stdout.flush()
+    if args.profile_run_match:
+        for threads in [int(t) for t in args.profile_threads.split(",")]:
+            r = _spawn({"kind": "run_match", "threads": threads, "n_images": args.profile_run_match,
+                        "rounds": 2, "resize_max": args.resize_max}, args.timeout)
+            if "error" in r:
+                print(f"run_match {threads} threads: ERROR {r['error']}")
+                continue
+            print(f"\n# sem-sfm match (run_match) on the {r['pairs']} exhaustive pairs of {args.profile_run_match} "
+                  f"demo images, {threads} thread(s), the two paths alternated")
+            for x in r["runs"]:
+                print(f"{x['path']:<40} {x['seconds']:7.1f} s wall ({r['pairs'] / x['seconds']:.2f} pairs/s), "
+                      f"{x['process_cpu_s']:7.1f} s CPU ({r['pairs'] / x['process_cpu_s']:.2f} pairs per CPU-s)")
+            print(f"same matches on {r['pairs_with_same_matches']}/{r['pairs']} pairs")
+            out.setdefault("run_match", {})[threads] = r
+            sys.stdout.flush()
     for db in args.verify_database or []:
         v = time_verification(Path(db))
-        print(f"\n# verification of {db}: {v['seconds']:.2f} s for {v['pairs']} pairs; {v['matches_per_pair_mean']:.0f} "
-              f"matches/pair (max {v['matches_per_pair_max']}), {v['keypoints_per_image_mean']:.0f} keypoints/image; "
-              f"{v['verified_pairs']} verified, mean {v['inliers_mean']:.0f} inliers "
-              f"(inlier ratio {v['inlier_ratio_mean']:.2f})")
+        print(f"\n# verification of {db} (min_num_inliers {v['config']['min_num_inliers']}, seed "
+              f"{v['config']['random_seed']})")
+        for label in ("COLMAP's options for every pair", "trials sized per pair"):
+            x = v[label]
+            print(f"{label:<34} {x['seconds']:7.2f} s wall {x['process_cpu_s']:7.2f} s CPU; {x['pairs']} pairs, "
+                  f"{x['matches_per_pair_mean']:.0f} matches/pair, {x['keypoints_per_image_mean']:.0f} keypoints/image; "
+                  f"{x['verified_pairs']} verified (inlier ratio {x['inlier_ratio_verified']:.2f}), "
+                  f"{x['rejected_pairs']} rejected ({x['matches_per_rejected_pair']:.0f} matches each)")
+        print(f"same (config, inliers) for every pair: {v['same_outcome']} ({v['pairs_differing']} differ)")
         out.setdefault("verification", {})[str(db)] = v
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
@@ -525,6 +622,8 @@ def main(argv=None) -> int:
     ap.add_argument("--profile_pairs", type=int, default=8, help="--profile: demo pairs")
     ap.add_argument("--profile_threads", default="1,2", help="--profile: thread counts")
     ap.add_argument("--resize_max", type=int, default=640, help="--profile: longest image side")
+    ap.add_argument("--profile_run_match", type=int, default=0, metavar="N",
+                    help="--profile: also time run_match on the exhaustive pairs of the first N demo images")
     ap.add_argument("--verify_database", action="append", type=Path,
                     help="--profile: also time COLMAP's verification of this database's matches (scratch copy)")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)

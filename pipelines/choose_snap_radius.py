@@ -55,13 +55,13 @@ def sift_keypoints(img0, img1):
     return kps["0.png"], kps["1.png"]
 
 
-def load_pair(seed: int, cache: Path, matcher):
+def load_pair(seed: int, cache: Path, matcher, size=(640, 480)):
     from sem_sfm.scenes import sample_pair
 
     f = cache / f"{seed}.npz"
     if f.is_file():
         return dict(np.load(f))
-    p = sample_pair(seed, size=(640, 480), overlap=(0.3, 0.8))
+    p = sample_pair(seed, size=size, overlap=(0.3, 0.8))
     import cv2
 
     kp0, kp1, sc = matcher(*(cv2.cvtColor(p[k], cv2.COLOR_RGB2GRAY) for k in ("image0", "image1")))
@@ -146,6 +146,10 @@ def main(argv=None) -> int:
     ap.add_argument("--output_path", type=Path, default=Path("outputs/snap_radius"))
     ap.add_argument("--checkpoint", default=None, help="SEM weights (default: the shipped ones)")
     ap.add_argument("--num_threads", type=int, default=0)
+    ap.add_argument("--width", type=int, default=640, help="rendered width (height 3/4 of it); SEM matches at "
+                    "MatchConfig.resize_max (640) px, so a larger width measures images SEM downscales")
+    ap.add_argument("--scale_with_matcher", action="store_true",
+                    help="also evaluate radius and tolerance multiplied by the SEM downscale factor (width / 640)")
     args = ap.parse_args(argv)
     from sem_sfm.scenes import split_of, split_seeds
 
@@ -166,17 +170,25 @@ def main(argv=None) -> int:
         matcher = SEMMatcher(args.checkpoint or str(find_default_checkpoint()), MatchConfig())
     pairs = []
     for k, s in enumerate(seeds):
-        pairs.append(load_pair(s, cache, matcher))
+        pairs.append(load_pair(s, cache, matcher, (args.width, args.width * 3 // 4)))
         print(f"pair {k + 1}/{len(seeds)} (seed {s}): {len(pairs[-1]['kp0'])} SEM matches, "
               f"{len(pairs[-1]['sift0'])}/{len(pairs[-1]['sift1'])} SIFT keypoints", flush=True)
     base = baseline_row(pairs)
+    factor = args.width / 640.0
     rows = evaluate(pairs)
+    if args.scale_with_matcher and factor != 1.0:
+        scaled = evaluate(pairs, tuple(r * factor for r in RADII), tuple(t if t is None else t * factor
+                                                                          for t in TOLERANCES))
+        for r in scaled:
+            r["rule"] = "both" if r["rule"] == "both" else r["rule"]
+            r["scaled_by"] = factor
+        rows += [r for r in scaled if r["rule"] == "both"]
     print(f"\nSEM unsnapped: {base['matches']} matches with truth, median error {base['median']:.2f} px, "
           f"{100 * base['within1']:.1f} % within 1 px\n")
     print("rule tol    radius  snapped%  median before/after  <=0.5px before/after  <=1px before/after  "
           "<=1px all after  closer")
     for r in rows:
-        tol = "-" if r["tolerance"] is None else f"{r['tolerance']:.1f}"
+        tol = ("-" if r["tolerance"] is None else f"{r['tolerance']:.1f}") + ("*" if r.get("scaled_by") else "")
         nan = float("nan")
         print(f"{r['rule']:<4} {tol:<5} {r['radius']:>6.1f}  {100 * r['snapped_share']:>7.1f}  "
               f"{r['median_before'] or nan:>8.2f} / {r['median_after'] or nan:<8.2f}  "
@@ -188,6 +200,8 @@ def main(argv=None) -> int:
     # the larger snapped share
     cands = [r for r in rows if r["rule"] == "both" and at_least_as_close(r)]
     best = max(cands, key=lambda r: (round(r["within1_all_after"], 3), -r["radius"], r["snapped_share"]))
+    if any(r.get("scaled_by") for r in rows):
+        print("(* radius and tolerance multiplied by the SEM downscale factor)")
     print(f"\nchosen: rule both, tolerance {best['tolerance']}, radius {best['radius']} "
           f"({100 * best['snapped_share']:.1f} % of SEM's matches snapped, median error of those "
           f"{best['median_before']:.2f} -> {best['median_after']:.2f} px)")

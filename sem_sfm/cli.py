@@ -30,6 +30,7 @@ STAGE_MODULES = [
     "sem_sfm.match",
     "sem_sfm.match_pair",
     "sem_sfm.tracks",
+    "sem_sfm.refine",  # `refine`: multi-view refinement of the tracks (or of a model's observations)
     "sem_sfm.workflow",  # registers the "covisibility" pairs mode; its flags live on `sem-sfm match`
     "sem_sfm.export",
     "sem_sfm.triangulate",

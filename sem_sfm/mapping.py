@@ -62,6 +62,16 @@ class VerifyConfig:
     multiple_models: bool = False  # estimate several geometries per pair (e.g. moving objects)
     random_seed: int = -1  # RANSAC seed; -1 = random (non-deterministic)
     num_threads: int = -1  # worker threads; -1 = all cores
+    # size each pair's RANSAC sampling for the lowest inlier ratio at which that pair can still pass,
+    # max(min_inlier_ratio, min_num_inliers / its number of matches): a pair of N matches is only verified with at
+    # least min_num_inliers inliers, so samples drawn for lower ratios cannot change its outcome (the RANSAC of a
+    # passing pair stops on its own inlier ratio as before). What it saves: pairs that end below min_num_inliers
+    # with an inlier ratio too low for RANSAC's early stop ran to max_num_trials; SEM's dense matches give such
+    # pairs ~100-200 matches each, where SIFT's ratio test leaves a handful (measured on the demo: 72 such pairs
+    # were 88 % of the verification time; the same 48 pairs verified with the same inliers, see
+    # pipelines/bench_model.py --profile --verify_database). Pairs are then verified by pycolmap's
+    # estimate_two_view_geometry on num_threads Python threads (the same estimator as geometric_verification).
+    size_trials_per_pair: bool = True
 
 
 @dataclass(frozen=True)
@@ -212,12 +222,26 @@ def _write_pycolmap_pairs(pairs: list[tuple[str, str]], path: Path) -> None:
 # ----------------------------------------------------------------------------- verify
 
 
-def _verify_pairs_python(database_path: Path, pairs: list[tuple[str, str]], opts) -> int:
-    """Verify the listed pairs with ``pycolmap.estimate_two_view_geometry``; returns pairs written.
+def _pair_options(conf: VerifyConfig | None, opts, num_matches: int):
+    """``opts``, or with :attr:`VerifyConfig.size_trials_per_pair` the options sized for a pair of ``num_matches``."""
+    if conf is None or not conf.size_trials_per_pair or num_matches <= 0:
+        return opts
+    ratio = max(conf.min_inlier_ratio, conf.min_num_inliers / num_matches)
+    if ratio <= conf.min_inlier_ratio:
+        return opts
+    return two_view_geometry_options(dataclasses.replace(conf, min_inlier_ratio=min(1.0, ratio)))
+
+
+def _verify_pairs_python(database_path: Path, pairs: list[tuple[str, str]] | None, opts,
+                         conf: VerifyConfig | None = None, num_threads: int = 1) -> int:
+    """Verify the listed pairs (None: every matched pair) with ``pycolmap.estimate_two_view_geometry``; returns
+    pairs written.
 
     What ``pycolmap.verify_matches`` does, without its pairs file (which cannot hold names with
     white space): pairs without matches and pairs already verified are left alone; each result
-    is committed as it is written, so an interrupted run keeps what it verified.
+    is committed as it is written, so an interrupted run keeps what it verified. ``conf``: per-pair
+    options (:func:`_pair_options`); ``num_threads`` > 1: pairs estimated on that many threads (pycolmap
+    releases the GIL), read and written in order by this thread.
     """
     import numpy as np
     import pycolmap
@@ -226,24 +250,62 @@ def _verify_pairs_python(database_path: Path, pairs: list[tuple[str, str]], opts
     n = 0
     with open_database(database_path) as db:
         images = {im.name: im for im in db.read_all_images()}
+        by_id = {int(im.image_id): im for im in images.values()}
         cams = {c.camera_id: c for c in db.read_all_cameras()}
         keypoints: dict[int, np.ndarray] = {}
+        if pairs is None:
+            pair_ids, _ = db.read_all_matches()
+            ids = sorted(pycolmap.pair_id_to_image_pair(int(p)) for p in pair_ids)
+        else:
+            ids = [(int(images[a].image_id), int(images[b].image_id)) for a, b in pairs]
 
         def kp(image_id: int) -> np.ndarray:
             if image_id not in keypoints:
                 keypoints[image_id] = np.asarray(db.read_keypoints(image_id))[:, :2].astype(np.float64)
             return keypoints[image_id]
 
-        for a, b in tqdm(pairs, desc="verify", unit="pair", disable=len(pairs) < 50):
-            ia, ib = images[a], images[b]
-            i, j = int(ia.image_id), int(ib.image_id)
-            if not db.exists_matches(i, j) or db.exists_two_view_geometry(i, j):
-                continue
-            m = np.asarray(db.read_matches(i, j), dtype=np.uint32).reshape(-1, 2)
-            tvg = pycolmap.estimate_two_view_geometry(cams[ia.camera_id], kp(i), cams[ib.camera_id], kp(j),
-                                                      np.ascontiguousarray(m), opts)
-            db.write_two_view_geometry(i, j, tvg)
-            n += 1
+        def estimate(job):
+            i, j, m = job
+            ia, ib = by_id[i], by_id[j]
+            return pycolmap.estimate_two_view_geometry(cams[ia.camera_id], kp(i), cams[ib.camera_id], kp(j), m,
+                                                       _pair_options(conf, opts, len(m)))
+
+        def jobs():
+            for i, j in ids:
+                if not db.exists_matches(i, j) or db.exists_two_view_geometry(i, j):
+                    continue
+                kp(i), kp(j)  # read here, in this thread
+                yield i, j, np.ascontiguousarray(np.asarray(db.read_matches(i, j), dtype=np.uint32).reshape(-1, 2))
+
+        bar = tqdm(total=len(ids), desc="verify", unit="pair", disable=len(ids) < 50)
+        if num_threads <= 1:
+            results = ((job, estimate(job)) for job in jobs())
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = ThreadPoolExecutor(num_threads)
+            window: list = []
+
+            def ordered():
+                for job in jobs():  # at most 4 pairs per thread in flight: bounded memory
+                    window.append((job, pool.submit(estimate, job)))
+                    if len(window) >= 4 * num_threads:
+                        j0, fut = window.pop(0)
+                        yield j0, fut.result()
+                while window:
+                    j0, fut = window.pop(0)
+                    yield j0, fut.result()
+
+            results = ordered()
+        try:
+            for (i, j, _), tvg in results:
+                db.write_two_view_geometry(i, j, tvg)
+                n += 1
+                bar.update(1)
+        finally:
+            bar.close()
+            if num_threads > 1:
+                pool.shutdown(wait=True, cancel_futures=True)
     return n
 
 
@@ -307,7 +369,10 @@ def verify(database_path: str | Path, pairs_path: str | Path | None = None,
     logger.info("verifying %s pairs of %s", len(pairs) if pairs is not None else num_matched,
                 database_path)
     opts = two_view_geometry_options(conf)
-    if pairs is None:
+    if conf.size_trials_per_pair:  # per-pair RANSAC sizes: pycolmap's batch verifiers take one option set
+        threads = conf.num_threads if conf.num_threads > 0 else (os.cpu_count() or 1)
+        _verify_pairs_python(database_path, pairs, opts, conf, threads)
+    elif pairs is None:
         vopts = pycolmap.GeometricVerifierOptions()
         vopts.num_threads = conf.num_threads
         pycolmap.geometric_verification(str(database_path), verifier_options=vopts,

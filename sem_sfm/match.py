@@ -607,7 +607,8 @@ def run_match(
             e0 = encode_cached(model, enc_cache, names0, a, guard.device, use_amp)
             e1 = encode_cached(model, enc_cache, names1, c, guard.device, use_amp)
             with torch.inference_mode(), torch.autocast(guard.device.split(":")[0], enabled=use_amp):
-                return model.match_encoded(e0, e1)
+                # matches below min_confidence are dropped by filter_matches: not refined at all
+                return model.match_encoded(e0, e1, {"min_confidence": conf.min_confidence})
         except Exception as e:  # noqa: BLE001 - filtered just below
             if not is_out_of_memory(e):
                 raise
@@ -662,7 +663,7 @@ def run_match(
         outs: dict[int, dict] = {}
 
         def match(_, i):
-            outs[i] = model.match_encoded(*pair_in[i])
+            outs[i] = model.match_encoded(*pair_in[i], {"min_confidence": conf.min_confidence})
 
         try:
             with torch.inference_mode():

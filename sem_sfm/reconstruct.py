@@ -5,11 +5,16 @@ Stages and what they leave in ``OUTPUT_PATH``::
     pairs      pairs.txt (+ pairs.txt.config.json)        exhaustive | sequential | retrieval | file
     match      matches_raw.h5 (+ matches_raw.json)        SEM on every pair (resumable)
     tracks     tracks/features.h5, tracks/matches.h5, tracks/tracks.json   (the merge)
+    refine     refined/features.h5, matches.h5, refine.json (with --refine tracks|all: sem_sfm.refine)
     database   database.db (+ .config.json)               images, cameras, keypoints, matches
     verify     (in database.db, + .verify.json)           COLMAP geometric verification
     map        sem/models/<i>, sem/sparse/0 (binary + text), sem/config.json, sem/timings.json
+    refine_model sem_refined/sparse/0, config.json         (with --refine all: second round + bundle adjustment;
+               its model is then SEM's result, evaluated into sem_refined/metrics.json)
     evaluate   sem/metrics.json                           (against --reference_model if given)
     sift       sift/...  (with --with-sift)               COLMAP SIFT on the same pairs, same metrics
+    hybrid     hybrid/... (with --features sem+sift)     sift/'s SIFT features + SEM's matches snapped to them
+               (sem_sfm.hybrid): features.h5, matches.h5, sources.h5, hybrid.json, database.db, model/ (the result)
     summary    reconstruct.json                           configuration, stage times, metrics
 
 Every stage records the configuration and inputs it was made from and is skipped on a re-run
@@ -39,16 +44,18 @@ from .images import ImageScan
 from .mapping import MapConfig, VerifyConfig
 from .match import MatchConfig
 from .sift import SiftConfig
+from .refine import RefineConfig
 from .tracks import TracksConfig
 
 logger = logging.getLogger(__name__)
 
 PAIR_MODES = ("auto", "exhaustive", "sequential", "retrieval", "file")
+REFINE_MODES = ("off", "tracks", "all")  # --refine: RefineConfig.enabled / after_mapping
 SUMMARY = "reconstruct.json"
 # What this command writes in OUTPUT_PATH (and removes with --overwrite); nothing else is touched.
 OWNED = (
     "pairs.txt", "pairs.txt.config.json", "global_descriptors.h5", "matches_raw.h5", "matches_raw.json",
-    "matches_raw_masked.h5", "tracks", "database.db", "database.db.config.json", "database.db.verify.json", "database.db.import.json", "database.db-journal",
+    "matches_raw_masked.h5", "tracks", "refined", "sem_refined", "database.db", "database.db.config.json", "database.db.verify.json", "database.db.import.json", "database.db-journal",
     "database.db-wal", "database.db-shm", "sem", "sift", "hybrid", "comparison.txt", SUMMARY,
 )
 
@@ -79,12 +86,15 @@ class ReconstructConfig:
     pairs: PairsStageConfig = field(default_factory=PairsStageConfig)  # pair selection
     match: MatchConfig = field(default_factory=MatchConfig)  # SEM matching
     tracks: TracksConfig = field(default_factory=TracksConfig)  # the merge into shared keypoints
+    # multi-view refinement of the tracks (sem_sfm.refine: `enabled` between tracks and database, into refined/;
+    # `after_mapping` a second round on the model, into sem_refined/, whose model is then SEM's result)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     database: DatabaseConfig = field(default_factory=DatabaseConfig)  # cameras of the database
     # geometric verification of SEM's matches: COLMAP's options, but a pair needs SEM_MIN_NUM_INLIERS inliers
     verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0, min_num_inliers=SEM_MIN_NUM_INLIERS))
     map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0))  # COLMAP mapping
     # the SIFT baseline (--with-sift): COLMAP's defaults, seeded like SEM's stages
-    sift: SiftConfig = field(default_factory=lambda: SiftConfig(verify=VerifyConfig(random_seed=0),
+    sift: SiftConfig = field(default_factory=lambda: SiftConfig(verify=VerifyConfig(random_seed=0, size_trials_per_pair=False),
                                                                 map=MapConfig(random_seed=0)))
     # sem (SEM's matches) | sem+sift (also COLMAP's SIFT features, sem_sfm.hybrid: the model in hybrid/model;
     # SEM's own model is still made, for the comparison)
@@ -362,9 +372,24 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
     tinfo = st.run("tracks", config_hash({"tracks": to_dict(conf.tracks), "match": match_key}), do_tracks,
                    lambda r: f"{r['stats']['keypoints']} keypoints, {r['tracks']['tracks']} tracks, "
                              f"mean length {r['tracks']['mean_length']:.2f}", watch=(tracks_dir / "tracks.json",))
+    # ---- refine (optional, sem_sfm.refine): the tracks' observations moved to agree with a reference view ---
+    features_dir, refine_key = tracks_dir, {}
+    if conf.refine.enabled:
+        from .refine import algorithm_dict, describe, read_refine_summary, run_refine
+
+        refined_dir = output_path / "refined"
+
+        def do_refine(reuse):
+            run_refine(image_path, tracks_dir, refined_dir, conf.refine)
+            return read_refine_summary(refined_dir)
+
+        rinfo = st.run("refine", config_hash({"refine": algorithm_dict(conf.refine), "tracks": tinfo["hash"]}),
+                       do_refine, lambda r: describe(r["stats"]) + f" ({r['seconds']:.1f}s)",
+                       watch=(refined_dir / "refine.json",))
+        features_dir, refine_key = refined_dir, {"refine": rinfo["hash"]}
     # ---- database + import ------------------------------------------------------------------------
     db_path = output_path / "database.db"
-    db_key = config_hash({"database": to_dict(conf.database), "images": names, "tracks": tinfo["hash"]})
+    db_key = config_hash({"database": to_dict(conf.database), "images": names, "tracks": tinfo["hash"], **refine_key})
 
     def do_database(reuse):
         if reuse and db_path.is_file():
@@ -373,7 +398,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
         for side in (M.verify_record_path(db_path),):
             if side.exists():
                 side.unlink()
-        D.import_features(db_path, tracks_dir / "features.h5", tracks_dir / "matches.h5")
+        D.import_features(db_path, features_dir / "features.h5", features_dir / "matches.h5")
         return "imported"
 
     # (not the database file itself: opening it with pycolmap touches it)
@@ -401,6 +426,23 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
                                        f"{image_path}: nothing to reconstruct (do the images overlap?)")
         st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
         st.run("map", map_key, do_map, lambda r: _map_detail(r, sem_dir), watch=(sem_dir / "config.json",))
+        if conf.refine.enabled and conf.refine.after_mapping:  # the second round, with the model's geometry
+            from .refine import algorithm_dict as refine_dict, refine_model
+
+            result_dir = output_path / "sem_refined"
+            map_key = config_hash({"map": map_key, "refine_model": refine_dict(conf.refine)})
+
+            def model_line(r):
+                rs = json.loads((result_dir / "config.json").read_text())["stats"]
+                return (f"{rs['moved']} of {rs['searches']} observations moved (median {rs['median_move']:.2f} px), "
+                        f"reprojection error {rs['before']['mean_reprojection_error']:.3f} -> "
+                        f"{rs['after']['mean_reprojection_error']:.3f} px after bundle adjustment, "
+                        f"{rs['observations_filtered']} observations filtered")
+
+            st.run("refine_model", map_key,
+                   lambda reuse: refine_model(sem_dir / "sparse" / "0", image_path, result_dir, conf.refine),
+                   model_line, watch=(result_dir / "config.json",))
+            sem_dir = result_dir
     except NothingReconstructed as e:
         error = e
         st.data["stages"].pop("map", None)
@@ -440,8 +482,10 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
         metrics["SEM+SIFT"] = _failed_metrics(len(names), reference_path, metrics.get("SIFT"))
         metrics = {k: metrics[k] for k in ("SEM", "SEM+SIFT", "SIFT") if k in metrics}
     if "SEM" in metrics:  # SEM's own stage times (as computed, also when reused from the cache)
-        tm = {k: st.data["stages"][k]["compute_seconds"] for k in ("pairs", "match", "tracks", "database",
-                                                                   "verify", "map") if k in st.data["stages"]}
+        done = [k for k, _, _ in st.rows]  # (this run's stages: a refine stage of an earlier run is not counted)
+        tm = {k: st.data["stages"][k]["compute_seconds"] for k in ("pairs", "match", "tracks", "refine", "database",
+                                                                   "verify", "map", "refine_model")
+              if k in st.data["stages"] and k in done}
         tm["total"] = sum(tm.values())
         metrics["SEM"]["timings"] = tm
     st.data["metrics"] = {k: {kk: vv for kk, vv in v.items() if kk != "pair_errors"} for k, v in metrics.items()}
@@ -463,9 +507,15 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
         st.data["table"] = table
     else:
         st.data.pop("table", None)
+    if conf.features == "sem+sift":  # the hybrid's model is this mode's result; SEM's own only a comparison
+        if hybrid_model is None:
+            error = NothingReconstructed(f"reconstruct: SEM+SIFT reconstructed nothing from the {n_pairs} pairs of "
+                                         f"{image_path}" + (f" (SEM alone: {error})" if error is not None else ""))
+        else:
+            error = None
     st.data["error"] = str(error) if error is not None else None
     st.save()
-    if error is not None and (conf.features != "sem+sift" or hybrid_model is None):
+    if error is not None:
         raise error
     return st.data
 
@@ -671,6 +721,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--merge_radius", type=float, help="tracks (--merge cluster): clustering radius in pixels")
     p.add_argument("--fuse_radius", type=float, help="tracks: fuse keypoints the track graph links within this "
                    "many pixels (0 = drop such matches)")
+    p.add_argument("--refine", choices=REFINE_MODES, help="multi-view refinement of SEM's tracks (sem_sfm.refine): "
+                   "off (default), tracks (between tracks and database), all (also a second round after mapping, "
+                   "with the model's geometry, then bundle adjustment)")
     p.add_argument("--min_num_inliers", type=int, help="verification: inliers a pair needs (default "
                    f"{SEM_MIN_NUM_INLIERS} for SEM's dense matches; the SIFT baseline keeps COLMAP's 15)")
     p.add_argument("--camera_mode", choices=["AUTO", "SINGLE", "PER_FOLDER", "PER_IMAGE"],
@@ -722,6 +775,8 @@ def conf_from_args(args) -> ReconstructConfig:
         over["map"]["mapper"] = args.mapper
     if getattr(args, "recheck_rounds", None) is not None:
         over["map"]["recheck_rounds"] = args.recheck_rounds
+    if getattr(args, "refine", None) is not None:
+        over["refine"] = {"enabled": args.refine != "off", "after_mapping": args.refine == "all"}
     if getattr(args, "min_num_inliers", None) is not None:
         over["verify"] = {"min_num_inliers": args.min_num_inliers}
     sift_over: dict = {k: v for k, v in over["database"].items()}

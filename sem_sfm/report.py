@@ -121,13 +121,15 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _sem_stage_times(output_path: Path) -> dict[str, float]:
-    """Seconds per SEM stage from ``reconstruct.json`` (pairs ... map), plus their total."""
+    """Seconds per SEM stage from ``reconstruct.json`` (pairs ... map), plus their total: the time of the run
+    that computed each stage (``compute_seconds``, as ``reconstruct``'s own table), else that of the last run."""
     data = _read_json(output_path / "reconstruct.json") or {}
     out = {}
     for name in ("pairs", "match", "tracks", "database", "verify", "map"):
         st = (data.get("stages") or {}).get(name) or {}
-        if isinstance(st.get("seconds"), (int, float)):
-            out[name] = float(st["seconds"])
+        sec = st.get("compute_seconds", st.get("seconds"))
+        if isinstance(sec, (int, float)):
+            out[name] = float(sec)
     if out:
         out["total"] = float(sum(out.values()))
     return out
@@ -1145,6 +1147,7 @@ def write_report(
         "metrics": metrics,
         "failed": failed,
         "stage_times": {s.label: s.stage_times for s in sides},
+        "extra_metrics": {s.label: s.extra_metrics for s in sides if s.extra_metrics},
         "per_image": per_image,
         "per_image_median_pose_error": pose_by_image,
         "pair_matches": {lab: [[a, b, r, v] for (a, b), (r, v) in sorted(c.items())] for lab, c in counts.items()},
@@ -1411,7 +1414,8 @@ def _cli(args) -> int:
 
     labels = [lab for lab in res["labels"] if lab in res["metrics"]]
     if labels:
-        print(format_table([{**res["metrics"][lab], "timings": res["stage_times"].get(lab)} for lab in labels],
+        print(format_table([{**res["metrics"][lab], **(res.get("extra_metrics") or {}).get(lab, {}),
+                            "timings": res["stage_times"].get(lab)} for lab in labels],
                            labels=labels))
     for lab, msg in res["failed"].items():
         print(f"{lab}: FAILED - {msg}")

@@ -295,13 +295,23 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def sigint_deferred(what: str) -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) back while the block runs, then raise :class:`KeyboardInterrupt`.
+def sigint_deferred(what: str | None = None, on_interrupt=None) -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) back while the block runs; afterwards deliver it to the handler that
+    was in place (Python's default: :class:`KeyboardInterrupt` right after the block).
 
-    For short writes that must not be left half-done, e.g. the features written into a user's
-    COLMAP database (pycolmap's transaction commits whatever was written when it is left by an
-    exception). An error of the block itself propagates as usual. Only in the main thread (the
-    one Python delivers signals to); elsewhere the block runs unchanged.
+    For work that must not be cut in the middle:
+
+    - short writes, e.g. the features written into a user's COLMAP database (pycolmap's
+      transaction commits whatever was written when it is left by an exception);
+    - waiting for worker threads (:func:`sem_sfm.model.epipolar.for_blocks`): a KeyboardInterrupt
+      raised inside ``Thread.join()`` makes CPython 3.11 mark the thread as stopped although it
+      still runs (bpo-45274's handling of an interrupted lock acquire releases the thread's
+      tstate lock), so neither that join nor the interpreter's exit waits for it any more.
+
+    ``what``: logged (warning) when Ctrl-C arrives. ``on_interrupt()``: called from the signal
+    handler when it does (e.g. to tell workers to stop); it must not take locks. The block's own
+    exception propagates unless Ctrl-C arrived too. Only in the main thread (the one Python
+    delivers signals to); elsewhere the block runs unchanged.
     """
     import signal
     import threading
@@ -312,17 +322,19 @@ def sigint_deferred(what: str) -> Iterator[None]:
     received: list[int] = []
 
     def hold(signum, frame):  # noqa: ARG001 - signal handler signature
-        if not received:
+        if not received and what:
             logger.warning("interrupt received: finishing %s first", what)
         received.append(signum)
+        if on_interrupt is not None:
+            on_interrupt()
 
     previous = signal.signal(signal.SIGINT, hold)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-    if received:
-        raise KeyboardInterrupt
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+        if received:
+            signal.raise_signal(signal.SIGINT)  # now handled as it would have been
 
 
 # ----------------------------------------------------------------------------- out of memory

@@ -77,7 +77,9 @@ class SiftConfig:
     device: str = "auto"  # auto | cpu | cuda, for extraction and matching
     num_threads: int = -1  # extraction and matching threads; -1 = all cores
     # --- later stages
-    verify: VerifyConfig = field(default_factory=VerifyConfig)  # geometric verification
+    # geometric verification: COLMAP's own (one RANSAC size for every pair, VerifyConfig.size_trials_per_pair off),
+    # so that the baseline stays stock COLMAP
+    verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(size_trials_per_pair=False))
     map: MapConfig = field(default_factory=MapConfig)  # mapping
 
 

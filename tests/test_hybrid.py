@@ -216,6 +216,18 @@ def test_reconstruct_sem_plus_sift_maps_and_shows_three_columns(scene, tmp_path)
     for stage in ("sift_features", "hybrid", "hybrid_database", "hybrid_verify", "hybrid_map", "sift"):
         assert again["stages"][stage]["cached"], stage
     assert again["metrics"]["SEM+SIFT"]["auc"] == hm["auc"]
+    # the report's three columns (what `sem-sfm compare --features sem+sift` writes after this reconstruct)
+    from sem_sfm.report import PRESETS, Side, _hybrid_side, write_report
+
+    hybrid = _hybrid_side(out)
+    assert hybrid.model_path == out / "hybrid" / "model" / "sparse" / "0" and hybrid.extra_metrics["mixed_tracks"]
+    sides = [Side("SEM", out / "sem" / "sparse" / "0", out / "database.db"), hybrid,
+             Side("SIFT", out / "sift" / "sparse" / "0", out / "sift" / "database.db")]
+    res = write_report(out / "report", sides, images, ref, PRESETS.get_conf("draft", {"view3d": False}),
+                       pairs_path=out / "pairs.txt")
+    assert res["labels"] == ["SEM", "SEM+SIFT", "SIFT"]
+    page = Path(res["report_path"]).read_text()
+    assert info["hybrid_description"].replace("'", "&#x27;") in page and "tracks mixing SEM and SIFT" in page
 
 
 def test_features_flag_default_is_sem():

@@ -100,11 +100,17 @@ def test_for_blocks_stops_and_joins_its_workers_on_ctrl_c():
     raised_at = []
     a = torch.randn(200, 200)
 
+    native = set()
+
     def work(_, i):
         t = time.time()
+        native.add(threading.get_native_id())
         if raised_at:
             started_after.append(i)
-        for _ in range(20):  # a few ms of torch ops, GIL released
+        # torch ops (GIL released in each): the first worker's blocks are long, so that it is inside
+        # one when the signal comes while the caller waits for it
+        long = threading.current_thread().name.endswith("-0")
+        while time.time() < t + (0.4 if long else 0.01):
             (a @ a).sum()
         done.append((i, t, time.time()))
 
@@ -112,13 +118,17 @@ def test_for_blocks_stops_and_joins_its_workers_on_ctrl_c():
     timer.start()
     with pytest.raises(KeyboardInterrupt):
         try:
-            for_blocks(list(range(100000)), lambda: None, work, 2)
+            for_blocks(list(range(1000)), lambda: None, work, 2)
         finally:
             raised_at.append(time.time())
     timer.join()
     alive = [t.name for t in threading.enumerate() if t.name.startswith("sem-for_blocks")]
     assert not alive, alive  # every worker ended before the interrupt reached the caller
-    assert 0 < len(done) < 100000 and not started_after
+    # ... as OS threads too (a Thread interrupted in join() is marked stopped while it still runs
+    # its block); a joined thread's OS thread may take a moment to vanish
+    time.sleep(0.05)
+    assert len(native) == 2 and not native & {int(t) for t in os.listdir("/proc/self/task")}
+    assert 0 < len(done) < 1000 and not started_after
     assert max(end for _, _, end in done) <= raised_at[0]
     assert torch.get_num_threads() == prev_threads
 
@@ -167,32 +177,35 @@ def six_views(tmp_path_factory) -> Path:
 
 
 def test_ctrl_c_while_reconstruct_matches_exits_130_and_resumes(six_views, tmp_path):
-    out = tmp_path / "out"
-    # 2 CPU threads: SEM's forward runs its worker threads (for_blocks); 9 pairs, ~0.5 s each
-    cmd = ["reconstruct", six_views, out, "--resize_max", "256", "--num_threads", "2",
-           "--pairs", "sequential", "--overlap", "2"]
-    proc = Proc(cmd, tmp_path)
-    proc.wait_for(r"match:.*\b1/9\b", timeout=180)  # SEM is matching, pairs are left
-    rc, seconds = _interrupt(proc)
-    err = proc.stderr()
-    _assert_clean_interrupt(rc, err)
-    assert seconds < 20, seconds
-    assert not (out / LOCK_NAME).exists()
-
+    """SIGINT one second into matching, i.e. inside SEM's first forward pass (the slow one: the images
+    are encoded). Before the fix this aborted every time (6 of 6 runs: exit -6, "terminate called")."""
     from sem_sfm import h5io
     from sem_sfm.pairs import read_pairs
 
+    out = tmp_path / "out"
+    # 2 CPU threads: SEM's forward runs its worker threads (for_blocks); 9 pairs
+    cmd = ["reconstruct", six_views, out, "--resize_max", "320", "--num_threads", "2",
+           "--pairs", "sequential", "--overlap", "2"]
+    proc = Proc(cmd, tmp_path)
+    proc.wait_for(r"match:.*\b0/9\b", timeout=180)  # the model is loaded, SEM starts on the pairs
+    time.sleep(1.0)
+    rc, seconds = _interrupt(proc)
+    _assert_clean_interrupt(rc, proc.stderr())
+    assert seconds < 20, seconds
+    assert not (out / LOCK_NAME).exists()
     assert len(read_pairs(out / "pairs.txt")) == 9
     raw = out / "matches_raw.h5"
-    kept = h5io.list_raw_pairs(raw)
-    assert 1 <= len(kept) < 9, kept  # what was matched before the interrupt is in the cache
+    kept = h5io.list_raw_pairs(raw) if raw.exists() else []
+    for a, b in kept:  # whatever was written before the interrupt is complete and readable
+        h5io.read_raw_matches(raw, a, b)
+    assert len(kept) < 9
 
     again = Proc(cmd, tmp_path)
     rc2 = again.finish(300)
     err2 = again.stderr()
     assert rc2 == 0, err2[-3000:]
-    m = re.search(r"resuming, (\d+) of 9 pairs already done", err2)
-    assert m and int(m.group(1)) >= len(kept), err2[-3000:]
+    if kept:
+        assert re.search(rf"resuming, {len(kept)} of 9 pairs already done", err2), err2[-3000:]
     assert len(h5io.list_raw_pairs(raw)) == 9
     assert "registered" in again.out.decode()
 

@@ -16,7 +16,8 @@ import torch
 from sem_sfm.config import ConfigError
 from sem_sfm.errors import SemSfmError
 from sem_sfm.model import SEM, get_config
-from sem_sfm.model.checkpoint import load_checkpoint, save_checkpoint
+from sem_sfm.model.checkpoint import save_checkpoint
+from sem_sfm.model.sem import load_checkpoint
 from sem_sfm.model.fine import spatial_expectation, unfold_windows
 from sem_sfm.model.position import sine_encoding
 from sem_sfm.model.transformer import full_attention, linear_attention

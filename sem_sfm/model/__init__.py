@@ -9,6 +9,6 @@ softmax), ``fine`` (LoFTR refinement), ``sem`` (the whole), ``checkpoint`` (save
 """
 
 from .config import SEM_PRESETS, SEMConfig, get_config
-from .sem import SEM
+from .sem import SEM, load_checkpoint
 
-__all__ = ["SEM", "SEMConfig", "SEM_PRESETS", "get_config"]
+__all__ = ["SEM", "SEMConfig", "SEM_PRESETS", "get_config", "load_checkpoint"]

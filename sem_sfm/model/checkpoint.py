@@ -8,6 +8,10 @@ Layout (``torch.save`` of a plain dict, loadable with ``weights_only=True``)::
 ``save_checkpoint(..., half=True)`` stores floating-point tensors in fp16 (half the size); they are
 cast back to the model's dtype on loading. Loading is strict: a missing, unexpected or mis-shaped
 key is an error naming the file (never ``strict=False``).
+
+Layers: this module sits below :mod:`sem_sfm.model.sem` (it never imports it); the SEM of a checkpoint is
+built by :func:`sem_sfm.model.sem.load_checkpoint` / ``SEM.from_checkpoint`` from :func:`read_checkpoint`,
+:func:`checkpoint_config` and :func:`load_weights`.
 """
 
 from __future__ import annotations
@@ -72,20 +76,19 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_checkpoint(path, map_location="cpu"):
-    """Build the SEM of the checkpoint's config and load its weights strictly."""
-    from .sem import SEM
-
-    ckpt = read_checkpoint(path, map_location)
+def checkpoint_config(ckpt: Mapping[str, Any], path) -> SEMConfig:
+    """The validated :class:`SEMConfig` of a checkpoint dict (:func:`read_checkpoint`); SemSfmError naming ``path``."""
     try:
-        conf = _validate(from_dict(SEMConfig, ckpt["config"]))
+        return _validate(from_dict(SEMConfig, ckpt["config"]))
     except ConfigError as e:
         raise SemSfmError(f"checkpoint {path} has an invalid config: {e}") from None
-    model = SEM(conf)
+
+
+def load_weights(model, ckpt: Mapping[str, Any], path) -> None:
+    """Load a checkpoint dict's weights into ``model`` strictly; its ``meta`` becomes ``model.checkpoint_meta``."""
     try:
         model.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as e:
         msg = " ".join(str(e).split())
         raise SemSfmError(f"checkpoint {path} does not fit the SEM of its config: {msg[:600]}") from None
     model.checkpoint_meta = dict(ckpt.get("meta") or {})
-    return model.to(map_location) if not isinstance(map_location, dict) else model

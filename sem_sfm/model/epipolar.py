@@ -103,20 +103,6 @@ def fill_empty_rows(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(dim=-1, keepdim=True)
 
 
-def join_workers(threads) -> None:
-    """Wait until every started thread of ``threads`` has ended, even through further Ctrl-Cs
-    (the last KeyboardInterrupt is raised once all have ended)."""
-    interrupted = None
-    for t in threads:
-        while t.ident is not None and t.is_alive():
-            try:
-                t.join()
-            except KeyboardInterrupt as e:  # pressed again while the workers finish their block
-                interrupted = e
-    if interrupted is not None:
-        raise interrupted
-
-
 def for_blocks(starts, make_state, work, workers: int) -> list:
     """Run ``work(state, a)`` for every block start ``a``; returns the per-worker states.
 
@@ -128,8 +114,8 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
     fewer blocks. torch ops release the GIL, so the threads run in parallel.
 
     Ctrl-C (or an error in one worker): no worker takes another block, and every worker has
-    finished before this returns or raises (:func:`join_workers`). A worker left running inside a
-    torch op would abort the process at exit instead of letting it end with status 130.
+    ended before this returns or raises (KeyboardInterrupt once they have). A worker left running
+    inside a torch op at interpreter exit aborts the process instead of letting it end with 130.
     """
     if workers <= 1 or len(starts) < 2:
         st = make_state()
@@ -144,13 +130,13 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
     states = [make_state() for _ in range(workers)]
     errors: list = []
     prev = torch.get_num_threads()
-    stop = threading.Event()  # set when the caller stops waiting (Ctrl-C) or a worker failed
+    stop = [False]  # True after Ctrl-C or a failed worker: no worker takes another block
 
     def run(st):
         try:
             torch.set_num_threads(1)  # this thread's OpenMP/MKL team
             with torch.inference_mode(inference), torch.no_grad():
-                while not stop.is_set():
+                while not stop[0]:
                     with lock:
                         a = next(it, None)
                     if a is None:
@@ -158,25 +144,34 @@ def for_blocks(starts, make_state, work, workers: int) -> list:
                     work(st, a)
         except BaseException as e:  # noqa: BLE001 - re-raised in the caller
             errors.append(e)
-            stop.set()  # the pass fails anyway: the other workers stop too
+            stop[0] = True  # the pass fails anyway: the other workers stop too
 
-    # Not daemon threads, and joined on every path (see join_workers): Ctrl-C raises
-    # KeyboardInterrupt in the main thread while it waits in join(); daemon workers left inside a
-    # torch op were killed at interpreter exit (pthread_exit when they retook the GIL), and that
-    # unwinding through torch's C++ frames called std::terminate ("terminate called without an
-    # active exception", SIGABRT).
+    # Ctrl-C while the workers run is held back until every worker has ended (sigint_deferred),
+    # then raised here as KeyboardInterrupt. Before, it was raised inside join() and the workers
+    # (daemon threads) went on inside torch ops; at interpreter exit CPython ends such a thread with
+    # pthread_exit when it retakes the GIL, and that unwinding through torch's C++ frames
+    # (pybind11's noexcept gil_scoped_release destructor) called std::terminate: "terminate called
+    # without an active exception", SIGABRT. A KeyboardInterrupt inside join() must be avoided even
+    # for non-daemon threads: CPython 3.11 then marks the thread stopped while it still runs, and
+    # the exit does not wait for it either.
+    from ..safety import sigint_deferred
+
+    def on_interrupt():
+        stop[0] = True
+
     threads = [threading.Thread(target=run, args=(st,), name=f"sem-for_blocks-{i}") for i, st in enumerate(states)]
     try:
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        with sigint_deferred(on_interrupt=on_interrupt):
+            try:
+                for t in threads:
+                    t.start()
+            finally:
+                stop[0] = stop[0] or any(t.ident is None for t in threads)  # a start failed: wind down
+                for t in threads:
+                    if t.ident is not None:
+                        t.join()
     finally:
-        stop.set()
-        try:
-            join_workers(threads)
-        finally:
-            torch.set_num_threads(prev)  # the workers' call also changed the process default
+        torch.set_num_threads(prev)  # the workers' call also changed the process default
     if errors:
         raise errors[0]
     return states

@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .backbone import ResNetFPN_32_8_2
+from .checkpoint import checkpoint_config, load_weights, read_checkpoint
 from .config import SEMConfig, get_config
 from .epipolar import (
     NEG,
@@ -410,8 +411,6 @@ class SEM(nn.Module):
     @classmethod
     def from_checkpoint(cls, path, map_location="cpu") -> "SEM":
         """Load a checkpoint written by :func:`sem_sfm.model.checkpoint.save_checkpoint` (strict)."""
-        from .checkpoint import load_checkpoint
-
         return load_checkpoint(path, map_location=map_location)
 
     def _block(self, t: int) -> IterationBlock:
@@ -432,6 +431,9 @@ class SEM(nn.Module):
                 pixel-centre origin) used at every iteration instead of the estimate (oracle band, for
                 tests, ablations and benchmarks).
             ``return_log_matrices`` (optional bool): also return every ``log M_t`` (memory: (T+1) B L S).
+            ``min_confidence`` (optional float, inference): return (and refine) only the coarse matches with
+                confidence >= it (the others are returned by default, at ``coarse_threshold``); each match is
+                refined on its own, so the matches kept are the same either way.
         Output dict (K = number of matches of the whole batch, T = ``num_iterations``):
             ``keypoints0 (K, 2)``, ``keypoints1 (K, 2)`` float32: matched points in input pixels
                 (pixel-centre origin); image 0's point is its coarse cell centre, image 1's is refined.
@@ -665,7 +667,8 @@ class SEM(nn.Module):
             # -- confident pairs of M_{t-1}, anchors, structured features, F (no gradient) --
             prof_geo = _rf("sem.geometry")
             prof_geo.__enter__()
-            with torch.no_grad():
+            # geometry in fp32 also under autocast (pixel coordinates and lines in fp16 / bf16 would be off by pixels)
+            with torch.no_grad(), torch.autocast(dev.type, enabled=False):
                 p0, p1, pc, pv = self._confident(mres, xy0, xy1, v0, v1)
                 n_conf[t] = pv.sum(1)
                 a0, a1, av = select_anchors(p0, p1, pc, pv, conf.num_anchors, training=self.training, generator=gen)
@@ -740,6 +743,10 @@ class SEM(nn.Module):
         # ---- coarse matches of M_T ----
         with torch.no_grad():
             b_ids, i_ids, j_ids, mconf = self._extract(mres, hw0, hw0_c, hw1, hw1_c)
+            floor = data.get("min_confidence")
+            if floor is not None and gt is None and float(floor) > 0:  # the caller drops these anyway: not refined
+                keep = mconf >= float(floor)
+                b_ids, i_ids, j_ids, mconf = b_ids[keep], i_ids[keep], j_ids[keep], mconf[keep]
         k = b_ids.numel()
         fine_b, fine_i, fine_j = b_ids, i_ids, j_ids
         gt_f = None
@@ -855,7 +862,10 @@ class SEM(nn.Module):
         and for large bands, :func:`fast_band_match` (same results, one exp per entry) otherwise."""
         if self._grad(c1) or not self._fast_match(c0, mask):
             return band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx)
-        return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx, stats=stats, workers=workers)
+        # fp32 throughout, also under autocast (its GEMMs write into fp32 buffers: an autocast fp16 / bf16 mm
+        # cannot, and sums of exponentials in half precision would lose too much)
+        with torch.autocast(c0.device.type, enabled=False):
+            return fast_band_match(c0, c1, mask, self.conf.temperature, gt=gt_idx, stats=stats, workers=workers)
 
     @staticmethod
     def _mutual(mres) -> torch.Tensor:
@@ -905,3 +915,11 @@ class SEM(nn.Module):
         if gt.dim() != 2 or gt.shape[1] != 3:
             raise ValueError(f"SEM: gt_matches must be (G, 3) rows (b, i, j), got {tuple(gt.shape)}")
         return gt
+
+
+def load_checkpoint(path, map_location="cpu") -> SEM:
+    """Build the SEM of a checkpoint's config and load its weights strictly (SemSfmError naming the file)."""
+    ckpt = read_checkpoint(path, map_location)
+    model = SEM(checkpoint_config(ckpt, path))
+    load_weights(model, ckpt, path)
+    return model.to(map_location) if not isinstance(map_location, dict) else model

@@ -1,0 +1,100 @@
+"""Multi-view refinement (sem_sfm.refine) off and on, in one run, beside COLMAP's SIFT.
+
+For one scene, SEM's dense matches are computed once (or taken from an earlier ``sem-sfm reconstruct``
+output folder, which is only read) and ``reconstruct`` runs on them once per variant, each in its own
+folder under ``--output``:
+
+- ``off``: no refinement (the SIFT baseline runs here too, ``--with-sift``);
+- ``tracks``: refinement between tracks and database (``RefineConfig.enabled``);
+- ``all``: also the second round after mapping (``after_mapping``: refine the model's observations, bundle-adjust).
+
+Printed per variant: registered images, AUC@1/3/5, mean reprojection error, mean track length, points, and
+the refinement's time (both rounds, as computed). Also written to ``--output/bench_refine.json``.
+
+Example (the demo, from the matches of an earlier run)::
+
+    python pipelines/bench_refine.py --image_path sample_scenes/demo/images \\
+        --reference_model sample_scenes/demo/gt/colmap_text --source /tmp/demo_run --output /tmp/bench_refine_demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+VARIANTS = {"off": {}, "tracks": {"enabled": True}, "all": {"enabled": True, "after_mapping": True}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--image_path", required=True, type=Path)
+    ap.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model (for AUC)")
+    ap.add_argument("--source", type=Path, help="an earlier reconstruct output folder: its matches_raw.h5 (and "
+                    "sift/) are reused, never modified")
+    ap.add_argument("--output", required=True, type=Path)
+    ap.add_argument("--variants", default="off,tracks,all", help="comma list of " + ", ".join(VARIANTS))
+    ap.add_argument("--refine", default="{}", help="JSON overrides of RefineConfig for the 'on' variants")
+    ap.add_argument("--no_sift", action="store_true", help="skip the SIFT baseline")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s", datefmt="%H:%M:%S")
+
+    from sem_sfm.config import from_dict
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+
+    args.output.mkdir(parents=True, exist_ok=True)
+    raw = None
+    if args.source is not None:
+        src_raw = args.source / "matches_raw.h5"
+        if not src_raw.is_file():
+            ap.error(f"{src_raw} does not exist")
+        raw = args.output / "matches_raw.h5"
+        if not raw.is_file():
+            shutil.copy2(src_raw, raw)
+    over = json.loads(args.refine)
+    rows = {}
+    for name in args.variants.split(","):
+        out = args.output / name
+        if name == "off" and args.source is not None and (args.source / "sift").is_dir() and not out.exists():
+            out.mkdir(parents=True)  # the SIFT baseline's own cache (it recomputes if its settings changed)
+            shutil.copytree(args.source / "sift", out / "sift")
+            (out / "reconstruct.json").write_text(json.dumps({"stages": {}}) + "\n")
+        conf = from_dict(ReconstructConfig, {"refine": {**(over if VARIANTS[name] else {}), **VARIANTS[name]}})
+        t0 = time.perf_counter()
+        info = reconstruct(args.image_path, out, conf, args.reference_model,
+                           with_sift=(name == "off" and not args.no_sift), raw_matches_path=raw)
+        if raw is None:  # the first variant matched: the others reuse its matches
+            raw = out / "matches_raw.h5"
+        stages = info["stages"]
+        refine_s = sum(stages[k]["compute_seconds"] for k in ("refine", "refine_model") if k in stages
+                       and VARIANTS[name])
+        rows[name] = {"metrics": info["metrics"]["SEM"], "refine_seconds": refine_s,
+                      "seconds": time.perf_counter() - t0, "stage_table": info["stage_table"]}
+        if "SIFT" in info["metrics"]:
+            rows["SIFT"] = {"metrics": info["metrics"]["SIFT"], "refine_seconds": None}
+        print("\n".join(f"  {n:<14} {s:8.2f}s  {d}" for n, s, d in info["stage_table"]), flush=True)
+    (args.output / "bench_refine.json").write_text(json.dumps(rows, indent=2, default=str) + "\n")
+    print()
+    head = f"{'variant':<8} {'reg':>6} {'AUC@1':>6} {'AUC@3':>6} {'AUC@5':>6} {'reproj':>7} {'track':>6} {'points':>7} " \
+           f"{'refine s':>8}"
+    print(head)
+    print("-" * len(head))
+    for name, r in rows.items():
+        m = r["metrics"]
+        auc = m.get("auc") or {}
+        rs = "-" if r["refine_seconds"] is None else f"{r['refine_seconds']:.1f}"
+        print(f"{name:<8} {m['num_registered']:>3}/{m['num_images']:<2} {auc.get('1', float('nan')):6.1f} "
+              f"{auc.get('3', float('nan')):6.1f} {auc.get('5', float('nan')):6.1f} "
+              f"{m['mean_reprojection_error'] or float('nan'):7.3f} {m['mean_track_length']:6.2f} "
+              f"{m['num_points3D']:>7} {rs:>8}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

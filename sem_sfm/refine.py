@@ -1,0 +1,1049 @@
+"""Multi-view keypoint refinement: move every observation of a track to agree with one reference.
+
+The tracks of :mod:`sem_sfm.tracks` join SEM's per-pair matches into shared keypoints, but each
+keypoint keeps the error of the match that made it, and one 3D point reached by two routes becomes
+two short tracks ("stars": SEM's image-0 side sits on its query grid, only image 1's side is
+refined). This stage (the featuremetric keypoint adjustment of PixSfM and the track refinement of
+Detector-Free SfM, here without a forked COLMAP):
+
+1. **Tracks** are the connected components of the match graph (``features.h5`` / ``matches.h5`` in
+   hloc's layout, original-image pixels, pixel-centre origin).
+2. **Reference.** Per track, the observation with the highest keypoint score (the accumulated match
+   score :mod:`sem_sfm.tracks` writes: a SEM query-grid point that repeats in many pairs, i.e. an
+   exact position, scores highest).
+3. **Joins** (``join_radius``). Tracks whose keypoints lie within ``join_radius`` pixels of each other
+   in an image they share are candidates to be one track (greedy, closest first, never two tracks
+   whose keypoints in another shared image are farther apart). A joined group gets one reference.
+4. **Dense features**, computed once per image: ``features="image"`` (default) is the gray image at
+   its original resolution, lightly blurred (a classic dense descriptor compared by normalised
+   cross-correlation); ``features="backbone"`` is SEM's backbone 1/2-resolution fine map (the
+   ``f2`` map of :class:`sem_sfm.model.SEM`, read-only, run on the image at ``resize_max``).
+   Both are sampled bilinearly at sub-pixel positions (``torch.nn.functional.grid_sample``).
+5. **Search.** A patch of ``(2 patch_radius + 1)^2`` samples around the reference observation is
+   compared (zero-mean normalised cross-correlation over channels and samples) with patches around
+   every other observation displaced by every integer offset within ``search_radius`` pixels, then
+   by quarter-pixel offsets around the best one, each followed by a parabola fit of the peak. A
+   move is kept only when the peak correlation is at least ``min_ncc``, the peak is not on the
+   border of the window (the optimum may lie outside it) and the move is at most ``max_move``
+   pixels; otherwise the observation stays where it was. Everything is vectorised over
+   observations (one ``grid_sample`` per image and chunk): time is proportional to the number of
+   observations.
+6. **Accept joins, merge.** Every observation is refined towards its own track's reference, and the
+   observations of joined groups also towards the group's reference. A track of a group is joined
+   when all its observations moved validly towards the group's reference and, in every image it
+   shares with the group's other joined tracks, its keypoint lands within ``merge_radius / 2`` of
+   theirs; then those keypoints become one keypoint (score-weighted mean position, scores summed)
+   and its matches join the group: tracks get longer, and no image gets two keypoints in one track.
+   A track not joined keeps the positions refined towards its own reference. Two keypoints of one
+   track in one image (a "conflicting" track) are merged when refinement brings them within
+   ``merge_radius``. Matches are re-made one-to-one (:func:`sem_sfm.tracks._one_to_one`).
+
+A second round after mapping (:func:`refine_model`) does the same with the model's 3D points as
+tracks (reference: the observation with the smallest reprojection error), then re-triangulates and
+bundle-adjusts with pycolmap.
+
+Command line::
+
+    sem-sfm refine --image_path IMAGES --input_path out/tracks --output_path out/refined
+    # -> out/refined/features.h5, matches.h5, refine.json (config, statistics, time)
+
+Measured in ``pipelines/bench_refine.py`` (figures in the comments of :class:`RefineConfig`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .config import Presets, atomic_write_text, config_hash, to_dict
+from .errors import SemSfmError
+
+logger = logging.getLogger(__name__)
+
+FEATURES = ("image", "backbone")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Multi-view refinement of track observations against a reference view (see the module doc)."""
+
+    # reconstruct: run the refinement between tracks and database (off by default: see bench_refine.py);
+    # `sem-sfm refine` always runs. Not part of the cache key of the refinement itself.
+    enabled: bool = False
+    # reconstruct: a second round after mapping with the model's geometry (refine_model); needs `enabled`
+    after_mapping: bool = False
+    features: str = "image"  # dense features: image (gray, blurred, NCC) | backbone (SEM's 1/2 fine map)
+    # image: Gaussian blur (pixels) before comparing patches (0 = none). Warped patches, demo views 1-2 apart,
+    # start 1 px off: median error 0.28 px with sigma 1, 0.20 with 0.5, 0.21 with none (patch radius 3)
+    blur_sigma: float = 0.5
+    resize_max: int = 0  # backbone: longest side of the image the backbone sees (0 = original size)
+    checkpoint: str = ""  # backbone: SEM weights (default: the shipped ones)
+    patch_radius: int = 4  # compared patch: (2r+1)^2 samples ...
+    patch_step: float = 1.0  # ... spaced this many original pixels apart
+    search_radius: int = 4  # integer offsets searched: up to this many pixels in x and in y
+    max_move: float = 4.0  # a move longer than this (pixels) is refused (the observation stays)
+    min_ncc: float = 0.5  # a move needs at least this peak correlation (-1..1)
+    subpixel: bool = True  # a second search at quarter-pixel offsets around the best integer one
+    # warp the reference patch by the local affine map between the two images, fitted to the 12 nearest
+    # observations sharing tracks (job_affines). On demo views 1-2 apart: median error 0.62-0.65 px
+    # unwarped, 0.20-0.22 px warped; 88% instead of 71% of the moves accepted (adjacent views)
+    warp: bool = True
+    join_radius: float = 2.0  # tracks with keypoints this close (pixels) in a shared image may be joined (0 = never)
+    merge_radius: float = 0.5  # refined keypoints of one image this close (pixels) become one keypoint
+    max_group_tracks: int = 8  # a joined group holds at most this many tracks
+    chunk: int = 8192  # observations per vectorised batch (memory: chunk x window x channels floats)
+    # torch CPU threads during the search (0 = torch's default). The search is many small tensor
+    # operations: on the shared 2-core machine 1 thread took 1.2 s for 16k searches, 2 threads 6.6 s
+    num_threads: int = 1
+    # after mapping (refine_model): bundle adjustment after re-triangulation
+    ba_refine_focal: bool = True
+    ba_refine_extra: bool = True
+    # after mapping: observations farther than max(model_max_error px, model_error_factor x the median) from
+    # their point after the adjustment are dropped and the model adjusted again, up to model_filter_rounds
+    # times. On the demo (both rounds), AUC@1 90.4 with COLMAP's 4 px only, 94.4 with 0.7 px, 95.0 with
+    # 0.5 px; the 0.5 px filter without the refinement gave 92.4 and dropped 5x as many observations
+    model_max_error: float = 0.5
+    model_error_factor: float = 4.0
+    model_filter_rounds: int = 2
+
+
+PRESETS = Presets(
+    RefineConfig,
+    {
+        "default": {},
+        # on: the refinement as the reconstruct stage, before and after mapping
+        "on": {"enabled": True, "after_mapping": True},
+        "before": {"enabled": True},
+        # SEM's backbone features instead of the gray image
+        "backbone": {"enabled": True, "features": "backbone", "patch_radius": 3, "patch_step": 2.0},
+        # refine only: no track joins
+        "nojoin": {"enabled": True, "join_radius": 0.0},
+    },
+)
+
+
+def _check(conf: RefineConfig) -> None:
+    from .config import ConfigError
+
+    if conf.features not in FEATURES:
+        raise ConfigError(f"refine: unknown features {conf.features!r} ({' | '.join(FEATURES)})")
+    if conf.patch_radius < 1 or conf.search_radius < 1 or conf.patch_step <= 0:
+        raise ConfigError("refine: patch_radius and search_radius must be >= 1 and patch_step > 0")
+    if conf.max_move <= 0 or conf.merge_radius < 0 or conf.join_radius < 0:
+        raise ConfigError("refine: max_move must be > 0, merge_radius and join_radius >= 0")
+    if conf.max_move > 16 or conf.search_radius > 16:
+        raise ConfigError("refine: moves are bounded: max_move and search_radius must be at most 16 pixels")
+    if conf.chunk < 1 or conf.max_group_tracks < 1:
+        raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
+
+
+def algorithm_dict(conf: RefineConfig) -> dict:
+    """The settings that change what the refinement computes (its cache key)."""
+    d = to_dict(conf)
+    for k in ("enabled", "after_mapping", "chunk", "num_threads"):
+        d.pop(k)
+    return d
+
+
+# ----------------------------------------------------------------------------- dense features
+
+
+@dataclass
+class DenseMap:
+    """A dense feature map of one image: ``data (C, H', W')`` float32 tensor; feature ``(u, v)`` is
+    centred on original pixel ``((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5)``... expressed by the
+    affine map ``u = x * ax + bx`` (``v`` likewise) from original pixel-centre coordinates."""
+
+    data: object  # torch.Tensor (C, H', W')
+    ax: float
+    bx: float
+    ay: float
+    by: float
+    size: tuple[int, int]  # original (width, height)
+
+
+def image_features(path: Path, conf: RefineConfig) -> DenseMap:
+    """The gray image at its original size, blurred by ``blur_sigma``, zero mean and unit variance."""
+    import cv2
+    import torch
+
+    from .images import read_image
+
+    g = read_image(path, grayscale=True).astype(np.float32) / 255.0
+    if conf.blur_sigma > 0:
+        g = cv2.GaussianBlur(g, (0, 0), conf.blur_sigma)
+    h, w = g.shape
+    return DenseMap(torch.from_numpy(np.ascontiguousarray(g))[None], 1.0, 0.0, 1.0, 0.0, (w, h))
+
+
+class BackboneFeatures:
+    """SEM's backbone 1/2 map (``f2``) of an image, computed once (the model is only read)."""
+
+    def __init__(self, conf: RefineConfig):
+        from .match import MatchConfig, load_model
+
+        mc = MatchConfig(checkpoint=conf.checkpoint) if conf.checkpoint else MatchConfig()
+        self.model = load_model(mc, "cpu")
+        self.conf = conf
+
+    def __call__(self, path: Path) -> DenseMap:
+        import torch
+        import torch.nn.functional as F
+
+        from .images import read_image, resize_gray, resized_size
+
+        g = read_image(path, grayscale=True)
+        h, w = g.shape
+        rw, rh = resized_size(w, h, self.conf.resize_max) if self.conf.resize_max else (w, h)
+        g = resize_gray(g, (rw, rh)).astype(np.float32) / 255.0
+        t = torch.from_numpy(g)[None, None]
+        ph, pw = (-rh) % 32, (-rw) % 32
+        t = F.pad(t, (0, pw, 0, ph))
+        with torch.inference_mode():
+            _, _, f2 = self.model.backbone(t)
+        f2 = f2[0, :, : (rh + 1) // 2, : (rw + 1) // 2].float()
+        f2 = F.normalize(f2, dim=0).contiguous()
+        # feature u of the stride-2 map is centred on resized pixel 2u; resized x_r = (x + 0.5) s - 0.5
+        sx, sy = rw / w, rh / h
+        return DenseMap(f2, sx / 2.0, (0.5 * sx - 0.5) / 2.0, sy / 2.0, (0.5 * sy - 0.5) / 2.0, (w, h))
+
+
+def feature_extractor(conf: RefineConfig):
+    if conf.features == "backbone":
+        return BackboneFeatures(conf)
+    return lambda path: image_features(path, conf)
+
+
+def _sample(fmap: DenseMap, xy):
+    """Bilinear samples of ``fmap`` at original-pixel positions ``xy (..., 2)`` (torch) -> ``(C, ...)``."""
+    import torch
+    import torch.nn.functional as F
+
+    c, hf, wf = fmap.data.shape
+    u = xy[..., 0] * fmap.ax + fmap.bx
+    v = xy[..., 1] * fmap.ay + fmap.by
+    gx = 2.0 * u / max(wf - 1, 1) - 1.0
+    gy = 2.0 * v / max(hf - 1, 1) - 1.0
+    shape = xy.shape[:-1]
+    grid = torch.stack([gx, gy], -1).reshape(1, 1, -1, 2).float()
+    out = F.grid_sample(fmap.data[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.reshape(c, *shape)
+
+
+def _ncc_vectors(x):
+    """``x (N, ..., D)`` -> zero-mean, unit-norm along the last axis."""
+    x = x - x.mean(-1, keepdim=True)
+    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+
+
+def _parabola(sm, s0, sp):
+    """Sub-sample offset of a peak from three samples at -1, 0, +1 (clipped to +-0.5)."""
+    import torch
+
+    den = sm - 2.0 * s0 + sp
+    off = torch.where(den < -1e-9, 0.5 * (sm - sp) / den.clamp(max=-1e-9), torch.zeros_like(den))
+    return off.clamp(-0.5, 0.5)
+
+
+def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, radius: int, conf: RefineConfig,
+                 affine=None):
+    """One window search for jobs (reference -> observation): offsets ``k * offsets_px`` for
+    ``k`` in ``[-radius, radius]^2``; returns best offset (sub-sample, pixels), its correlation,
+    and whether the peak lies inside the window (not on its border)."""
+    import torch
+    import torch.nn.functional as F
+
+    n = len(ref_img)
+    r = conf.patch_radius
+    p = torch.arange(-r, r + 1, dtype=torch.float32) * conf.patch_step
+    py, px = torch.meshgrid(p, p, indexing="ij")
+    patch = torch.stack([px.reshape(-1), py.reshape(-1)], -1)  # (P, 2)
+    k = torch.arange(-radius, radius + 1, dtype=torch.float32) * offsets_px
+    ky, kx = torch.meshgrid(k, k, indexing="ij")
+    disp = torch.stack([kx.reshape(-1), ky.reshape(-1)], -1)  # (D, 2)
+    D, P = len(disp), len(patch)
+    ratio = conf.patch_step / offsets_px
+    dil = int(round(ratio)) if abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1 else 0
+    ref_xy_t = torch.from_numpy(ref_xy.astype(np.float32))
+    if affine is not None:
+        affine = torch.from_numpy(np.asarray(affine, np.float32))
+    obs_xy_t = torch.from_numpy(obs_xy.astype(np.float32))
+    w = 2 * radius + 1
+    ref_desc = None
+    score = torch.full((n, D), -1.0)
+    for i in np.unique(np.concatenate([ref_img, obs_img])):
+        sel = np.flatnonzero(ref_img == i)
+        if len(sel):
+            off = patch[None] if affine is None else torch.einsum("nij,pj->npi", affine[sel], patch)
+            s = _sample(fmaps[i], ref_xy_t[sel][:, None, :] + off)  # (C, n_i, P)
+            if ref_desc is None:
+                ref_desc = torch.zeros(n, s.shape[0], P)
+            ref_desc[sel] = s.permute(1, 0, 2)
+    ref_desc = _ncc_vectors(ref_desc.reshape(n, -1)).reshape(ref_desc.shape)  # (N, C, P), zero mean, unit norm
+    C = ref_desc.shape[1]
+    for i in np.unique(obs_img):
+        sel = np.flatnonzero(obs_img == i)
+        rd = ref_desc[sel]
+        if dil:
+            # one window per observation; the patch at displacement d is a strided slice of it, so the
+            # correlation is a sum over the P patch offsets of (reference sample x shifted window):
+            # P vectorised multiply-adds over all observations and displacements
+            wd = 2 * (radius + r * dil) + 1
+            g = (torch.arange(wd, dtype=torch.float32) - (wd - 1) / 2) * offsets_px
+            gy, gx = torch.meshgrid(g, g, indexing="ij")
+            win = torch.stack([gx, gy], -1)  # (wd, wd, 2)
+            s = _sample(fmaps[i], obs_xy_t[sel][:, None, None, :] + win[None]).permute(1, 0, 2, 3)  # (n_i, C, wd, wd)
+            s2 = (s * s).sum(1)  # (n_i, wd, wd)
+            s1 = s.sum(1)
+            corr = torch.zeros(len(sel), w, w)
+            t1 = torch.zeros(len(sel), w, w)
+            t2 = torch.zeros(len(sel), w, w)
+            k = 2 * r + 1
+            for q in range(P):
+                ya, xa = (q // k) * dil, (q % k) * dil
+                corr += (rd[:, :, q, None, None] * s[:, :, ya:ya + w, xa:xa + w]).sum(1)
+                t1 += s1[:, ya:ya + w, xa:xa + w]
+                t2 += s2[:, ya:ya + w, xa:xa + w]
+            var = (t2 - t1 * t1 / (C * P)).clamp_min(1e-12)
+            score[sel] = (corr / var.sqrt()).reshape(len(sel), D)
+        else:
+            pos = obs_xy_t[sel][:, None, None, :] + disp[None, :, None, :] + patch[None, None]  # (n_i, D, P, 2)
+            s = _sample(fmaps[i], pos).permute(1, 2, 0, 3).reshape(len(sel), D, -1)  # (n_i, D, C*P)
+            score[sel] = torch.einsum("nd,nkd->nk", rd.reshape(len(sel), -1), _ncc_vectors(s))
+    best = score.argmax(1)
+    by, bx = best // w, best % w
+    peak = score[torch.arange(n), best]
+    inside = (bx > 0) & (bx < w - 1) & (by > 0) & (by < w - 1)
+    sgrid = score.reshape(n, w, w)
+    ar = torch.arange(n)
+    bxc, byc = bx.clamp(1, w - 2), by.clamp(1, w - 2)
+    ox = _parabola(sgrid[ar, byc, bxc - 1], sgrid[ar, byc, bxc], sgrid[ar, byc, bxc + 1])
+    oy = _parabola(sgrid[ar, byc - 1, bxc], sgrid[ar, byc, bxc], sgrid[ar, byc + 1, bxc])
+    ox = torch.where(inside, ox, torch.zeros_like(ox))
+    oy = torch.where(inside, oy, torch.zeros_like(oy))
+    move = torch.stack([(bx - radius).float() + ox, (by - radius).float() + oy], -1) * offsets_px
+    return move.numpy().astype(np.float64), peak.numpy().astype(np.float64), inside.numpy()
+
+
+def search(fmaps: Mapping[int, DenseMap], ref_img: np.ndarray, ref_xy: np.ndarray, obs_img: np.ndarray,
+           obs_xy: np.ndarray, conf: RefineConfig, affine: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Move every observation ``obs_xy[j]`` of image ``obs_img[j]`` so that its patch agrees with the
+    reference patch at ``ref_xy[j]`` of image ``ref_img[j]``.
+
+    Returns ``(new_xy (J, 2), ok (J,) bool, ncc (J,))``; where ``ok`` is False the position is
+    unchanged. Vectorised in chunks of ``conf.chunk`` jobs.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    if conf.num_threads:
+        torch.set_num_threads(conf.num_threads)
+    try:
+        return _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
+    import torch
+
+    J = len(obs_img)
+    new = np.array(obs_xy, dtype=np.float64, copy=True).reshape(-1, 2)
+    ok = np.zeros(J, bool)
+    ncc = np.full(J, -1.0)
+    for a in range(0, J, conf.chunk):
+        b = min(J, a + conf.chunk)
+        ri, rxy, oi, oxy = ref_img[a:b], ref_xy[a:b], obs_img[a:b], obs_xy[a:b]
+        with torch.inference_mode():
+            af = None if affine is None else affine[a:b]
+            m1, s1, in1 = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af)
+            move, peak, good = m1, s1, in1
+            if conf.subpixel:
+                m2, s2, in2 = _search_once(fmaps, ri, rxy, oi, oxy + m1, 0.25, 2, conf, af)
+                # the quarter-pixel window spans +-0.5 px: its peak on the border falls back to the first estimate
+                move = np.where(in2[:, None], m1 + m2, m1)
+                peak = np.where(in2, s2, s1)
+        size = np.array([fmaps[i].size for i in oi], dtype=np.float64).reshape(-1, 2)
+        cand = oxy + move
+        inside_img = (cand >= -0.5).all(1) & (cand <= size - 0.5).all(1)
+        keep = good & (peak >= conf.min_ncc) & (np.linalg.norm(move, axis=1) <= conf.max_move) & inside_img
+        new[a:b][keep] = cand[keep]
+        ok[a:b] = keep
+        ncc[a:b] = peak
+    return new, ok, ncc
+
+
+def local_affines(ref_pts: np.ndarray, tgt_pts: np.ndarray, query: np.ndarray, k: int = 12,
+                  max_dist: float = 48.0) -> np.ndarray:
+    """Per query point of the reference image, the 2x2 matrix ``B`` with ``ref offset = B @ target offset``
+    near it, fitted by least squares to the ``k`` nearest correspondences ``ref_pts[i] <-> tgt_pts[i]`` of
+    the image pair within ``max_dist`` pixels. Identity where fewer than 6 are that close or the fit is
+    degenerate or extreme (singular values outside [1/3, 3])."""
+    from scipy.spatial import cKDTree
+
+    n = len(query)
+    out = np.tile(np.eye(2), (n, 1, 1))
+    if n == 0 or len(ref_pts) < 6:
+        return out
+    kk = min(k, len(ref_pts))
+    d, nb = cKDTree(ref_pts).query(query, k=kk, distance_upper_bound=max_dist)
+    d, nb = d.reshape(n, kk), nb.reshape(n, kk)
+    valid = np.isfinite(d)
+    cnt = valid.sum(1)
+    nbc = np.where(valid, nb, 0)
+    w = valid.astype(np.float64)[..., None]
+    R_ = ref_pts[nbc] * w
+    T_ = tgt_pts[nbc] * w
+    cnt_ = np.maximum(cnt, 1)[:, None]
+    mr = R_.sum(1) / cnt_
+    mt = T_.sum(1) / cnt_
+    dr = (ref_pts[nbc] - mr[:, None]) * w
+    dt = (tgt_pts[nbc] - mt[:, None]) * w
+    Srt = np.einsum("nki,nkj->nij", dr, dt)
+    Stt = np.einsum("nki,nkj->nij", dt, dt)
+    det = np.linalg.det(Stt)
+    good = (cnt >= 6) & (det > 1e-6)
+    B = np.zeros((n, 2, 2))
+    B[good] = Srt[good] @ np.linalg.inv(Stt[good])
+    sv = np.linalg.svd(B, compute_uv=False)
+    good &= (sv[:, 1] > 1.0 / 3.0) & (sv[:, 0] < 3.0) & (np.linalg.det(B) > 0)
+    out[good] = B[good]
+    return out
+
+
+def job_affines(obs_img: np.ndarray, obs_xy: np.ndarray, obs_track: np.ndarray, jobs_ref: np.ndarray,
+                jobs_obs: np.ndarray, k: int = 12, max_dist: float = 48.0) -> np.ndarray:
+    """The reference-patch warp of every job (:func:`local_affines`), fitted per image pair to the
+    observations that share a track (all of them, not only direct matches)."""
+    J = len(jobs_ref)
+    out = np.tile(np.eye(2), (J, 1, 1))
+    if J == 0:
+        return out
+    order = np.argsort(obs_track, kind="stable")
+    ts = obs_track[order]
+    a_list, b_list = [], []
+    for step in range(1, len(order)):
+        same = ts[step:] == ts[:-step]
+        if not same.any():
+            break
+        a_list.append(order[:-step][same])
+        b_list.append(order[step:][same])
+    if not a_list:
+        return out
+    a = np.concatenate(a_list + b_list)  # both orders
+    b = np.concatenate(b_list + a_list)
+    keep = obs_img[a] != obs_img[b]
+    a, b = a[keep], b[keep]
+    n_img = int(obs_img.max()) + 1
+    pair_key = obs_img[a] * n_img + obs_img[b]
+    pk_order = np.argsort(pair_key, kind="stable")
+    pk_sorted = pair_key[pk_order]
+    job_key = obs_img[jobs_ref] * n_img + obs_img[jobs_obs]
+    for key in np.unique(job_key).tolist():
+        sel = np.flatnonzero(job_key == key)
+        lo, hi = np.searchsorted(pk_sorted, [key, key + 1])
+        cor = pk_order[lo:hi]
+        if len(cor) < 6:
+            continue
+        out[sel] = local_affines(obs_xy[a[cor]], obs_xy[b[cor]], obs_xy[jobs_ref[sel]], k, max_dist)
+    return out
+
+
+# ----------------------------------------------------------------------------- tracks and joins
+
+
+@dataclass
+class RefineResult:
+    """Refined keypoints and re-made matches (the layout of :class:`sem_sfm.tracks.MergeResult`)."""
+
+    keypoints: dict[str, np.ndarray] = field(default_factory=dict)
+    scores: dict[str, np.ndarray] = field(default_factory=dict)
+    matches: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    match_scores: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)
+    moves: dict[str, np.ndarray] = field(default_factory=dict)  # per original keypoint: (N, 2) applied move
+    new_index: dict[str, np.ndarray] = field(default_factory=dict)  # per original keypoint: index in the output
+    stats: dict = field(default_factory=dict)
+
+
+def _track_labels(names, keypoints, matches):
+    from .tracks import track_statistics
+
+    st = track_statistics({n: len(keypoints[n]) for n in names}, matches)
+    return st["labels"], st
+
+
+def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf: RefineConfig) -> np.ndarray:
+    """Greedy joins of tracks (closest keypoint pairs first): group id per track.
+
+    Two groups are joined when they have keypoints within ``join_radius`` in an image, and in every
+    image both have keypoints in, their first keypoints there are within ``join_radius``."""
+    from scipy.spatial import cKDTree
+
+    group = np.arange(n_tracks)
+    if conf.join_radius <= 0 or len(obs_img) == 0:
+        return group
+    cand_d, cand_a, cand_b = [], [], []
+    for i in range(n_images):
+        sel = np.flatnonzero(obs_img == i)
+        if len(sel) < 2:
+            continue
+        pr = cKDTree(obs_xy[sel]).query_pairs(conf.join_radius, output_type="ndarray")
+        if not len(pr):
+            continue
+        a, b = sel[pr[:, 0]], sel[pr[:, 1]]
+        diff = obs_track[a] != obs_track[b]
+        a, b = a[diff], b[diff]
+        cand_a.append(a)
+        cand_b.append(b)
+        cand_d.append(np.linalg.norm(obs_xy[a] - obs_xy[b], axis=1))
+    if not cand_a:
+        return group
+    a, b, d = np.concatenate(cand_a), np.concatenate(cand_b), np.concatenate(cand_d)
+    order = np.argsort(d, kind="stable")
+    ta, tb = obs_track[a[order]], obs_track[b[order]]
+    # members: per group {image: first keypoint position}; built lazily for the tracks concerned
+    involved = np.unique(np.concatenate([ta, tb]))
+    inv = np.isin(obs_track, involved)
+    members: dict[int, dict[int, np.ndarray]] = {}
+    count: dict[int, int] = {}
+    for o in np.flatnonzero(inv):
+        m = members.setdefault(int(obs_track[o]), {})
+        m.setdefault(int(obs_img[o]), obs_xy[o])
+    parent = {}
+
+    def find(x):
+        while parent.get(x, x) != x:
+            x = parent[x]
+        return x
+
+    r2 = conf.join_radius ** 2
+    for x, y in zip(ta.tolist(), tb.tolist()):
+        gx, gy = find(x), find(y)
+        if gx == gy:
+            continue
+        if count.get(gx, 1) + count.get(gy, 1) > conf.max_group_tracks:
+            continue
+        mx, my = members[gx], members[gy]
+        if len(mx) < len(my):
+            gx, gy, mx, my = gy, gx, my, mx
+        compatible = True
+        for img, pos in my.items():
+            q = mx.get(img)
+            if q is not None and float(((q - pos) ** 2).sum()) > r2:
+                compatible = False
+                break
+        if not compatible:
+            continue
+        parent[gy] = gx
+        count[gx] = count.get(gx, 1) + count.get(gy, 1)
+        for img, pos in my.items():
+            mx.setdefault(img, pos)
+        del members[gy]
+    for t in involved.tolist():
+        group[t] = find(t)
+    return group
+
+
+def _first_per(keys: np.ndarray, priority: np.ndarray) -> np.ndarray:
+    """Index of the highest-priority element for every distinct key (-1 where a key is absent)."""
+    order = np.lexsort((-priority, keys))
+    first = np.ones(len(order), bool)
+    first[1:] = keys[order][1:] != keys[order][:-1]
+    out = np.full(int(keys.max()) + 1 if len(keys) else 0, -1, dtype=np.int64)
+    out[keys[order][first]] = order[first]
+    return out
+
+
+def refine_tracks(names: Sequence[str], keypoints: Mapping[str, np.ndarray], scores: Mapping[str, np.ndarray],
+                  matches: Mapping[tuple[str, str], np.ndarray], match_scores: Mapping[tuple[str, str], np.ndarray],
+                  fmaps: Mapping[int, DenseMap] | None = None, conf: RefineConfig | None = None,
+                  extract=None) -> RefineResult:
+    """Refine the tracks given as keypoints + matches (see the module doc).
+
+    ``fmaps``: dense maps per image index of ``names`` (else computed with ``extract(name_index)``,
+    once per image that holds an observation). Returns a :class:`RefineResult`.
+    """
+    from .tracks import _one_to_one
+
+    conf = conf or RefineConfig()
+    _check(conf)
+    names = list(names)
+    idx = {n: i for i, n in enumerate(names)}
+    labels, st0 = _track_labels(names, keypoints, matches)
+    # ---- observations (keypoints in tracks) ----------------------------------------------------
+    obs_img, obs_kp = [], []
+    for n in names:
+        lab = labels.get(n)
+        if lab is None or not len(lab):
+            continue
+        k = np.flatnonzero(lab >= 0)
+        obs_img.append(np.full(len(k), idx[n], np.int64))
+        obs_kp.append(k)
+    obs_img = np.concatenate(obs_img) if obs_img else np.zeros(0, np.int64)
+    obs_kp = np.concatenate(obs_kp) if obs_kp else np.zeros(0, np.int64)
+    obs_track = np.concatenate([labels[n][labels[n] >= 0] for n in names if len(labels.get(n, []))]) \
+        if len(obs_img) else np.zeros(0, np.int64)
+    obs_xy = np.concatenate([np.asarray(keypoints[n], np.float64)[labels[n] >= 0] for n in names
+                             if len(labels.get(n, []))]) if len(obs_img) else np.zeros((0, 2))
+    obs_score = np.concatenate([np.asarray(scores[n], np.float64)[labels[n] >= 0] for n in names
+                                if len(labels.get(n, []))]) if len(obs_img) else np.zeros(0)
+    n_tracks = int(st0["tracks"])
+    t0 = time.perf_counter()
+    if fmaps is None:
+        fmaps = {}
+    for i in np.unique(obs_img).tolist():
+        if i not in fmaps:
+            fmaps[i] = extract(i)
+    t_feat = time.perf_counter() - t0
+    # priority: keypoint score, ties by image order (deterministic)
+    prio = obs_score - 1e-9 * obs_img
+    ref_of_track = _first_per(obs_track, prio) if len(obs_track) else np.zeros(0, np.int64)
+    group = _join_groups(obs_img, obs_xy, obs_track, n_tracks, len(names), conf)
+    obs_group = group[obs_track] if len(obs_track) else obs_track
+    ref_of_group = _first_per(obs_group, prio) if len(obs_group) else np.zeros(0, np.int64)
+    group_size = np.bincount(group, minlength=n_tracks) if n_tracks else np.zeros(0, np.int64)
+    joined_obs = group_size[obs_group] > 1 if len(obs_group) else np.zeros(0, bool)
+    # ---- jobs: own reference for every observation, group reference for observations of groups ------
+    own_ref = ref_of_track[obs_track] if len(obs_track) else obs_track
+    j_own = np.flatnonzero(own_ref != np.arange(len(obs_img)))
+    grp_ref = ref_of_group[obs_group] if len(obs_group) else obs_group
+    j_grp = np.flatnonzero(joined_obs & (grp_ref != np.arange(len(obs_img))))
+    jobs_obs = np.concatenate([j_own, j_grp])
+    jobs_ref = np.concatenate([own_ref[j_own], grp_ref[j_grp]])
+    t1 = time.perf_counter()
+    affine = job_affines(obs_img, obs_xy, obs_track, jobs_ref, jobs_obs) if conf.warp else None
+    new_xy, ok, ncc = search(fmaps, obs_img[jobs_ref], obs_xy[jobs_ref], obs_img[jobs_obs], obs_xy[jobs_obs], conf,
+                             affine)
+    t_search = time.perf_counter() - t1
+    n_own = len(j_own)
+    pos_own = obs_xy.copy()
+    pos_own[j_own[ok[:n_own]]] = new_xy[:n_own][ok[:n_own]]
+    ok_own = np.ones(len(obs_img), bool)
+    ok_own[j_own] = ok[:n_own]
+    pos_grp = obs_xy.copy()
+    ok_grp = np.ones(len(obs_img), bool)
+    pos_grp[j_grp] = new_xy[n_own:]
+    ok_grp[j_grp] = ok[n_own:]
+    # ---- accept joins: track by track within its group ------------------------------------------------
+    final_group = obs_track.copy()  # merge key: the track, or the group when joined
+    accepted_tracks = np.zeros(n_tracks, bool)
+    if len(j_grp):
+        gobs = np.flatnonzero(joined_obs)
+        g_of = obs_group[gobs]
+        core = obs_track[ref_of_group[g_of]]  # the track holding the group's reference
+        # per (group, image): the centre = position of the core track's observation there, else the
+        # observation of the highest priority
+        key = g_of * len(names) + obs_img[gobs]
+        is_core = obs_track[gobs] == core
+        _, kinv = np.unique(key, return_inverse=True)
+        centre_idx = _first_per(kinv, prio[gobs] + 1e6 * is_core)
+        centre = pos_grp[gobs[centre_idx[kinv]]]
+        near = np.linalg.norm(pos_grp[gobs] - centre, axis=1) <= conf.merge_radius / 2.0
+        good = ok_grp[gobs] & near
+        t_of = obs_track[gobs]
+        bad_track = np.zeros(n_tracks, bool)
+        bad_track[t_of[~good]] = True
+        in_group = group_size[group] > 1
+        acc = ~bad_track & in_group  # every observation moved well and landed on the group's keypoints
+        n_acc = np.bincount(group[acc], minlength=n_tracks)  # accepted tracks per group
+        core_ok = np.zeros(n_tracks, bool)
+        ug = np.unique(g_of)
+        core_ok[ug] = acc[obs_track[ref_of_group[ug]]]
+        # a join needs the core track and at least one more accepted track of its group
+        joined_track = acc & core_ok[group] & (n_acc[group] >= 2)
+        accepted_tracks = joined_track
+        jo = joined_track[obs_track]
+        final_group[jo] = n_tracks + obs_group[jo]  # group keys after the track keys
+    final_pos = np.where(accepted_tracks[obs_track][:, None], pos_grp, pos_own) if len(obs_img) else obs_xy
+    # ---- merge: keypoints of one image and one final track within merge_radius of the key's centre ----
+    mkey = final_group * len(names) + obs_img
+    _, minv = np.unique(mkey, return_inverse=True)
+    c_idx = _first_per(minv, prio + 1e6 * (ref_of_track[obs_track] == np.arange(len(obs_img))))
+    centre = final_pos[c_idx[minv]]
+    # (joined tracks landed within merge_radius / 2 of one point: within merge_radius of each other)
+    merge_with = np.where(np.linalg.norm(final_pos - centre, axis=1) <= conf.merge_radius + 1e-9, c_idx[minv],
+                          np.arange(len(obs_img)))
+    # ---- new keypoints per image ------------------------------------------------------------------------
+    res = RefineResult()
+    moved = np.linalg.norm(final_pos - obs_xy, axis=1)
+    for n in names:
+        i = idx[n]
+        kp = np.asarray(keypoints[n], np.float64).reshape(-1, 2)
+        sc = np.asarray(scores[n], np.float64).reshape(-1)
+        sel = np.flatnonzero(obs_img == i)
+        pos = kp.copy()
+        pos[obs_kp[sel]] = final_pos[sel]
+        rep = np.arange(len(kp))  # representative original keypoint of each keypoint
+        rep[obs_kp[sel]] = obs_kp[merge_with[sel]]
+        uniq, new_idx = np.unique(rep, return_inverse=True)
+        w = np.maximum(sc, 1e-6)
+        ws = np.bincount(new_idx, weights=w, minlength=len(uniq))
+        px = np.bincount(new_idx, weights=w * pos[:, 0], minlength=len(uniq)) / ws
+        py = np.bincount(new_idx, weights=w * pos[:, 1], minlength=len(uniq)) / ws
+        res.keypoints[n] = np.stack([px, py], 1).astype(np.float32)
+        res.scores[n] = np.bincount(new_idx, weights=sc, minlength=len(uniq)).astype(np.float32)
+        res.new_index[n] = new_idx
+        res.moves[n] = (pos - kp).astype(np.float32)
+    n_dups = 0
+    for (n0, n1), m in matches.items():
+        m = np.asarray(m, np.int64).reshape(-1, 2)
+        s = np.asarray(match_scores.get((n0, n1), np.ones(len(m))), np.float32).reshape(-1)
+        a, b = res.new_index[n0][m[:, 0]], res.new_index[n1][m[:, 1]]
+        keep = _one_to_one(a, b, s)
+        n_dups += len(m) - len(keep)
+        res.matches[(n0, n1)] = np.stack([a[keep], b[keep]], 1).reshape(-1, 2)
+        res.match_scores[(n0, n1)] = s[keep]
+    from .tracks import track_statistics
+
+    st1 = track_statistics({n: len(res.keypoints[n]) for n in names}, res.matches)
+    njob = len(jobs_obs)
+    res.stats = {
+        "observations": int(len(obs_img)),
+        "tracks_before": n_tracks,
+        "mean_length_before": round(float(st0["mean_length"]), 4),
+        "conflicting_before": int(st0["conflicting"]),
+        "tracks_after": int(st1["tracks"]),
+        "mean_length_after": round(float(st1["mean_length"]), 4),
+        "conflicting_after": int(st1["conflicting"]),
+        "searches": int(njob),
+        "moved": int((moved > 1e-6).sum()),
+        "refused": int(n_own - ok[:n_own].sum()),
+        "median_move": round(float(np.median(moved[moved > 1e-6])), 4) if (moved > 1e-6).any() else 0.0,
+        "max_move": round(float(moved.max()), 4) if len(moved) else 0.0,
+        "median_ncc": round(float(np.median(ncc)), 4) if njob else None,
+        "groups_joined": int(len(np.unique(group[accepted_tracks]))) if accepted_tracks.any() else 0,
+        "tracks_joined": int(accepted_tracks.sum()),
+        "keypoints_merged": int(sum(len(keypoints[n]) - len(res.keypoints[n]) for n in names)),
+        "matches_dropped": int(n_dups),
+        "seconds_features": round(t_feat, 3),
+        "seconds_search": round(t_search, 3),
+    }
+    return res
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def _input_signature(input_path: Path) -> dict:
+    """What identifies the input tracks: tracks.json's hash when there, else the files' attributes and sizes."""
+    info = input_path / "tracks.json"
+    if info.is_file():
+        try:
+            h = json.loads(info.read_text()).get("hash")
+            if h:
+                return {"tracks_hash": h}
+        except (OSError, ValueError):
+            pass
+    from . import h5io
+
+    return {n: {"attrs": {k: str(v) for k, v in h5io.read_attrs(input_path / n).items()},
+                "size": (input_path / n).stat().st_size} for n in ("features.h5", "matches.h5")}
+
+
+def _image_signature(image_path: Path, names: Sequence[str]) -> list:
+    out = []
+    for n in names:
+        try:
+            out.append([n, (image_path / n).stat().st_size])
+        except OSError:
+            out.append([n, None])
+    return out
+
+
+def read_tracks_files(input_path: Path):
+    """``(names, keypoints, scores, matches, match_scores)`` of ``features.h5`` / ``matches.h5``."""
+    from . import h5io
+
+    features_h5, matches_h5 = input_path / "features.h5", input_path / "matches.h5"
+    for p in (features_h5, matches_h5):
+        if not p.is_file():
+            raise SemSfmError(f"refine: {p} does not exist (run `sem-sfm tracks` first)")
+    names = h5io.list_features(features_h5)
+    keypoints, scores = {}, {}
+    for n in names:
+        keypoints[n], scores[n] = h5io.read_features(features_h5, n)
+    matches, match_scores = {}, {}
+    for n0, n1 in h5io.list_matches_pairs(matches_h5, names):
+        m, s = h5io.read_match_indices(matches_h5, n0, n1)
+        matches[(n0, n1)], match_scores[(n0, n1)] = m, s
+    return names, keypoints, scores, matches, match_scores
+
+
+def write_tracks_files(output_path: Path, res: RefineResult, attrs: dict) -> None:
+    """``features.h5`` / ``matches.h5`` (hloc layout) of a :class:`RefineResult`, replaced atomically."""
+    from . import h5io
+
+    features_h5, matches_h5 = output_path / "features.h5", output_path / "matches.h5"
+    tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
+    tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
+    for p in (tmp_f, tmp_m):
+        p.unlink(missing_ok=True)
+    with h5io.open_h5(tmp_f, "a") as f:
+        for n in sorted(res.keypoints):
+            h5io.write_features(f, n, res.keypoints[n], res.scores[n], attrs)
+    with h5io.open_h5(tmp_m, "a") as f:
+        for (n0, n1), m in res.matches.items():
+            m0 = np.full(len(res.keypoints[n0]), -1, dtype=np.int32)
+            s0 = np.zeros(len(res.keypoints[n0]), dtype=np.float32)
+            m0[m[:, 0]] = m[:, 1]
+            s0[m[:, 0]] = res.match_scores[(n0, n1)]
+            h5io.write_matches(f, n0, n1, m0, s0, attrs)
+    tmp_f.replace(features_h5)
+    tmp_m.replace(matches_h5)
+
+
+def run_refine(image_path: str | Path, input_path: str | Path, output_path: str | Path,
+               conf: RefineConfig | None = None, overwrite: bool = False) -> Path:
+    """Refine the tracks of ``input_path/features.h5`` + ``matches.h5`` into ``output_path`` (same files,
+    plus ``refine.json``: configuration, input identity, statistics, time).
+
+    Cached: nothing is recomputed when ``refine.json`` records the same settings, input tracks and
+    images. An interrupted run leaves no half-written file (the files are replaced atomically and
+    ``refine.json``, the completion record, is written last). Returns ``output_path``.
+    """
+    conf = conf or RefineConfig()
+    _check(conf)
+    image_path, input_path, output_path = Path(image_path), Path(input_path), Path(output_path)
+    if not image_path.is_dir():
+        raise SemSfmError(f"refine: image folder {image_path} does not exist")
+    if input_path.resolve() == output_path.resolve():
+        raise SemSfmError("refine: --output_path must differ from --input_path (the input tracks are kept)")
+    names, keypoints, scores, matches, match_scores = read_tracks_files(input_path)
+    key = config_hash({"refine": algorithm_dict(conf), "input": _input_signature(input_path),
+                       "images": _image_signature(image_path, names)})
+    info_path = output_path / "refine.json"
+    if not overwrite and info_path.is_file() and (output_path / "features.h5").is_file() \
+            and (output_path / "matches.h5").is_file():
+        try:
+            if json.loads(info_path.read_text()).get("hash") == key:
+                logger.info("refine: reusing %s (same configuration, tracks and images)", output_path)
+                return output_path
+        except (OSError, ValueError):
+            pass
+    output_path.mkdir(parents=True, exist_ok=True)
+    info_path.unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    extract = feature_extractor(conf)
+    missing = [n for n in names if not (image_path / n).is_file()]
+    if missing:
+        raise SemSfmError(f"refine: {len(missing)} image(s) of the tracks are not in {image_path}: {missing[:3]}")
+    res = refine_tracks(names, keypoints, scores, matches, match_scores, conf=conf,
+                        extract=lambda i: extract(image_path / names[i]))
+    attrs = {"config": algorithm_dict(conf), "refine_hash": key, "source": str(input_path)}
+    write_tracks_files(output_path, res, attrs)
+    elapsed = time.perf_counter() - t0
+    summary = {"hash": key, "config": to_dict(conf), "input": str(input_path), "stats": res.stats,
+               "seconds": round(elapsed, 3)}
+    atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    s = res.stats
+    logger.info("refine: %d observations, %d moved (median %.2f px), %d tracks joined, %d keypoints merged; "
+                "mean track length %.2f -> %.2f in %.1fs", s["observations"], s["moved"], s["median_move"],
+                s["tracks_joined"], s["keypoints_merged"], s["mean_length_before"], s["mean_length_after"], elapsed)
+    return output_path
+
+
+def read_refine_summary(output_path: str | Path) -> dict:
+    p = Path(output_path) / "refine.json"
+    if not p.is_file():
+        raise SemSfmError(f"refine: {p} does not exist (run `sem-sfm refine` first)")
+    return json.loads(p.read_text())
+
+
+def describe(stats: Mapping) -> str:
+    """The stage-table line of a refinement."""
+    return (f"{stats['moved']} of {stats['observations']} observations moved (median {stats['median_move']:.2f} px, "
+            f"{stats['refused']} refused), {stats['tracks_joined']} tracks joined, {stats['keypoints_merged']} "
+            f"keypoints merged, mean length {stats['mean_length_before']:.2f} -> {stats['mean_length_after']:.2f}")
+
+
+# ----------------------------------------------------------------------------- second round, after mapping
+
+
+def _model_observations(rec):
+    """Observations of a pycolmap model: arrays image id, point2D index, point3D id, xy (pixel centres),
+    reprojection error (pixels)."""
+    img_ids, p2d, p3d, xy, err = [], [], [], [], []
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        cam = rec.camera(im.camera_id)
+        pts = im.points2D
+        idx = [k for k, p in enumerate(pts) if p.has_point3D()]
+        if not idx:
+            continue
+        pid = np.array([pts[k].point3D_id for k in idx], np.int64)
+        obs = np.array([pts[k].xy for k in idx], np.float64) - 0.5  # COLMAP's corner origin -> pixel centres
+        X = np.array([rec.point3D(int(p)).xyz for p in pid], np.float64)
+        Xc = (im.cam_from_world().matrix() @ np.c_[X, np.ones(len(X))].T).T
+        proj = np.asarray(cam.img_from_cam(Xc, check_cheirality=False), np.float64) - 0.5
+        img_ids.append(np.full(len(idx), iid, np.int64))
+        p2d.append(np.array(idx, np.int64))
+        p3d.append(pid)
+        xy.append(obs)
+        err.append(np.linalg.norm(proj - obs, axis=1))
+    if not img_ids:
+        return (np.zeros(0, np.int64),) * 3 + (np.zeros((0, 2)), np.zeros(0))
+    return (np.concatenate(img_ids), np.concatenate(p2d), np.concatenate(p3d), np.concatenate(xy),
+            np.concatenate(err))
+
+
+def refine_model(model_path: str | Path, image_path: str | Path, output_path: str | Path,
+                 conf: RefineConfig | None = None, overwrite: bool = False, max_reproj_error: float = 4.0,
+                 min_tri_angle: float = 1.5) -> Path:
+    """The second round: refine the observations of every 3D point of a model against a reference view
+    (its observation with the smallest reprojection error), then bundle-adjust points, poses and
+    intrinsics with pycolmap (the points are re-estimated from the refined observations) and filter
+    observations beyond ``max_reproj_error`` pixels or points under ``min_tri_angle`` degrees, as
+    COLMAP's mapper does. Writes ``output_path/sparse/0`` (binary and text) and
+    ``output_path/config.json`` (settings, statistics, time; the cache record). Returns ``output_path``.
+    """
+    import shutil
+
+    import pycolmap
+
+    from .evaluate import find_model_dir
+
+    conf = conf or RefineConfig()
+    _check(conf)
+    model_dir = find_model_dir(model_path)
+    image_path, output_path = Path(image_path), Path(output_path)
+    sparse = output_path / "sparse" / "0"
+    record = output_path / "config.json"
+    src = {n: (model_dir / n).stat().st_size for n in sorted(p.name for p in model_dir.iterdir() if p.is_file())}
+    key = config_hash({"refine": algorithm_dict(conf), "model": src, "max_reproj_error": max_reproj_error,
+                       "min_tri_angle": min_tri_angle})
+    if not overwrite and record.is_file() and sparse.is_dir():
+        try:
+            if json.loads(record.read_text()).get("hash") == key:
+                logger.info("refine: reusing %s (same model and configuration)", output_path)
+                return output_path
+        except (OSError, ValueError):
+            pass
+    record.unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    rec = pycolmap.Reconstruction(str(model_dir))
+    rec.update_point_3d_errors()  # (a model written without them reads as error 0)
+    before = {"points": int(rec.num_points3D()), "observations": int(rec.compute_num_observations()),
+              "mean_reprojection_error": float(rec.compute_mean_reprojection_error())}
+    img_ids, p2d, p3d, xy, err = _model_observations(rec)
+    uimg = np.unique(img_ids)
+    dense_index = {int(i): k for k, i in enumerate(uimg.tolist())}
+    obs_img = np.array([dense_index[int(i)] for i in img_ids], np.int64)
+    extract = feature_extractor(conf)
+    fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
+    _, track = np.unique(p3d, return_inverse=True)
+    ref = _first_per(track, -err)  # the best-fitting observation of each point
+    ref_obs = ref[track]
+    jobs = np.flatnonzero(ref_obs != np.arange(len(obs_img)))
+    affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs) if conf.warp else None
+    new_xy, ok, ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs], conf, affine)
+    moved = np.linalg.norm(new_xy - xy[jobs], axis=1)
+    for j in np.flatnonzero(ok).tolist():  # write the moves back into the model
+        o = jobs[j]
+        rec.image(int(img_ids[o])).points2D[int(p2d[o])].xy = new_xy[j] + 0.5
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = conf.ba_refine_focal
+    opts.refine_extra_params = conf.ba_refine_extra
+    opts.refine_principal_point = False
+    pycolmap.bundle_adjustment(rec, opts)
+    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_error, min_tri_angle)
+    # refined observations agree to a tenth of a pixel: what stays far from its point is a wrong match that
+    # COLMAP's 4 px kept. Drop it and adjust again (conf.model_max_error; 0 = off)
+    for _ in range(conf.model_filter_rounds if conf.model_max_error > 0 else 0):
+        e = _model_observations(rec)[4]
+        limit = max(conf.model_max_error, conf.model_error_factor * float(np.median(e)) if len(e) else 0.0)
+        n = pycolmap.ObservationManager(rec).filter_all_points3D(limit, min_tri_angle)
+        filtered += n
+        if not n:
+            break
+        pycolmap.bundle_adjustment(rec, opts)
+    tmp = output_path / ".sparse.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "0").mkdir(parents=True)
+    rec.write_binary(str(tmp / "0"))
+    rec.write_text(str(tmp / "0"))
+    if (output_path / "sparse").exists():
+        shutil.rmtree(output_path / "sparse")
+    tmp.rename(output_path / "sparse")
+    elapsed = time.perf_counter() - t0
+    stats = {
+        "before": before,
+        "after": {"points": int(rec.num_points3D()), "observations": int(rec.compute_num_observations()),
+                  "mean_reprojection_error": float(rec.compute_mean_reprojection_error())},
+        "searches": int(len(jobs)), "moved": int(ok.sum()),
+        "median_move": round(float(np.median(moved[ok])), 4) if ok.any() else 0.0,
+        "observations_filtered": int(filtered), "seconds": round(elapsed, 3),
+    }
+    num_images = None
+    for cand in (model_dir.parent.parent / "config.json",):
+        try:
+            num_images = json.loads(cand.read_text()).get("num_images")
+        except (OSError, ValueError):
+            pass
+    payload = {"hash": key, "config": to_dict(conf), "model": str(model_dir), "stats": stats,
+               **({"num_images": num_images} if isinstance(num_images, int) else {})}
+    atomic_write_text(record, json.dumps(payload, indent=2, sort_keys=True) + "\n")
+    logger.info("refine (model): %d of %d observations moved (median %.2f px), reprojection error %.3f -> %.3f px, "
+                "%d observations filtered, in %.1fs", stats["moved"], stats["searches"], stats["median_move"],
+                before["mean_reprojection_error"], stats["after"]["mean_reprojection_error"], filtered, elapsed)
+    return output_path
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "refine",
+        help="multi-view refinement of track observations against a reference view (tracks, or a model)",
+        description="Move every observation of each track so that its dense features agree with the track's "
+        "reference observation (bounded moves), join and merge keypoints the refinement brings together, and "
+        "write refined features.h5 / matches.h5. With --input_path a COLMAP model (sparse/0 or a model folder), "
+        "refine its observations and bundle-adjust (the second round after mapping).",
+    )
+    from .cli_args import add_path_arguments
+
+    add_path_arguments(p, ("image_path", "image folder"), ("input_path", "folder with features.h5 and matches.h5 "
+                       "(sem-sfm tracks), or a COLMAP model"), ("output_path", "output folder"))
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="refinement preset")
+    p.add_argument("--features", choices=FEATURES, help="dense features: image (gray NCC) | backbone (SEM's fine map)")
+    p.add_argument("--search_radius", type=int, help="integer search window, pixels")
+    p.add_argument("--max_move", type=float, help="longest move accepted, pixels")
+    p.add_argument("--min_ncc", type=float, help="peak correlation a move needs")
+    p.add_argument("--join_radius", type=float, help="join tracks with keypoints this close in a shared image (0 = never)")
+    p.add_argument("--merge_radius", type=float, help="merge refined keypoints of one image this close")
+    p.add_argument("--overwrite", action="store_true", help="recompute even if cached")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args) -> int:
+    from .evaluate import find_model_dir
+
+    over = {k: getattr(args, k) for k in ("features", "search_radius", "max_move", "min_ncc", "join_radius",
+                                          "merge_radius") if getattr(args, k) is not None}
+    conf = PRESETS.get_conf(args.preset, over)
+    inp = Path(args.input_path)
+    if not (inp / "features.h5").is_file():
+        try:
+            model = find_model_dir(inp)
+        except SemSfmError:
+            raise SemSfmError(f"refine: {inp} holds neither features.h5 / matches.h5 nor a COLMAP model") from None
+        out = refine_model(model, args.image_path, args.output_path, conf, overwrite=args.overwrite)
+        st = json.loads((out / "config.json").read_text())["stats"]
+        print(f"{st['moved']} of {st['searches']} observations moved (median {st['median_move']:.2f} px); "
+              f"reprojection error {st['before']['mean_reprojection_error']:.3f} -> "
+              f"{st['after']['mean_reprojection_error']:.3f} px; {st['observations_filtered']} observations filtered")
+        print(f"wrote {out / 'sparse' / '0'}")
+        return 0
+    out = run_refine(args.image_path, inp, args.output_path, conf, overwrite=args.overwrite)
+    info = read_refine_summary(out)
+    print(describe(info["stats"]) + f" in {info['seconds']:.1f}s")
+    print(f"wrote {out / 'features.h5'} and {out / 'matches.h5'}")
+    return 0

@@ -1,0 +1,268 @@
+"""sem_sfm.refine: multi-view keypoint refinement on a rendered scene with exact correspondences.
+
+Tracks are made from the scene's ground truth: a grid of view-0 pixels (exact, the highest score: the
+reference, as SEM's repeated query-grid points are) carried into the other views with the rendered
+depth and the true poses, plus 1.5 px of Gaussian noise there. The refinement (real images, real
+features, no stand-ins) must bring the noisy observations back towards the true correspondences,
+move nothing beyond its bound, join tracks of one point split across two keypoints, and never join
+tracks that would put two keypoints of one image into one track.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+NOISE = 1.5
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """(image folder, ground truth of the first 4 views) of the committed demo scene, else a small rendering."""
+    from sem_sfm.scenes.gt import read_scene_gt
+
+    demo = REPO / "sample_scenes" / "demo"
+    if (demo / "gt" / "colmap_text" / "images.txt").is_file():
+        gt = read_scene_gt(demo)
+        return demo / "images", dict(sorted(gt.items())[:4])
+    from sem_sfm.scenes.library import write_scene
+
+    out = tmp_path_factory.mktemp("demo")
+    write_scene("demo", out, n_views=8, size=(320, 240), overwrite=True)
+    return out / "images", dict(sorted(read_scene_gt(out).items())[:4])
+
+
+def _truth(gt, step=14):
+    """True positions ``{view: (N, 2)}`` of view-0 grid points visible in every view."""
+    from sem_sfm.scenes.gt import correspond, relative_pose
+
+    views = sorted(gt)
+    a = gt[views[0]]
+    w, h = a["size"]
+    ys, xs = np.mgrid[10:h - 10:step, 10:w - 10:step]
+    p0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    out, ok = {views[0]: p0}, np.ones(len(p0), bool)
+    for v in views[1:]:
+        b = gt[v]
+        out[v], o = correspond(p0, a["depth"], b["depth"], a["K"], b["K"],
+                               relative_pose(a["cam_from_world"], b["cam_from_world"]))
+        ok &= o
+    return views, {v: p[ok] for v, p in out.items()}
+
+
+def _tracks(views, truth, seed=0):
+    """Keypoints (view 0 exact, others noisy), scores, and matches of every pair (one track per point)."""
+    rng = np.random.default_rng(seed)
+    kp = {v: truth[v] + (0.0 if i == 0 else rng.normal(0.0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
+    n = len(truth[views[0]])
+    sc = {v: np.full(n, 3.0 if i == 0 else 1.0, np.float32) for i, v in enumerate(views)}
+    ar = np.arange(n)
+    matches = {(a, b): np.stack([ar, ar], 1) for a, b in itertools.combinations(views, 2)}
+    return kp, sc, matches, {k: np.ones(n, np.float32) for k in matches}
+
+
+def _refine(images, views, kp, sc, matches, ms, **over):
+    from sem_sfm.config import from_dict
+    from sem_sfm.refine import RefineConfig, feature_extractor, refine_tracks
+
+    conf = from_dict(RefineConfig, over)
+    ex = feature_extractor(conf)
+    return conf, refine_tracks(views, kp, sc, matches, ms, conf=conf, extract=lambda i: ex(images / views[i]))
+
+
+def test_refinement_halves_the_error_and_bounds_the_moves(scene):
+    images, gt = scene
+    views, truth = _truth(gt)
+    kp, sc, matches, ms = _tracks(views, truth)
+    assert len(truth[views[0]]) >= 150
+    conf, res = _refine(images, views, kp, sc, matches, ms, join_radius=0.0)
+    before = np.concatenate([np.linalg.norm(kp[v] - truth[v], axis=1) for v in views[1:]])
+    after = np.concatenate([np.linalg.norm(res.keypoints[v][res.new_index[v]] - truth[v], axis=1) for v in views[1:]])
+    assert np.median(before) > 1.4
+    assert np.median(after) <= 0.5 * np.median(before), (np.median(before), np.median(after))
+    assert np.mean(after < 0.5) > 0.5  # most observations end within half a pixel of the truth
+    # the reference (exact, highest score) never moves; no move beyond the bound
+    assert np.abs(res.moves[views[0]]).max() == 0.0
+    for v in views:
+        assert np.linalg.norm(res.moves[v], axis=1).max() <= conf.max_move + 1e-4
+    # one track per point stays one track of 4 observations; nothing merged, no match lost
+    assert res.stats["tracks_after"] == len(truth[views[0]]) and res.stats["mean_length_after"] == 4.0
+    assert res.stats["keypoints_merged"] == 0 and res.stats["conflicting_after"] == 0
+    # a tighter bound is kept as well
+    conf2, res2 = _refine(images, views, kp, sc, matches, ms, join_radius=0.0, max_move=1.0, search_radius=2)
+    assert max(np.linalg.norm(res2.moves[v], axis=1).max() for v in views) <= 1.0 + 1e-4
+    assert res2.stats["refused"] > res.stats["refused"]
+
+
+def test_split_tracks_are_joined_and_incompatible_ones_are_not(scene):
+    """Every point's track is split in two: A = {v0, v1, v2} and B = {v1', v3} with B's own noisy
+    keypoint v1' of the same point in v1. Refinement joins them into one track of 4 observations
+    (v1 and v1' merged into one keypoint). A decoy track C = {v1: 0.8 px from A's keypoint, on the far
+    side from B's, v2: a point 20 px away} is never joined to A: that would put two v2 keypoints into
+    one track."""
+    images, gt = scene
+    views, truth = _truth(gt)
+    v0, v1, v2, v3 = views
+    rng = np.random.default_rng(1)
+    n = len(truth[v0])
+    noisy = {v: truth[v] + rng.normal(0.0, 0.7, truth[v].shape) for v in (v1, v2, v3)}
+    b1 = truth[v1] + rng.normal(0.0, 0.7, truth[v1].shape)  # B's keypoint of the same points in v1
+    away = (noisy[v1] - b1) / np.linalg.norm(noisy[v1] - b1, axis=1, keepdims=True)
+    decoy_v1 = noisy[v1] + 0.8 * away  # closer to A's keypoint than B's is, farther from B's than A's is
+    decoy_v2 = noisy[v2] + np.array([20.0, 0.0])
+    kp = {v0: truth[v0], v1: np.concatenate([noisy[v1], b1, decoy_v1]),
+          v2: np.concatenate([noisy[v2], decoy_v2]), v3: noisy[v3]}
+    sc = {v: np.ones(len(k), np.float32) for v, k in kp.items()}
+    sc[v0][:] = 3.0
+    ar = np.arange(n)
+    matches = {(v0, v1): np.stack([ar, ar], 1), (v0, v2): np.stack([ar, ar], 1), (v1, v2): np.stack([ar, ar], 1),
+               (v1, v3): np.stack([n + ar, ar], 1),  # B
+               }
+    matches[(v1, v2)] = np.concatenate([matches[(v1, v2)], np.stack([2 * n + ar, n + ar], 1)])  # C
+    ms = {k: np.ones(len(m), np.float32) for k, m in matches.items()}
+    conf, res = _refine(images, views, kp, sc, matches, ms, join_radius=3.0)
+    from sem_sfm.tracks import track_statistics
+
+    st = track_statistics({v: len(res.keypoints[v]) for v in views}, res.matches)
+    lab = st["labels"]
+    a_track = lab[v0][res.new_index[v0][ar]]
+    joined = a_track == lab[v3][res.new_index[v3][ar]]
+    assert joined.mean() >= 0.6, joined.mean()  # most split points are one track again
+    # a join merges A's and B's v1 keypoints into one, within half a pixel of the truth for most
+    same = res.new_index[v1][ar] == res.new_index[v1][n + ar]
+    assert np.array_equal(same, joined)
+    err = np.linalg.norm(res.keypoints[v1][res.new_index[v1][ar[joined]]] - truth[v1][joined], axis=1)
+    assert np.median(err) < 0.5
+    assert st["conflicting"] == 0
+    assert res.stats["mean_length_after"] > res.stats["mean_length_before"]
+    # the decoys never join A's track
+    c_track = lab[v2][res.new_index[v2][n + ar]]
+    assert not np.any(c_track == a_track)
+    assert not np.any(res.new_index[v1][2 * n + ar] == res.new_index[v1][ar])
+    # without joins nothing is merged
+    _, res0 = _refine(images, views, kp, sc, matches, ms, join_radius=0.0)
+    assert res0.stats["keypoints_merged"] == 0 and res0.stats["tracks_joined"] == 0
+
+
+def _write_tracks(path: Path, views, kp, sc, matches, ms):
+    from sem_sfm import h5io
+
+    path.mkdir(parents=True, exist_ok=True)
+    for v in views:
+        h5io.write_features(path / "features.h5", v, kp[v].astype(np.float32), sc[v])
+    for (a, b), m in matches.items():
+        m0 = np.full(len(kp[a]), -1, np.int32)
+        m0[m[:, 0]] = m[:, 1]
+        h5io.write_matches(path / "matches.h5", a, b, m0, np.ones(len(kp[a]), np.float32))
+
+
+def test_stage_files_cache_and_command_line(scene, tmp_path, capsys):
+    from sem_sfm import h5io
+    from sem_sfm.cli import main
+    from sem_sfm.config import from_dict
+    from sem_sfm.refine import RefineConfig, read_refine_summary, run_refine
+
+    images, gt = scene
+    views, truth = _truth(gt, step=28)
+    kp, sc, matches, ms = _tracks(views, truth)
+    _write_tracks(tmp_path / "tracks", views, kp, sc, matches, ms)
+    out = tmp_path / "refined"
+    run_refine(images, tmp_path / "tracks", out, RefineConfig())
+    info = read_refine_summary(out)
+    assert info["config"]["features"] == "image" and info["stats"]["observations"] == 4 * len(truth[views[0]])
+    assert json.loads(h5io.read_attrs(out / "features.h5")["config"] if isinstance(
+        h5io.read_attrs(out / "features.h5")["config"], str) else json.dumps(h5io.read_attrs(out / "features.h5")["config"]))
+    k1, _ = h5io.read_features(out / "features.h5", views[1])
+    err = np.median(np.linalg.norm(k1 - truth[views[1]], axis=1))
+    assert err < 0.5 * np.median(np.linalg.norm(kp[views[1]] - truth[views[1]], axis=1))
+    m, _ = h5io.read_match_indices(out / "matches.h5", views[0], views[1])
+    assert len(m) == len(truth[views[0]])
+    # cached: the same settings and inputs reuse the files untouched
+    stamp = (out / "features.h5").stat().st_mtime_ns
+    run_refine(images, tmp_path / "tracks", out, RefineConfig())
+    assert (out / "features.h5").stat().st_mtime_ns == stamp
+    # a setting that changes the result recomputes; one that does not (enabled) does not
+    run_refine(images, tmp_path / "tracks", out, from_dict(RefineConfig, {"enabled": True}))
+    assert (out / "features.h5").stat().st_mtime_ns == stamp
+    run_refine(images, tmp_path / "tracks", out, from_dict(RefineConfig, {"max_move": 2.0}))
+    assert (out / "features.h5").stat().st_mtime_ns != stamp
+    assert read_refine_summary(out)["config"]["max_move"] == 2.0
+    # the command, with COLMAP's path words
+    rc = main(["refine", "--image_path", str(images), "--input_path", str(tmp_path / "tracks"),
+               "--output_path", str(tmp_path / "cli"), "--max_move", "3"])
+    assert rc == 0 and "observations moved" in capsys.readouterr().out
+    assert read_refine_summary(tmp_path / "cli")["config"]["max_move"] == 3.0
+    # input and output may not be one folder
+    assert main(["refine", "--image_path", str(images), "--input_path", str(tmp_path / "tracks"),
+                 "--output_path", str(tmp_path / "tracks")]) != 0
+
+
+def test_bad_configuration_is_refused(tmp_path):
+    from sem_sfm.config import ConfigError, from_dict
+    from sem_sfm.refine import PRESETS, RefineConfig, run_refine
+
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_dict(RefineConfig, {"max_mvoe": 2.0})
+    with pytest.raises(ConfigError):
+        PRESETS.get_conf("no-such-preset")
+    for bad in ({"features": "sift"}, {"max_move": 50.0}, {"search_radius": 0}, {"merge_radius": -1.0}):
+        with pytest.raises(ConfigError):
+            run_refine(tmp_path, tmp_path / "in", tmp_path / "out", from_dict(RefineConfig, bad))
+    assert PRESETS.get_conf("on").enabled and PRESETS.get_conf("on").after_mapping
+    assert not RefineConfig().enabled  # off by default in reconstruct
+
+
+def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
+    """The second round on a model whose poses are the true ones and whose observations are noisy: the
+    observations move towards the truth and the reprojection error after bundle adjustment falls."""
+    import pycolmap
+
+    from sem_sfm.refine import _model_observations, refine_model
+    from sem_sfm.scenes.gt import write_colmap_text
+
+    images, gt = scene
+    views, truth = _truth(gt, step=20)
+    rng = np.random.default_rng(2)
+    write_colmap_text(tmp_path / "gt", [{"name": v, "K": gt[v]["K"], "size": gt[v]["size"],
+                                         "cam_from_world": gt[v]["cam_from_world"]} for v in views])
+    rec = pycolmap.Reconstruction(str(tmp_path / "gt"))
+    ids = {rec.image(i).name: i for i in rec.reg_image_ids()}
+    # the 3D points: view 0's grid pixels back-projected with the rendered depth
+    a = gt[views[0]]
+    p0 = truth[views[0]]
+    z = a["depth"][np.round(p0[:, 1]).astype(int), np.round(p0[:, 0]).astype(int)]
+    cam = np.linalg.inv(a["K"]) @ np.c_[p0, np.ones(len(p0))].T * z
+    T = np.linalg.inv(np.asarray(a["cam_from_world"]))  # world_from_cam (4x4)
+    X = (T[:3, :3] @ cam + T[:3, 3:4]).T
+    noisy = {v: truth[v] + (0 if i == 0 else rng.normal(0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
+    for v in views:
+        im = rec.image(ids[v])
+        im.points2D = pycolmap.Point2DList([pycolmap.Point2D(xy + 0.5) for xy in noisy[v]])
+    for j in range(len(p0)):
+        track = pycolmap.Track()
+        for v in views:
+            track.add_element(ids[v], j)
+        rec.add_point3D(X[j], track)
+    model = tmp_path / "model"
+    model.mkdir()
+    rec.write_binary(str(model))
+    out = refine_model(model, images, tmp_path / "refined")
+    stats = json.loads((out / "config.json").read_text())["stats"]
+    assert stats["after"]["mean_reprojection_error"] < 0.6 * stats["before"]["mean_reprojection_error"]
+    ref = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    img, p2d, _, xy, _ = _model_observations(ref)
+    err_before, err_after = [], []
+    for v in views[1:]:
+        sel = img == ids[v]
+        err_before.append(np.linalg.norm(noisy[v][p2d[sel]] - truth[v][p2d[sel]], axis=1))
+        err_after.append(np.linalg.norm(xy[sel] - truth[v][p2d[sel]], axis=1))
+    assert np.median(np.concatenate(err_after)) <= 0.5 * np.median(np.concatenate(err_before))
+    # cached
+    stamp = (out / "config.json").stat().st_mtime_ns
+    refine_model(model, images, tmp_path / "refined")
+    assert (out / "config.json").stat().st_mtime_ns == stamp
