@@ -11,11 +11,20 @@ the baseline's ``SiftConfig``, keypoints read back with :func:`sem_sfm.hybrid.re
 error is its transfer error against the truth: ``|p1 - T(p0)|`` with ``T`` the rendered depth + poses
 (:func:`sem_sfm.scenes.correspond`, occlusion aware; matches whose ``p0`` has no valid truth are left out).
 
-For every radius and snap rule (``both``: a match snaps when both ends have a SIFT keypoint within the radius;
-``each``: every end that has one snaps), it reports the share of SEM matches snapped, the median error of the
-snapped matches before and after snapping, and the share of all SEM matches within 1 px of the truth after
-snapping (snapped ones at their new positions, the others as they are): the criterion, largest wins.
+For every radius, tolerance and snap rule (``both``: :func:`sem_sfm.hybrid.snap_pair`, a match snaps when both
+ends have a SIFT keypoint within the radius and, with a tolerance, the two keypoints are displaced alike from the
+ends; ``each``: every end that has one snaps), it reports the share of SEM matches snapped, the median error and
+the shares within 0.5 / 1 px of the snapped matches before and after snapping, and the share of all SEM matches
+within 1 px of the truth after snapping (snapped ones at their new positions, the others as they are). The
+choice: among the ``both`` settings whose snapped matches are at least as close to the truth after snapping
+(median and both shares), the one with the most SEM matches within 1 px (to 0.1 %; ties: smaller radius).
+``--width 1280 --scale_with_matcher`` renders larger views (SEM still matches at 640 px) and also evaluates
+radius and tolerance multiplied by SEM's downscale factor (``HybridConfig.scale_with_matcher``).
 Prints a table and writes ``results.json``; per-pair matches are cached in ``--output_path/pairs``.
+
+Measured (shipped weights): 24 pairs at 640 px chose tolerance 1 px, radius 4 px (16.5 % of SEM's matches
+snapped, their median error 0.55 -> 0.42 px); 16 pairs at 1280 px: scaled (8 px, 2 px) snaps 23.7 % (1.02 ->
+0.50 px, 40.2 % of all within 1 px), unscaled (4 px, 1 px) 7.3 % (36.6 %).
 """
 
 from __future__ import annotations
@@ -180,7 +189,6 @@ def main(argv=None) -> int:
         scaled = evaluate(pairs, tuple(r * factor for r in RADII), tuple(t if t is None else t * factor
                                                                           for t in TOLERANCES))
         for r in scaled:
-            r["rule"] = "both" if r["rule"] == "both" else r["rule"]
             r["scaled_by"] = factor
         rows += [r for r in scaled if r["rule"] == "both"]
     print(f"\nSEM unsnapped: {base['matches']} matches with truth, median error {base['median']:.2f} px, "

@@ -58,8 +58,8 @@ SEM, SIFT = 1, 2
 #: one sentence on what the hybrid is (reports and stage tables)
 DESCRIPTION = ("SEM+SIFT is one reconstruction from COLMAP's SIFT keypoints and matches together with SEM's dense "
                "matches, each SEM match moved onto the SIFT keypoints at its two ends when both lie within "
-               "{radius:g} px and agree with the match to {tolerance:g} px (the other SEM matches make keypoints of "
-               "their own), verified and mapped once as one set of one-to-one matches.")
+               "{radius:g} px and agree with the match to {tolerance:g} px{unit} (the other SEM matches make keypoints "
+               "of their own), verified and mapped once as one set of one-to-one matches.")
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,12 @@ class HybridConfig:
     # 0.70 to 2.42 px: nearby but different points); snapping each end alone fails at every radius (0.5 px:
     # median 0.71 -> 0.82 px)
     snap_tolerance: float = 1.0
+    # radius and tolerance are pixels of the image SEM matched: multiplied per image by its downscale factor
+    # (original / resized longest side, MatchConfig.resize_max), as SEM's errors in original pixels grow with it.
+    # On 16 val pairs rendered at 1280x960 (SEM at 640: factor 2; same script, --width 1280): unscaled (4 px, 1 px)
+    # snaps 7.3 % of SEM's matches (median error 0.75 -> 0.37 px) and leaves 36.6 % of all within 1 px; scaled
+    # (8 px, 2 px) snaps 23.7 % (1.02 -> 0.50 px) and leaves 40.2 % within 1 px
+    scale_with_matcher: bool = True
     # snap a match only when both ends snap ("both"); "each" (one end may snap alone) is measured by
     # pipelines/choose_snap_radius.py but not offered: its one-sided snaps add up to the radius of error
     snap: str = "both"
@@ -152,20 +158,22 @@ def snap_endpoints(points: np.ndarray, keypoints: np.ndarray, radius: float, can
     return out
 
 
-def snap_pair(kp0, kp1, sift0, sift1, radius: float, tolerance: float | None = None, canon0=None, canon1=None,
+def snap_pair(kp0, kp1, sift0, sift1, radius, tolerance: float | None = None, canon0=None, canon1=None,
               trees=(None, None)):
     """Snap one pair's SEM matches: ``(i0, i1, snapped)`` with ``snapped (K,)`` bool and ``i0``/``i1`` the SIFT
     keypoint indices (-1 where not snapped).
 
-    A match snaps when both its ends have a SIFT keypoint within ``radius`` pixels (the nearest is taken) and,
+    A match snaps when both its ends have a SIFT keypoint within ``radius`` pixels (the nearest is taken; a pair
+    ``(radius0, radius1)`` gives each image its own) and,
     with a ``tolerance``, the two keypoints are displaced from the match's ends alike: ``|(s1 - kp1) - (s0 -
     kp0)| <= tolerance`` (the SEM match carries the SIFT keypoint of image 0 onto that of image 1, to first
     order; two unrelated keypoints that merely lie near the two ends do not).
     """
     kp0 = np.asarray(kp0, np.float64).reshape(-1, 2)
     kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
-    i0 = snap_endpoints(kp0, sift0, radius, canon0, trees[0])
-    i1 = snap_endpoints(kp1, sift1, radius, canon1, trees[1])
+    r0, r1 = (radius, radius) if np.isscalar(radius) else radius
+    i0 = snap_endpoints(kp0, sift0, r0, canon0, trees[0])
+    i1 = snap_endpoints(kp1, sift1, r1, canon1, trees[1])
     snapped = (i0 >= 0) & (i1 >= 0)
     if tolerance is not None and snapped.any():
         s0 = np.asarray(sift0, np.float64).reshape(-1, 2)[i0[snapped]]
@@ -214,7 +222,8 @@ def union_matches(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, int]
 def combine(raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]],
             sift_keypoints: Mapping[str, np.ndarray],
             sift_matches: Mapping[tuple[str, str], np.ndarray],
-            conf: HybridConfig | None = None, tracks: TracksConfig | None = None) -> HybridResult:
+            conf: HybridConfig | None = None, tracks: TracksConfig | None = None,
+            scales: Mapping[str, float] | None = None) -> HybridResult:
     """SEM's dense matches + SIFT's keypoints and matches -> per image keypoints and per pair one-to-one matches.
 
     Args:
@@ -223,6 +232,8 @@ def combine(raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarr
         sift_matches: ``{(name0, name1): (M,2)}`` SIFT keypoint indices, in the orientation of the key
             (pairs of ``raw`` given the other way round are turned).
         conf: snapping and union settings; tracks: the merge of the unsnapped SEM matches.
+        scales: ``{name: factor}`` by which radius and tolerance grow in that image (``conf.scale_with_matcher``:
+            SEM's downscale factor, :func:`matcher_scales`); missing names and None: 1.
     """
     from scipy.spatial import cKDTree
 
@@ -259,8 +270,9 @@ def combine(raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarr
         ok = np.isfinite(kp0).all(1) & np.isfinite(kp1).all(1) & np.isfinite(s) & (s >= tracks.min_score)
         kp0, kp1, s = kp0[ok], kp1[ok], s[ok]
         n_raw += len(s)
-        i0, i1, sn = snap_pair(kp0, kp1, sift_kp[a], sift_kp[b], conf.snap_radius, conf.snap_tolerance,
-                               canon[a], canon[b], (trees.get(a), trees.get(b)))
+        sa, sb = (float((scales or {}).get(n, 1.0)) for n in (a, b))
+        i0, i1, sn = snap_pair(kp0, kp1, sift_kp[a], sift_kp[b], (conf.snap_radius * sa, conf.snap_radius * sb),
+                               conf.snap_tolerance * max(sa, sb), canon[a], canon[b], (trees.get(a), trees.get(b)))
         n_snapped += int(sn.sum())
         snapped[(a, b)] = (i0[sn], i1[sn], s[sn])
         rest[(a, b)] = (kp0[~sn], kp1[~sn], s[~sn])
@@ -315,6 +327,18 @@ def combine(raw: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarr
         "merge": merged.stats if merged is not None else {},
     }
     return res
+
+
+def matcher_scales(sizes: Mapping[str, tuple[int, int]], resize_max: int, upsample: bool = False) -> dict[str, float]:
+    """``{name: original / resized longest side}`` of the images SEM matched at ``resize_max``
+    (:func:`sem_sfm.images.resized_size`, as :mod:`sem_sfm.match` resizes them)."""
+    from .images import resized_size
+
+    out = {}
+    for n, (w, h) in sizes.items():
+        rw, rh = resized_size(int(w), int(h), resize_max, upsample)
+        out[n] = max(w, h) / max(rw, rh)
+    return out
 
 
 def graph_track_sources(result: HybridResult) -> dict:
@@ -372,7 +396,7 @@ def database_feature_digest(database_path: str | Path) -> str:
 def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path: str | Path,
                conf: HybridConfig | None = None, tracks: TracksConfig | None = None,
                pairs: Sequence[tuple[str, str]] | None = None, overwrite: bool = False,
-               image_names: Sequence[str] | None = None) -> Path:
+               image_names: Sequence[str] | None = None, scales: Mapping[str, float] | None = None) -> Path:
     """Combine ``matches_raw.h5`` (SEM) with the SIFT keypoints and matches of ``sift_database`` into
     ``output_path/features.h5``, ``matches.h5``, ``sources.h5`` and ``hybrid.json``; returns ``output_path``.
 
@@ -380,6 +404,8 @@ def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path:
     a digest of the SIFT database's keypoints and matches; an unchanged key is not recomputed.
     ``pairs``: restrict to these pairs (default: every pair of the raw matches and of the SIFT matches).
     ``image_names``: restrict to these images (e.g. those of a database being matched into).
+    ``scales``: per image factor of radius and tolerance (:func:`matcher_scales`), used when
+    ``conf.scale_with_matcher``.
     """
     import h5py
 
@@ -402,7 +428,9 @@ def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path:
     key = config_hash({"hybrid": to_dict(conf), "tracks": to_dict(tracks),
                        "source": _source_signature(matches_path, raw_pairs), "sift": digest,
                        "pairs": sorted(map(list, want)) if want is not None else None,
-                       "images": sorted(only) if only is not None else None})
+                       "images": sorted(only) if only is not None else None,
+                       "scales": {n: round(float(v), 6) for n, v in sorted(scales.items())}
+                       if (scales and conf.scale_with_matcher) else None})
     files = [output_path / f for f in ("features.h5", "matches.h5", "sources.h5")]
     info_path = output_path / "hybrid.json"
     if not overwrite and info_path.is_file() and all(f.is_file() for f in files):
@@ -421,7 +449,7 @@ def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path:
     if only is not None:
         sift_kp = {n: k for n, k in sift_kp.items() if n in only}
         sift_m = {p: m for p, m in sift_m.items() if p[0] in only and p[1] in only}
-    result = combine(raw, sift_kp, sift_m, conf, tracks)
+    result = combine(raw, sift_kp, sift_m, conf, tracks, scales if conf.scale_with_matcher else None)
     graph = graph_track_sources(result)
     attrs = {"config": {"hybrid": to_dict(conf), "tracks": to_dict(tracks)}, "hybrid_hash": key,
              "source": str(matches_path), "sift_database": str(sift_database)}
@@ -451,7 +479,9 @@ def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path:
     elapsed = time.perf_counter() - t0
     summary = {"hash": key, "config": to_dict(conf), "tracks_config": to_dict(tracks), "source": str(matches_path),
                "sift_database": str(sift_database), "num_sift": result.num_sift, "stats": result.stats,
-               "tracks": graph, "seconds": round(elapsed, 3), "description": describe(conf)}
+               "tracks": graph, "seconds": round(elapsed, 3), "description": describe(conf),
+               "scales": {n: round(float(v), 4) for n, v in sorted((scales or {}).items())}
+               if conf.scale_with_matcher else None}
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     s = result.stats
     logger.info("hybrid: %d SEM matches (%d snapped to SIFT within %.1f px), %d SIFT matches -> %d matches "
@@ -472,7 +502,8 @@ def read_hybrid_summary(output_path: str | Path) -> dict:
 def describe(conf: HybridConfig | None = None) -> str:
     """The one-sentence description of the hybrid (:data:`DESCRIPTION` with the radius)."""
     conf = conf or HybridConfig()
-    return DESCRIPTION.format(radius=conf.snap_radius, tolerance=conf.snap_tolerance)
+    return DESCRIPTION.format(radius=conf.snap_radius, tolerance=conf.snap_tolerance,
+                              unit=" of the image SEM matched" if conf.scale_with_matcher else "")
 
 
 def read_sources(output_path: str | Path) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:

@@ -153,7 +153,8 @@ class _Stages:
         sec = time.perf_counter() - t0
         cached = bool(watch) and all(b is not None and b == _mtime(p) for b, p in zip(before, watch))
         # compute_seconds: the time of the run that actually computed this stage's output
-        compute = prev.get("compute_seconds", sec) if (cached and reuse) else sec
+        # (also under a new key: an output the stage left unchanged was computed by that earlier run)
+        compute = prev.get("compute_seconds", sec) if (cached and prev.get("complete")) else sec
         self.data["stages"][name] = {"key": key, "complete": True, "seconds": round(sec, 3), "cached": cached,
                                      "compute_seconds": round(compute, 3)}
         self.save()
@@ -548,7 +549,14 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     hybrid_dir = output_path / "hybrid"
 
     def do_hybrid(reuse):
-        run_hybrid(raw_path, sift_db, hybrid_dir, conf.hybrid, conf.tracks, pairs=_read(pairs_path, names))
+        from .hybrid import matcher_scales
+        from .images import image_size
+
+        # SEM's downscale factor per image (given raw matches: assumed made with conf.match's resize_max)
+        sizes = {n: tuple(scan.sizes[n]) if n in scan.sizes else image_size(image_path / n) for n in names}
+        scales = matcher_scales(sizes, conf.match.resize_max, conf.match.upsample)
+        run_hybrid(raw_path, sift_db, hybrid_dir, conf.hybrid, conf.tracks, pairs=_read(pairs_path, names),
+                   scales=scales)
         return read_hybrid_summary(hybrid_dir)
 
     hkey = config_hash({"hybrid": to_dict(conf.hybrid), "tracks": to_dict(conf.tracks), "match": match_key,

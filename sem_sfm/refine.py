@@ -19,10 +19,13 @@ Detector-Free SfM, here without a forked COLMAP):
    cross-correlation); ``features="backbone"`` is SEM's backbone 1/2-resolution fine map (the
    ``f2`` map of :class:`sem_sfm.model.SEM`, read-only, run on the image at ``resize_max``).
    Both are sampled bilinearly at sub-pixel positions (``torch.nn.functional.grid_sample``).
-5. **Search.** A patch of ``(2 patch_radius + 1)^2`` samples around the reference observation is
-   compared (zero-mean normalised cross-correlation over channels and samples) with patches around
-   every other observation displaced by every integer offset within ``search_radius`` pixels, then
-   by quarter-pixel offsets around the best one, each followed by a parabola fit of the peak. A
+5. **Search.** A patch of ``(2 patch_radius + 1)^2`` samples around the reference observation,
+   warped by the local affine map between the two images (``warp``: fitted to the 12 nearest
+   observations the two images share tracks with, :func:`job_affines`; without it viewpoint and
+   scale changes leave ~0.6 px of error), is compared (zero-mean normalised cross-correlation over
+   channels and samples) with patches around every other observation displaced by every integer
+   offset within ``search_radius`` pixels, then by quarter-pixel offsets around the best one, each
+   followed by a parabola fit of the peak. A
    move is kept only when the peak correlation is at least ``min_ncc``, the peak is not on the
    border of the window (the optimum may lie outside it) and the move is at most ``max_move``
    pixels; otherwise the observation stays where it was. Everything is vectorised over
@@ -39,8 +42,10 @@ Detector-Free SfM, here without a forked COLMAP):
    ``merge_radius``. Matches are re-made one-to-one (:func:`sem_sfm.tracks._one_to_one`).
 
 A second round after mapping (:func:`refine_model`) does the same with the model's 3D points as
-tracks (reference: the observation with the smallest reprojection error), then re-triangulates and
-bundle-adjusts with pycolmap.
+tracks (reference: the observation with the smallest reprojection error), then bundle-adjusts with
+pycolmap (points re-estimated from the refined observations, poses and intrinsics refined) and drops
+observations that stay over ``model_max_error`` (or 4x the median) pixels from their point: at a
+tenth of a pixel of agreement, those are wrong matches that COLMAP's 4 px threshold kept.
 
 Command line::
 
@@ -78,7 +83,10 @@ class RefineConfig:
     enabled: bool = False
     # reconstruct: a second round after mapping with the model's geometry (refine_model); needs `enabled`
     after_mapping: bool = False
-    features: str = "image"  # dense features: image (gray, blurred, NCC) | backbone (SEM's 1/2 fine map)
+    # dense features: image (gray, blurred, NCC) | backbone (SEM's 1/2 fine map, read-only). Warped patches on demo
+    # views 1-2 apart, start 1 px off: median error 0.20-0.22 px with the image, 0.60-0.67 px with the backbone
+    # (radius 3 at 2 px) and 0.67-0.76 (radius 4 at 1 px); its 1/2-resolution map is too coarse, and slower
+    features: str = "image"
     # image: Gaussian blur (pixels) before comparing patches (0 = none). Warped patches, demo views 1-2 apart,
     # start 1 px off: median error 0.28 px with sigma 1, 0.20 with 0.5, 0.21 with none (patch radius 3)
     blur_sigma: float = 0.5
@@ -94,8 +102,11 @@ class RefineConfig:
     # observations sharing tracks (job_affines). On demo views 1-2 apart: median error 0.62-0.65 px
     # unwarped, 0.20-0.22 px warped; 88% instead of 71% of the moves accepted (adjacent views)
     warp: bool = True
-    join_radius: float = 2.0  # tracks with keypoints this close (pixels) in a shared image may be joined (0 = never)
-    merge_radius: float = 0.5  # refined keypoints of one image this close (pixels) become one keypoint
+    # tracks with keypoints this close (pixels) in a shared image may be joined (0 = never). On the demo's SEM
+    # tracks (mean length 2.67): 2 px -> 2.77, 3 px -> 2.86 (2.88 with merge_radius 1), 4 px with a 6 px
+    # window -> 3.03, at the same precision (median 0.21-0.23 px from the true correspondence, from 0.60)
+    join_radius: float = 3.0
+    merge_radius: float = 1.0  # refined keypoints of one image this close (pixels) become one keypoint
     max_group_tracks: int = 8  # a joined group holds at most this many tracks
     chunk: int = 8192  # observations per vectorised batch (memory: chunk x window x channels floats)
     # torch CPU threads during the search (0 = torch's default). The search is many small tensor
@@ -111,6 +122,11 @@ class RefineConfig:
     model_max_error: float = 0.5
     model_error_factor: float = 4.0
     model_filter_rounds: int = 2
+    # after mapping: track completion (_complete_tracks): a point is added to an image it projects into when its
+    # reference patch is found within complete_max_distance px of the projection at this correlation
+    complete: bool = True
+    complete_min_ncc: float = 0.8
+    complete_max_distance: float = 1.0
 
 
 PRESETS = Presets(
@@ -156,9 +172,8 @@ def algorithm_dict(conf: RefineConfig) -> dict:
 
 @dataclass
 class DenseMap:
-    """A dense feature map of one image: ``data (C, H', W')`` float32 tensor; feature ``(u, v)`` is
-    centred on original pixel ``((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5)``... expressed by the
-    affine map ``u = x * ax + bx`` (``v`` likewise) from original pixel-centre coordinates."""
+    """A dense feature map of one image: ``data (C, H', W')`` float32 tensor, and where its samples are:
+    original pixel-centre coordinates ``(x, y)`` are feature coordinates ``(x * ax + bx, y * ay + by)``."""
 
     data: object  # torch.Tensor (C, H', W')
     ax: float
@@ -893,6 +908,65 @@ def _model_observations(rec):
             np.concatenate(err))
 
 
+def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[int, int], conf: RefineConfig) -> int:
+    """Track completion: every 3D point is looked for in the registered images that do not observe it
+    and into which it projects (in front of the camera, inside the image): its reference patch (warped)
+    is searched for within ``search_radius`` 2 of the projection, and an observation is added where the
+    peak correlation is at least ``complete_min_ncc`` and within ``complete_max_distance`` pixels of the
+    projection. Returns the number of observations added (the caller adjusts and filters again)."""
+    import pycolmap
+
+    img_ids, p2d, p3d, xy, err = _model_observations(rec)
+    if not len(img_ids):
+        return 0
+    pids, track = np.unique(p3d, return_inverse=True)
+    ref = _first_per(track, -err)
+    X = np.array([rec.point3D(int(p)).xyz for p in pids], np.float64)
+    n_img = max(dense_index.values()) + 1
+    obs_dense = np.array([dense_index[int(i)] for i in img_ids], np.int64)
+    seen = np.zeros((len(pids), n_img), bool)
+    seen[track, obs_dense] = True
+    margin = conf.patch_radius * conf.patch_step + 3.0
+    cand_t, cand_img, cand_xy = [], [], []
+    for iid, k in dense_index.items():
+        im = rec.image(int(iid))
+        cam = rec.camera(im.camera_id)
+        Xc = (im.cam_from_world().matrix() @ np.c_[X, np.ones(len(X))].T).T
+        front = Xc[:, 2] > 1e-6
+        proj = np.full((len(X), 2), -1e9)
+        if front.any():
+            proj[front] = np.asarray(cam.img_from_cam(Xc[front], check_cheirality=False), np.float64) - 0.5
+        w, h = fmaps[k].size
+        inside = front & (proj[:, 0] >= margin) & (proj[:, 1] >= margin) & (proj[:, 0] <= w - 1 - margin) \
+            & (proj[:, 1] <= h - 1 - margin) & ~seen[:, k]
+        t = np.flatnonzero(inside)
+        cand_t.append(t)
+        cand_img.append(np.full(len(t), k, np.int64))
+        cand_xy.append(proj[t])
+    ct, ci, cxy = np.concatenate(cand_t), np.concatenate(cand_img), np.concatenate(cand_xy)
+    if not len(ct):
+        return 0
+    # the candidates as extra observations of their own (one-element) tracks, for the patch warps
+    all_img = np.concatenate([obs_dense, ci])
+    all_xy = np.concatenate([xy, cxy])
+    all_track = np.concatenate([track, len(pids) + np.arange(len(ct))])
+    jobs_ref = ref[ct]
+    jobs_obs = len(obs_dense) + np.arange(len(ct))
+    affine = job_affines(all_img, all_xy, all_track, jobs_ref, jobs_obs) if conf.warp else None
+    from .config import replace
+
+    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01))
+    new_xy, ok, ncc = search(fmaps, obs_dense[jobs_ref], xy[jobs_ref], ci, cxy, small, affine)
+    ok &= (ncc >= conf.complete_min_ncc) & (np.linalg.norm(new_xy - cxy, axis=1) <= conf.complete_max_distance)
+    inv = {k: int(i) for i, k in dense_index.items()}
+    for j in np.flatnonzero(ok).tolist():
+        iid = inv[int(ci[j])]
+        pts = rec.image(iid).points2D
+        pts.append(pycolmap.Point2D(new_xy[j] + 0.5))
+        rec.add_observation(int(pids[ct[j]]), pycolmap.TrackElement(iid, len(pts) - 1))
+    return int(ok.sum())
+
+
 def refine_model(model_path: str | Path, image_path: str | Path, output_path: str | Path,
                  conf: RefineConfig | None = None, overwrite: bool = False, max_reproj_error: float = 4.0,
                  min_tri_angle: float = 1.5) -> Path:
@@ -951,18 +1025,28 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
     opts.refine_principal_point = False
-    pycolmap.bundle_adjustment(rec, opts)
-    filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_error, min_tri_angle)
-    # refined observations agree to a tenth of a pixel: what stays far from its point is a wrong match that
-    # COLMAP's 4 px kept. Drop it and adjust again (conf.model_max_error; 0 = off)
-    for _ in range(conf.model_filter_rounds if conf.model_max_error > 0 else 0):
-        e = _model_observations(rec)[4]
-        limit = max(conf.model_max_error, conf.model_error_factor * float(np.median(e)) if len(e) else 0.0)
-        n = pycolmap.ObservationManager(rec).filter_all_points3D(limit, min_tri_angle)
-        filtered += n
-        if not n:
-            break
+
+    def adjust() -> int:
         pycolmap.bundle_adjustment(rec, opts)
+        n_filtered = pycolmap.ObservationManager(rec).filter_all_points3D(max_reproj_error, min_tri_angle)
+        # refined observations agree to a tenth of a pixel: what stays far from its point is a wrong match that
+        # COLMAP's 4 px kept. Drop it and adjust again (conf.model_max_error; 0 = off)
+        for _ in range(conf.model_filter_rounds if conf.model_max_error > 0 else 0):
+            e = _model_observations(rec)[4]
+            limit = max(conf.model_max_error, conf.model_error_factor * float(np.median(e)) if len(e) else 0.0)
+            n = pycolmap.ObservationManager(rec).filter_all_points3D(limit, min_tri_angle)
+            n_filtered += n
+            if not n:
+                break
+            pycolmap.bundle_adjustment(rec, opts)
+        return n_filtered
+
+    filtered = adjust()
+    added = 0
+    if conf.complete:
+        added = _complete_tracks(rec, fmaps, dense_index, conf)
+        if added:
+            filtered += adjust()
     tmp = output_path / ".sparse.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -979,7 +1063,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
                   "mean_reprojection_error": float(rec.compute_mean_reprojection_error())},
         "searches": int(len(jobs)), "moved": int(ok.sum()),
         "median_move": round(float(np.median(moved[ok])), 4) if ok.any() else 0.0,
-        "observations_filtered": int(filtered), "seconds": round(elapsed, 3),
+        "observations_added": int(added), "observations_filtered": int(filtered), "seconds": round(elapsed, 3),
     }
     num_images = None
     for cand in (model_dir.parent.parent / "config.json",):

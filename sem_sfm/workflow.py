@@ -479,7 +479,11 @@ def match_into_database(
                            mask_path=mask_path)
         timings["sift"] = time.perf_counter() - t
         t = time.perf_counter()
-        run_hybrid(raw, sift_db, output_path, conf.hybrid, conf.tracks, pairs=pairs, image_names=names)
+        from .hybrid import matcher_scales
+
+        sizes = {n: layout["cameras"][layout["images"][n][1]][1:3] for n in names}  # (W, H) of each camera
+        run_hybrid(raw, sift_db, output_path, conf.hybrid, conf.tracks, pairs=pairs, image_names=names,
+                   scales=matcher_scales(sizes, conf.match.resize_max, conf.match.upsample))
     else:
         run_tracks(raw, output_path, conf.tracks, pairs=pairs)
     timings["tracks"] = time.perf_counter() - t

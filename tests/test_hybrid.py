@@ -275,3 +275,42 @@ def test_match_into_database_sem_plus_sift_is_mapped(scene, tmp_path):
     import pycolmap
 
     assert pycolmap.Reconstruction(str(sparse)).num_reg_images() == len(gt)
+
+
+def test_radius_and_tolerance_grow_with_sems_downscale():
+    """With ``scale_with_matcher`` the radius and tolerance are pixels of SEM's input: an image SEM matched at half
+    size doubles them (:func:`sem_sfm.hybrid.matcher_scales`)."""
+    from sem_sfm.hybrid import HybridConfig, combine, matcher_scales
+
+    assert matcher_scales({"a": (1280, 960), "b": (640, 480), "c": (320, 240)}, 640) == {"a": 2.0, "b": 1.0, "c": 1.0}
+    sift_kp = {"a": np.array([[106.0, 100.0]]), "b": np.array([[56.5, 50.0]])}  # 6 px from the ends, 0.5 px apart
+    raw = {("a", "b"): (np.array([[100.0, 100.0]]), np.array([[50.0, 50.0]]), np.array([0.9]))}
+    conf = HybridConfig()  # 4 px, 1 px
+    assert combine(raw, sift_kp, {}, conf).stats["sem_snapped"] == 0
+    assert combine(raw, sift_kp, {}, conf, scales={"a": 2.0, "b": 2.0}).stats["sem_snapped"] == 1
+    far = {"a": sift_kp["a"], "b": np.array([[59.0, 50.0]])}  # 3 px apart: beyond even the doubled tolerance
+    assert combine(raw, far, {}, conf, scales={"a": 2.0, "b": 2.0}).stats["sem_snapped"] == 0
+
+
+def test_sem_failing_alone_does_not_stop_sem_plus_sift(scene, tmp_path):
+    """SEM's matches too few for SEM's own model (under SEM's 50 verified inliers a pair): ``--features sem+sift``
+    still reconstructs from the union, and SEM's column says it failed."""
+    from sem_sfm import h5io
+    from sem_sfm.config import from_dict
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+
+    images, gt, ref = scene
+    rng = np.random.default_rng(4)
+    raw = tmp_path / "raw.h5"
+    for a, b in itertools.combinations(sorted(gt), 2):
+        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.3, step=48)  # a sparse grid: few matches a pair
+        if len(p0) >= 8:
+            h5io.write_raw_matches(raw, a, b, p0[:40], p1[:40], s[:40], {"config": {"oracle": 0.3}})
+    seeded = {"random_seed": 0, "num_threads": 1}
+    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded,
+                                         "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}})
+    info = reconstruct(images, tmp_path / "out", conf, reference_path=ref, raw_matches_path=raw)
+    assert list(info["metrics"]) == ["SEM", "SEM+SIFT"]
+    assert info["metrics"]["SEM"].get("failed") and info["metrics"]["SEM"]["num_registered"] == 0
+    assert info["metrics"]["SEM+SIFT"]["num_registered"] >= len(gt) - 1
+    assert info["error"] is None and info["model_path"].endswith("hybrid/model/sparse/0")

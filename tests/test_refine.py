@@ -266,3 +266,72 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     stamp = (out / "config.json").stat().st_mtime_ns
     refine_model(model, images, tmp_path / "refined")
     assert (out / "config.json").stat().st_mtime_ns == stamp
+
+
+def test_reconstruct_refine_stages_run_and_cache(scene, tmp_path):
+    """`reconstruct` with the refinement on (both rounds) after SEM-like dense matches (view 0 of each pair
+    on an 8-px grid, view 1 at the true correspondence + 0.7 px noise): the refine and refine_model stages
+    run and say what they did, the model is made from the refined tracks, a re-run reuses every stage, and
+    switching the refinement off serves the unrefined pipeline again."""
+    import shutil
+
+    from sem_sfm import h5io
+    from sem_sfm.config import from_dict
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+    from sem_sfm.scenes.gt import correspond, relative_pose
+
+    images, gt = scene
+    names = sorted(gt)
+    img = tmp_path / "images"
+    img.mkdir()
+    for n in names:
+        shutil.copy(images / n, img / n)
+    rng = np.random.default_rng(0)
+    raw = tmp_path / "raw.h5"
+    for a, b in itertools.combinations(names, 2):
+        g0, g1 = gt[a], gt[b]
+        w, h = g0["size"]
+        xs, ys = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
+        p0 = np.stack([xs.ravel(), ys.ravel()], 1)
+        p1, ok = correspond(p0, g0["depth"], g1["depth"], g0["K"], g1["K"],
+                            relative_pose(g0["cam_from_world"], g1["cam_from_world"]))
+        h5io.write_raw_matches(raw, a, b, p0[ok], p1[ok] + rng.normal(0, 0.7, (ok.sum(), 2)),
+                               rng.uniform(0.5, 1.0, ok.sum()), {"config": {"oracle": 0.7}})
+    conf = from_dict(ReconstructConfig, {"refine": {"enabled": True, "after_mapping": True},
+                                         "verify": {"random_seed": 0, "num_threads": 1},
+                                         "map": {"random_seed": 0, "num_threads": 1}})
+    out = tmp_path / "out"
+    info = reconstruct(img, out, conf, raw_matches_path=raw)
+    rows = {r[0]: r[2] for r in info["stage_table"]}
+    assert "observations moved" in rows["refine"] and "mean length" in rows["refine"]
+    assert "reprojection error" in rows["refine_model"]
+    assert info["model_path"] == str(out / "sem_refined" / "sparse" / "0")
+    assert (out / "refined" / "features.h5").is_file()
+    m = info["metrics"]["SEM"]
+    assert m["num_registered"] == len(names)
+    refined = json.loads((out / "sem_refined" / "config.json").read_text())["stats"]
+    assert refined["after"]["mean_reprojection_error"] < refined["before"]["mean_reprojection_error"]
+    assert "refine" in m["timings"] and "refine_model" in m["timings"]
+    again = reconstruct(img, out, conf, raw_matches_path=raw)
+    for stage in ("tracks", "refine", "database", "verify", "map", "refine_model"):
+        assert again["stages"][stage]["cached"], stage
+    # off again: the database is rebuilt from the unrefined tracks; no refine stage in this run
+    off = reconstruct(img, out, from_dict(ReconstructConfig, {"verify": {"random_seed": 0, "num_threads": 1},
+                                                               "map": {"random_seed": 0, "num_threads": 1}}),
+                      raw_matches_path=raw)
+    assert "refine" not in {r[0] for r in off["stage_table"]}
+    assert not off["stages"]["database"]["cached"]
+    assert off["model_path"] == str(out / "sem" / "sparse" / "0")
+    assert "refine" not in off["metrics"]["SEM"]["timings"]
+
+
+def test_reconstruct_command_line_refine_flag():
+    from sem_sfm.cli import parse_args
+    from sem_sfm.reconstruct import conf_from_args
+
+    conf = conf_from_args(parse_args(["reconstruct", "imgs", "out"]))
+    assert not conf.refine.enabled and not conf.refine.after_mapping
+    conf = conf_from_args(parse_args(["reconstruct", "imgs", "out", "--refine", "tracks"]))
+    assert conf.refine.enabled and not conf.refine.after_mapping
+    conf = conf_from_args(parse_args(["reconstruct", "imgs", "out", "--refine", "all"]))
+    assert conf.refine.enabled and conf.refine.after_mapping
