@@ -253,8 +253,12 @@ def _verify_pairs_python(database_path: Path, pairs: list[tuple[str, str]] | Non
         by_id = {int(im.image_id): im for im in images.values()}
         cams = {c.camera_id: c for c in db.read_all_cameras()}
         keypoints: dict[int, np.ndarray] = {}
-        if pairs is None:
-            pair_ids, _ = db.read_all_matches()
+        if pairs is None:  # every matched pair (ids only: read_all_matches would load every match at once)
+            con = sqlite3.connect(f"file:{Path(database_path).resolve()}?mode=ro", uri=True)
+            try:
+                pair_ids = [r[0] for r in con.execute("SELECT pair_id FROM matches WHERE rows > 0")]
+            finally:
+                con.close()
             ids = sorted(pycolmap.pair_id_to_image_pair(int(p)) for p in pair_ids)
         else:
             ids = [(int(images[a].image_id), int(images[b].image_id)) for a, b in pairs]

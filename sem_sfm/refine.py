@@ -370,6 +370,9 @@ def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
     import torch
 
     J = len(obs_img)
+    sizes = np.zeros((max(fmaps) + 1 if len(fmaps) else 1, 2))
+    for i, fm in fmaps.items():
+        sizes[i] = fm.size
     new = np.array(obs_xy, dtype=np.float64, copy=True).reshape(-1, 2)
     ok = np.zeros(J, bool)
     ncc = np.full(J, -1.0)
@@ -385,7 +388,7 @@ def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
                 # the quarter-pixel window spans +-0.5 px: its peak on the border falls back to the first estimate
                 move = np.where(in2[:, None], m1 + m2, m1)
                 peak = np.where(in2, s2, s1)
-        size = np.array([fmaps[i].size for i in oi], dtype=np.float64).reshape(-1, 2)
+        size = sizes[oi]
         cand = oxy + move
         inside_img = (cand >= -0.5).all(1) & (cand <= size - 0.5).all(1)
         keep = good & (peak >= conf.min_ncc) & (np.linalg.norm(move, axis=1) <= conf.max_move) & inside_img
@@ -923,11 +926,13 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
     ref = _first_per(track, -err)
     X = np.array([rec.point3D(int(p)).xyz for p in pids], np.float64)
     n_img = max(dense_index.values()) + 1
-    obs_dense = np.array([dense_index[int(i)] for i in img_ids], np.int64)
+    dense_ids = np.array(sorted(dense_index), np.int64)
+    obs_dense = np.array([dense_index[int(i)] for i in dense_ids], np.int64)[np.searchsorted(dense_ids, img_ids)]
     seen = np.zeros((len(pids), n_img), bool)
     seen[track, obs_dense] = True
     margin = conf.patch_radius * conf.patch_step + 3.0
     cand_t, cand_img, cand_xy = [], [], []
+    projections = {}  # dense image index -> (projections of every point (P, 2), in front and inside)
     for iid, k in dense_index.items():
         im = rec.image(int(iid))
         cam = rec.camera(im.camera_id)
@@ -938,21 +943,26 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
             proj[front] = np.asarray(cam.img_from_cam(Xc[front], check_cheirality=False), np.float64) - 0.5
         w, h = fmaps[k].size
         inside = front & (proj[:, 0] >= margin) & (proj[:, 1] >= margin) & (proj[:, 0] <= w - 1 - margin) \
-            & (proj[:, 1] <= h - 1 - margin) & ~seen[:, k]
-        t = np.flatnonzero(inside)
+            & (proj[:, 1] <= h - 1 - margin)
+        projections[k] = (proj, inside)
+        t = np.flatnonzero(inside & ~seen[:, k])
         cand_t.append(t)
         cand_img.append(np.full(len(t), k, np.int64))
         cand_xy.append(proj[t])
     ct, ci, cxy = np.concatenate(cand_t), np.concatenate(cand_img), np.concatenate(cand_xy)
     if not len(ct):
         return 0
-    # the candidates as extra observations of their own (one-element) tracks, for the patch warps
-    all_img = np.concatenate([obs_dense, ci])
-    all_xy = np.concatenate([xy, cxy])
-    all_track = np.concatenate([track, len(pids) + np.arange(len(ct))])
     jobs_ref = ref[ct]
-    jobs_obs = len(obs_dense) + np.arange(len(ct))
-    affine = job_affines(all_img, all_xy, all_track, jobs_ref, jobs_obs) if conf.warp else None
+    # patch warps from the model: the projections of the points near the reference into both images
+    affine = np.tile(np.eye(2), (len(ct), 1, 1))
+    if conf.warp:
+        ri = obs_dense[jobs_ref]
+        key = ri * n_img + ci
+        for kk in np.unique(key).tolist():
+            sel = np.flatnonzero(key == kk)
+            r, k = divmod(kk, n_img)
+            both = projections[r][1] & projections[k][1]
+            affine[sel] = local_affines(projections[r][0][both], projections[k][0][both], xy[jobs_ref[sel]])
     from .config import replace
 
     small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01))
@@ -1006,9 +1016,9 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     before = {"points": int(rec.num_points3D()), "observations": int(rec.compute_num_observations()),
               "mean_reprojection_error": float(rec.compute_mean_reprojection_error())}
     img_ids, p2d, p3d, xy, err = _model_observations(rec)
-    uimg = np.unique(img_ids)
+    uimg = np.array(sorted(rec.reg_image_ids()), np.int64)  # every registered image (track completion too)
     dense_index = {int(i): k for k, i in enumerate(uimg.tolist())}
-    obs_img = np.array([dense_index[int(i)] for i in img_ids], np.int64)
+    obs_img = np.searchsorted(uimg, img_ids).astype(np.int64)
     extract = feature_extractor(conf)
     fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
     _, track = np.unique(p3d, return_inverse=True)

@@ -217,17 +217,14 @@ def test_bad_configuration_is_refused(tmp_path):
     assert not RefineConfig().enabled  # off by default in reconstruct
 
 
-def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
-    """The second round on a model whose poses are the true ones and whose observations are noisy: the
-    observations move towards the truth and the reprojection error after bundle adjustment falls."""
+def _gt_model(tmp_path, gt, views, truth, noisy, observed):
+    """A pycolmap model with the true poses and intrinsics, view 0's grid points back-projected with the
+    rendered depth as 3D points, observed at ``noisy`` in the views ``observed``. Returns
+    (model folder, {name: image id}, {point3D id: grid index})."""
     import pycolmap
 
-    from sem_sfm.refine import _model_observations, refine_model
     from sem_sfm.scenes.gt import write_colmap_text
 
-    images, gt = scene
-    views, truth = _truth(gt, step=20)
-    rng = np.random.default_rng(2)
     write_colmap_text(tmp_path / "gt", [{"name": v, "K": gt[v]["K"], "size": gt[v]["size"],
                                          "cam_from_world": gt[v]["cam_from_world"]} for v in views])
     rec = pycolmap.Reconstruction(str(tmp_path / "gt"))
@@ -239,29 +236,50 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     cam = np.linalg.inv(a["K"]) @ np.c_[p0, np.ones(len(p0))].T * z
     T = np.linalg.inv(np.asarray(a["cam_from_world"]))  # world_from_cam (4x4)
     X = (T[:3, :3] @ cam + T[:3, 3:4]).T
-    noisy = {v: truth[v] + (0 if i == 0 else rng.normal(0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
-    for v in views:
+    for v in observed:
         im = rec.image(ids[v])
         im.points2D = pycolmap.Point2DList([pycolmap.Point2D(xy + 0.5) for xy in noisy[v]])
+    point_of = {}  # point3D id -> grid point
     for j in range(len(p0)):
         track = pycolmap.Track()
-        for v in views:
+        for v in observed:
             track.add_element(ids[v], j)
-        rec.add_point3D(X[j], track)
+        point_of[rec.add_point3D(X[j], track)] = j
     model = tmp_path / "model"
     model.mkdir()
     rec.write_binary(str(model))
+    return model, ids, point_of
+
+
+def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
+    """The second round on a model whose poses are the true ones and whose observations are noisy: the
+    observations move towards the truth and the reprojection error after bundle adjustment falls."""
+    import pycolmap
+
+    from sem_sfm.refine import _model_observations, refine_model
+    from sem_sfm.scenes.gt import write_colmap_text
+
+    images, gt = scene
+    views, truth = _truth(gt, step=20)
+    rng = np.random.default_rng(2)
+    noisy = {v: truth[v] + (0 if i == 0 else rng.normal(0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
+    model, ids, point_of = _gt_model(tmp_path, gt, views, truth, noisy, views)
     out = refine_model(model, images, tmp_path / "refined")
     stats = json.loads((out / "config.json").read_text())["stats"]
     assert stats["after"]["mean_reprojection_error"] < 0.6 * stats["before"]["mean_reprojection_error"]
     ref = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    img, p2d, _, xy, _ = _model_observations(ref)
+    img, p2d, p3d, xy, _ = _model_observations(ref)
+    grid = np.array([point_of[int(p)] for p in p3d])
     err_before, err_after = [], []
     for v in views[1:]:
         sel = img == ids[v]
-        err_before.append(np.linalg.norm(noisy[v][p2d[sel]] - truth[v][p2d[sel]], axis=1))
-        err_after.append(np.linalg.norm(xy[sel] - truth[v][p2d[sel]], axis=1))
+        # (an observation dropped by the filter may come back through track completion, as a new point2D)
+        err_before.append(np.linalg.norm(noisy[v][grid[sel]] - truth[v][grid[sel]], axis=1))
+        err_after.append(np.linalg.norm(xy[sel] - truth[v][grid[sel]], axis=1))
     assert np.median(np.concatenate(err_after)) <= 0.5 * np.median(np.concatenate(err_before))
+    assert np.percentile(np.concatenate(err_after), 90) < 1.0
+    # the filter drops what refinement could not fix (1.5 px noise left where a move was refused), not more
+    assert stats["after"]["observations"] >= 0.6 * 4 * len(truth[views[0]])
     # cached
     stamp = (out / "config.json").stat().st_mtime_ns
     refine_model(model, images, tmp_path / "refined")
@@ -335,3 +353,32 @@ def test_reconstruct_command_line_refine_flag():
     assert conf.refine.enabled and not conf.refine.after_mapping
     conf = conf_from_args(parse_args(["reconstruct", "imgs", "out", "--refine", "all"]))
     assert conf.refine.enabled and conf.refine.after_mapping
+
+
+def test_model_round_completes_tracks(scene, tmp_path):
+    """Every point is observed in views 0-2 only: track completion finds it in view 3 where it projects,
+    at its true position, so tracks get longer."""
+    import pycolmap
+
+    from sem_sfm.refine import _model_observations, refine_model
+
+    images, gt = scene
+    views, truth = _truth(gt, step=20)
+    rng = np.random.default_rng(3)
+    noisy = {v: truth[v] + (0 if i == 0 else rng.normal(0, 0.3, truth[v].shape)) for i, v in enumerate(views)}
+    model, ids, point_of = _gt_model(tmp_path, gt, views, truth, noisy, views[:3])
+    out = refine_model(model, images, tmp_path / "refined")
+    stats = json.loads((out / "config.json").read_text())["stats"]
+    n = len(truth[views[0]])
+    assert stats["observations_added"] >= 0.5 * n
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.compute_mean_track_length() > 3.4
+    img, _, p3d, xy, _ = _model_observations(rec)
+    sel = img == ids[views[3]]
+    err = np.linalg.norm(xy[sel] - truth[views[3]][[point_of[int(p)] for p in p3d[sel]]], axis=1)
+    assert len(err) >= 0.5 * n and np.median(err) < 0.5 and np.percentile(err, 95) < 1.5
+    # off: nothing added
+    from sem_sfm.refine import RefineConfig
+
+    out2 = refine_model(model, images, tmp_path / "refined_off", RefineConfig(complete=False))
+    assert json.loads((out2 / "config.json").read_text())["stats"]["observations_added"] == 0

@@ -278,15 +278,27 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
         # similarities, keep mask (1 / 0), 0-inside / NEG-outside, exponentials then log M
         return {k: torch.empty(rb, S, device=dev, dtype=dt) for k in ("x", "k", "n", "e")}
 
+    # an EpipolarBand's filled band is expanded once per pair, in pass 1, and kept as bytes (L x S, 0/1: exact)
+    # for pass 2 and the exact column pass, instead of being recomputed from the lines in each pass
+    band_bytes: list = [None]
+
     def block(st: dict, b: int, a: int, e: int):
         """(scaled similarity, keep, NEG-or-0) of rows a:e of pair b; keep/neg None when unmasked."""
         n = e - a
         x = torch.mm(f0[b, a:e], f1[b].t(), out=st["x"][:n]).mul_(scale)
-        keep = _keep_block(mask, b, a, e, st["k"], kvf)
+        kb = band_bytes[0]
+        if kb is not None and kb[1]:  # rows already expanded (pass 2, exact pass)
+            keep = st["k"][:n].copy_(kb[0][a:e])
+        else:
+            keep = _keep_block(mask, b, a, e, st["k"], kvf)
+            if kb is not None and keep is not None:
+                kb[0][a:e].copy_(keep)
         neg = None if keep is None else torch.mul(keep, -NEG, out=st["n"][:n]).add_(NEG)
         return x, keep, neg
 
     for b in range(B):
+        banded = isinstance(mask, EpipolarBand) and not (mask.dense_pairs is not None and bool(mask.dense_pairs[b]))
+        band_bytes[0] = [torch.empty(L, S, device=dev, dtype=torch.uint8), False] if banded else None
         # ---- pass 1: row log-sum-exps, column sums against the running maximum G ----
         def pass1_state() -> dict:
             return {**buffers(), "col_sum": torch.zeros(S, device=dev, dtype=dt), "G": -float("inf"),
@@ -310,6 +322,8 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
             st["col_sum"].addmv_(ex.t(), (m[:, 0] - st["G"]).clamp_min_(-80.0).exp_())
 
         states = for_blocks(starts, pass1_state, pass1, workers)
+        if band_bytes[0] is not None:
+            band_bytes[0][1] = True  # every row of the band now expanded
         G = max(st["G"] for st in states)
         col_sum = torch.zeros(S, device=dev, dtype=dt)
         for st in states:
@@ -353,6 +367,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
 
         states = for_blocks(starts, pass2_state, pass2, workers)
         col_max[b] = torch.stack([st["cm"] for st in states]).amax(0)
+        band_bytes[0] = None
     col_arg = torch.full((B, S), -1, device=dev, dtype=torch.long)
     if stats is not None:
         stats["band_keys"] = band_keys
