@@ -766,12 +766,15 @@ def _input_signature(input_path: Path) -> dict:
 
 
 def _image_signature(image_path: Path, names: Sequence[str]) -> list:
+    """``[name, size, mtime_ns]`` of every image: the refinement reads their pixels, so an image edited
+    in place (same name, even the same size) must not be served the cached refinement."""
     out = []
     for n in names:
         try:
-            out.append([n, (image_path / n).stat().st_size])
+            st = (image_path / n).stat()
+            out.append([n, st.st_size, st.st_mtime_ns])
         except OSError:
-            out.append([n, None])
+            out.append([n, None, None])
     return out
 
 
