@@ -293,6 +293,18 @@ def reconstruct(
                             mask_path)
 
 
+def _verify_stage(db_path: Path, verify_conf, reuse: bool) -> str:
+    """The verify stage of a database (SEM's or the hybrid's): COLMAP's geometric verification, or
+    "reused" when a cached run finished it; returns the stage table's detail."""
+    from . import mapping as M
+
+    if reuse and M.verify_record_path(db_path).is_file():
+        return "reused"
+    M.verify(db_path, None, verify_conf, overwrite=True)
+    rec = json.loads(M.verify_record_path(db_path).read_text())
+    return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
+
+
 def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: ImageScan,
                  conf: ReconstructConfig, reference_path, with_sift: bool, raw_matches_path=None,
                  mask_path=None) -> dict:
@@ -412,11 +424,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
     error: NothingReconstructed | None = None
 
     def do_verify(reuse):
-        if reuse and M.verify_record_path(db_path).is_file():
-            return "reused"
-        M.verify(db_path, None, conf.verify, overwrite=True)
-        rec = json.loads(M.verify_record_path(db_path).read_text())
-        return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
+        return _verify_stage(db_path, conf.verify, reuse)
 
     def do_map(reuse):
         return _own_output(lambda ow: M.run_mapping(db_path, image_path, sem_dir, conf.map, overwrite=ow, scan=scan))
@@ -585,11 +593,7 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     map_key = config_hash({"map": to_dict(conf.map), "verify": verify_key})
 
     def do_verify(reuse):
-        if reuse and M.verify_record_path(db_path).is_file():
-            return "reused"
-        M.verify(db_path, None, conf.verify, overwrite=True)
-        rec = json.loads(M.verify_record_path(db_path).read_text())
-        return f"{rec.get('num_pairs_verified')} of {rec.get('num_pairs_checked')} pairs verified"
+        return _verify_stage(db_path, conf.verify, reuse)
 
     try:
         if not hinfo["stats"]["matches"]:

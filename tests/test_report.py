@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from sem_sfm.cli import main
 from sem_sfm.evaluate import evaluate_model
 from sem_sfm.report import ReportConfig, Side, align_centres, camera_centres, write_report
+from synthetic_scene import synthetic_scene_with_images
 
 FAST = ReportConfig(dpi=40)  # small figures: the same content, less drawing time
 
@@ -31,21 +32,8 @@ def scene(tmp_path_factory):
     SIFT: the ground truth in another similarity frame (exact poses) with image ``j`` unregistered.
     """
     root = tmp_path_factory.mktemp("report_scene")
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig = 1, 1, 6
-    o.num_points3D = 150
-    o.camera_width, o.camera_height = 160, 120
-    o.camera_params = [200.0, 80.0, 60.0, 0.0]
+    gt, images, names = synthetic_scene_with_images(root, num_frames=6, num_points3D=150)
     db_path = root / "database.db"
-    db = pycolmap.Database.open(str(db_path))
-    gt = pycolmap.synthesize_dataset(o, db)
-    db.close()
-    images = root / "images"
-    images.mkdir()
-    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), gt, str(images))
-    (root / "gt").mkdir()
-    gt.write_text(str(root / "gt"))
-    names = sorted(im.name for im in gt.images.values())
 
     sem = pycolmap.Reconstruction(str(root / "gt"))
     k_name = names[2]

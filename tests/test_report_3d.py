@@ -21,6 +21,7 @@ from sem_sfm.report import VIEW3D_DIV_ID, ReportConfig, Side, camera_corner_rays
 
 plotly = pytest.importorskip("plotly")  # a declared dependency; the import names it if it is missing
 from plotly.offline import get_plotlyjs  # noqa: E402
+from synthetic_scene import synthetic_scene_with_images
 
 FAST = ReportConfig(dpi=30, num_example_pairs=0)  # the PNG figures are not under test here
 SIM_SCALE = 2.5
@@ -40,21 +41,8 @@ def scene(tmp_path_factory):
     unregistered, so only the alignment can bring it back onto the ground truth.
     """
     root = tmp_path_factory.mktemp("report3d")
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig = 1, 1, 8
-    o.num_points3D = 300
-    o.camera_width, o.camera_height = 160, 120
-    o.camera_params = [200.0, 80.0, 60.0, 0.0]
+    gt, images, names = synthetic_scene_with_images(root, num_frames=8, num_points3D=300)
     db_path = root / "database.db"
-    db = pycolmap.Database.open(str(db_path))
-    gt = pycolmap.synthesize_dataset(o, db)
-    db.close()
-    images = root / "images"
-    images.mkdir()
-    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), gt, str(images))
-    (root / "gt").mkdir()
-    gt.write_text(str(root / "gt"))
-    names = sorted(im.name for im in gt.images.values())
     sem_dir, sift_dir = root / "sem", root / "sift"
     sem_dir.mkdir()
     gt.write_binary(str(sem_dir))
