@@ -439,7 +439,8 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
             from .refine import algorithm_dict as refine_dict, refine_model
 
             result_dir = output_path / "sem_refined"
-            map_key = config_hash({"map": map_key, "refine_model": refine_dict(conf.refine)})
+            model_refine = _refine_conf_for_model(conf.refine, conf.map, sem_dir)
+            map_key = config_hash({"map": map_key, "refine_model": refine_dict(model_refine)})
 
             def model_line(r):
                 rs = json.loads((result_dir / "config.json").read_text())["stats"]
@@ -449,7 +450,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
                         f"{rs['observations_filtered']} observations filtered")
 
             st.run("refine_model", map_key,
-                   lambda reuse: refine_model(sem_dir / "sparse" / "0", image_path, result_dir, conf.refine),
+                   lambda reuse: refine_model(sem_dir / "sparse" / "0", image_path, result_dir, model_refine),
                    model_line, watch=(result_dir / "config.json",))
             sem_dir = result_dir
     except NothingReconstructed as e:
@@ -639,6 +640,21 @@ def _sift_feature_seconds(sift_dir: Path, fallback: float) -> dict:
         if isinstance(rec, dict) and "extraction" in rec and "matching" in rec:
             return {"sift extraction": float(rec["extraction"]), "sift matching": float(rec["matching"])}
     return {"sift features": float(fallback)}
+
+
+def _refine_conf_for_model(refine_conf, map_conf, map_dir: Path):
+    """The refinement settings for the model round: its bundle adjustment keeps the distortion fixed
+    when the mapper did (``MapConfig.ba_refine_extra_params`` off, or the distortion fallback kept the
+    distortion-fixed run because the refined one diverged), instead of refining it again."""
+    import dataclasses
+
+    try:
+        fb = json.loads((map_dir / "config.json").read_text()).get("distortion_fallback") or {}
+    except (OSError, ValueError):
+        fb = {}
+    if not map_conf.ba_refine_extra_params or fb.get("kept") == "distortion_fixed":
+        return dataclasses.replace(refine_conf, ba_refine_extra=False)
+    return refine_conf
 
 
 def _map_detail(sparse, map_dir: Path) -> str:

@@ -382,3 +382,23 @@ def test_model_round_completes_tracks(scene, tmp_path):
 
     out2 = refine_model(model, images, tmp_path / "refined_off", RefineConfig(complete=False))
     assert json.loads((out2 / "config.json").read_text())["stats"]["observations_added"] == 0
+
+
+def test_model_round_keeps_the_distortion_fixed_when_the_mapper_did(tmp_path):
+    """When the mapper's distortion fallback kept the distortion-fixed run (or distortion refinement is off),
+    the model round's bundle adjustment must not refine the distortion again; otherwise it follows the
+    refinement settings."""
+    import json
+
+    from sem_sfm.mapping import MapConfig
+    from sem_sfm.reconstruct import _refine_conf_for_model
+    from sem_sfm.refine import RefineConfig
+
+    conf = RefineConfig(enabled=True, after_mapping=True)
+    (tmp_path / "config.json").write_text(json.dumps({"distortion_fallback": {"kept": "distortion_fixed"}}))
+    assert _refine_conf_for_model(conf, MapConfig(), tmp_path).ba_refine_extra is False
+    (tmp_path / "config.json").write_text(json.dumps({"distortion_fallback": {"kept": "distortion_refined"}}))
+    assert _refine_conf_for_model(conf, MapConfig(), tmp_path).ba_refine_extra is True
+    (tmp_path / "config.json").write_text(json.dumps({}))
+    assert _refine_conf_for_model(conf, MapConfig(), tmp_path).ba_refine_extra is True
+    assert _refine_conf_for_model(conf, MapConfig(ba_refine_extra_params=False), tmp_path).ba_refine_extra is False
