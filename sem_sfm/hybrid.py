@@ -526,13 +526,21 @@ def model_track_sources(model_path: str | Path, hybrid_path: str | Path) -> dict
 
     A track *mixes* the sources when, among the union's matches between its observations, there is at
     least one SEM match and one SIFT match (a match both found counts for both). Also counted: tracks
-    with SIFT keypoints only, SEM's new keypoints only, or both (``keypoints_*``).
+    with SIFT keypoints only, SEM's new keypoints only, or both (``keypoints_*``). A model refined after
+    mapping (:func:`sem_sfm.refine.refine_model`) also holds observations its track completion added beyond
+    the hybrid's keypoints of an image: they are neither SIFT's nor SEM's (``observations_added``; a track of
+    only such observations counts as ``keypoints_added_only``).
     """
     import pycolmap
+
+    from . import h5io
 
     rec = pycolmap.Reconstruction(str(model_path))
     info = read_hybrid_summary(hybrid_path)
     num_sift = info["num_sift"]
+    with h5io.open_h5(Path(hybrid_path) / "features.h5") as f:  # the hybrid's keypoints per image
+        num_kp = {im.name: len(h5io.read_features(f, im.name)[0]) if h5io.has_features(f, im.name)
+                  else int(num_sift.get(im.name, 0)) for im in rec.images.values()}
     src = read_sources(hybrid_path)
     names = {int(i): im.name for i, im in rec.images.items()}
     index = {n: k for k, n in enumerate(sorted(set(names.values())))}
@@ -553,7 +561,8 @@ def model_track_sources(model_path: str | Path, hybrid_path: str | Path) -> dict
     order = np.argsort(keys)
     keys, bits = keys[order], bits[order]
     out = {"tracks": 0, "mixed": 0, "sem_only": 0, "sift_only": 0, "no_direct_match": 0,
-           "keypoints_sift": 0, "keypoints_sem": 0, "keypoints_both": 0}
+           "keypoints_sift": 0, "keypoints_sem": 0, "keypoints_both": 0, "keypoints_added_only": 0,
+           "observations_added": 0}
     for p in rec.points3D.values():
         obs = sorted((index[names[int(el.image_id)]], int(el.point2D_idx)) for el in p.track.elements)
         out["tracks"] += 1
@@ -566,9 +575,11 @@ def model_track_sources(model_path: str | Path, hybrid_path: str | Path) -> dict
             hit = keys[j] == q
             got = int(np.bitwise_or.reduce(bits[j[hit]])) if hit.any() else 0
         out[{SEM | SIFT: "mixed", SEM: "sem_only", SIFT: "sift_only"}.get(got, "no_direct_match")] += 1
-        # keypoint origin: SIFT's keypoints come first in every image
-        kinds = {"sift" if int(el.point2D_idx) < num_sift.get(names[int(el.image_id)], 0) else "sem"
-                 for el in p.track.elements}
-        out["keypoints_" + ("both" if len(kinds) == 2 else kinds.pop())] += 1
+        # keypoint origin: SIFT's keypoints come first in every image, then SEM's, then what refinement added
+        kinds = [("sift" if k < num_sift.get(n, 0) else "sem" if k < num_kp[n] else "added")
+                 for n, k in ((names[int(el.image_id)], int(el.point2D_idx)) for el in p.track.elements)]
+        out["observations_added"] += kinds.count("added")
+        kinds = set(kinds) - {"added"}
+        out["keypoints_" + ("both" if len(kinds) == 2 else kinds.pop() if kinds else "added_only")] += 1
     out["mixed_share"] = round(out["mixed"] / max(out["tracks"], 1), 4)
     return out

@@ -14,7 +14,8 @@ Stages and what they leave in ``OUTPUT_PATH``::
     evaluate   sem/metrics.json                           (against --reference_model if given)
     sift       sift/...  (with --with-sift)               COLMAP SIFT on the same pairs, same metrics
     hybrid     hybrid/... (with --features sem+sift)     sift/'s SIFT features + SEM's matches snapped to them
-               (sem_sfm.hybrid): features.h5, matches.h5, sources.h5, hybrid.json, database.db, model/ (the result)
+               (sem_sfm.hybrid): features.h5, matches.h5, sources.h5, hybrid.json, database.db, model/ (the result;
+               with --refine all its model round into model_refined/, then the result)
     summary    reconstruct.json                           configuration, stage times, metrics
 
 Every stage records the configuration and inputs it was made from and is skipped on a re-run
@@ -541,8 +542,9 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
                    sift_key: str, mask_path, reference_path, metrics: dict) -> Path | None:
     """``--features sem+sift``: SIFT extraction and matching (the SIFT baseline's own, in ``sift/``), the
     hybrid (``hybrid/``: :func:`sem_sfm.hybrid.run_hybrid`), its database, verification and mapping
-    (``hybrid/model``), evaluated into ``metrics["SEM+SIFT"]`` with the tracks mixing the two sources.
-    Returns the mapping output folder, or None when nothing was reconstructed."""
+    (``hybrid/model``), with ``--refine all`` the model round (``hybrid/model_refined``,
+    :func:`_hybrid_refine_model`), evaluated into ``metrics["SEM+SIFT"]`` with the tracks mixing the two sources.
+    Returns the folder of the evaluated model, or None when nothing was reconstructed."""
     from . import database as D
     from . import mapping as M
     from .evaluate import evaluate_model
@@ -609,10 +611,14 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
         st.data["stages"].pop("hybrid_map", None)
         st.save()
         return None
+    result_dir = model_dir
+    if conf.refine.enabled and conf.refine.after_mapping:  # --refine all: the model round on the hybrid's model too
+        result_dir, map_key = _hybrid_refine_model(st, image_path, conf, model_dir, hybrid_dir / "model_refined",
+                                                   map_key)
 
     def do_evaluate(reuse):
-        m = evaluate_model(model_dir, reference_path)
-        m["mixed_tracks"] = model_track_sources(model_dir / "sparse" / "0", hybrid_dir)
+        m = evaluate_model(result_dir, reference_path)
+        m["mixed_tracks"] = model_track_sources(result_dir / "sparse" / "0", hybrid_dir)
         return m
 
     m = st.run("hybrid_evaluate", map_key, do_evaluate,
@@ -620,13 +626,39 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     stages = st.data["stages"]
     tm = {k: stages[k]["compute_seconds"] for k in ("pairs", "match") if k in stages}
     tm.update(_sift_feature_seconds(sift_dir, stages.get("sift_features", {}).get("compute_seconds", 0.0)))
-    for k in ("hybrid", "hybrid_database", "hybrid_verify", "hybrid_map"):
-        if k in stages:
+    for k in ("hybrid", "hybrid_database", "hybrid_verify", "hybrid_map", "hybrid_refine_model"):
+        if k in stages and (k != "hybrid_refine_model" or result_dir != model_dir):  # (not an earlier run's round)
             tm[k.replace("hybrid_", "") if k != "hybrid" else "snap+merge"] = stages[k]["compute_seconds"]
     tm["total"] = sum(tm.values())
     m["timings"] = tm
     metrics["SEM+SIFT"] = m
-    return model_dir
+    return result_dir
+
+
+def _hybrid_refine_model(st: "_Stages", image_path: Path, conf: ReconstructConfig, model_dir: Path,
+                         result_dir: Path, map_key: str) -> tuple[Path, str]:
+    """``--features sem+sift --refine all``: the model round of :func:`sem_sfm.refine.refine_model` on the hybrid's
+    model (``hybrid/model``) into ``result_dir`` (``hybrid/model_refined``), with the distortion kept fixed when the
+    mapper did, as for SEM's. Its observations, SIFT keypoints among them, are refined against each point's
+    best-fitting one, bundle-adjusted, filtered and completed; the hybrid's keypoints and matches
+    (``features.h5``, the database) are left as they are (no refinement before the database: it would move SIFT's
+    keypoints). Returns ``(result_dir, the key of what is evaluated)``."""
+    from .refine import algorithm_dict as refine_dict, refine_model
+
+    model_refine = _refine_conf_for_model(conf.refine, conf.map, model_dir)
+    key = config_hash({"map": map_key, "refine_model": refine_dict(model_refine)})
+
+    def line(_):
+        rs = json.loads((result_dir / "config.json").read_text())["stats"]
+        return (f"{rs['moved']} of {rs['searches']} observations moved (median {rs['median_move']:.2f} px), "
+                f"reprojection error {rs['before']['mean_reprojection_error']:.3f} -> "
+                f"{rs['after']['mean_reprojection_error']:.3f} px after bundle adjustment, "
+                f"{rs['observations_filtered']} observations filtered, {rs['observations_added']} added")
+
+    st.run("hybrid_refine_model", key,
+           lambda reuse: refine_model(model_dir / "sparse" / "0", image_path, result_dir, model_refine),
+           line, watch=(result_dir / "config.json",))
+    return result_dir, key
 
 
 def _sift_feature_seconds(sift_dir: Path, fallback: float) -> dict:

@@ -314,3 +314,75 @@ def test_sem_failing_alone_does_not_stop_sem_plus_sift(scene, tmp_path):
     assert info["metrics"]["SEM"].get("failed") and info["metrics"]["SEM"]["num_registered"] == 0
     assert info["metrics"]["SEM+SIFT"]["num_registered"] >= len(gt) - 1
     assert info["error"] is None and info["model_path"].endswith("hybrid/model/sparse/0")
+
+
+def test_reconstruct_sem_plus_sift_refine_all_refines_the_hybrids_model(scene, tmp_path):
+    """``reconstruct --features sem+sift --refine all --with-sift``: the model round also runs on the hybrid's model
+    (``hybrid/model_refined``, its own stage), the SEM+SIFT column is that refined model (lower reprojection error
+    than the mapped one), the hybrid's SIFT keypoints keep their positions in its database, a re-run reuses the
+    round, and ``--refine off`` serves the mapped hybrid model again."""
+    from sem_sfm import h5io
+    from sem_sfm.config import from_dict
+    from sem_sfm.database import read_keypoints
+    from sem_sfm.evaluate import evaluate_model
+    from sem_sfm.reconstruct import ReconstructConfig, reconstruct
+
+    images, gt, ref = scene
+    rng = np.random.default_rng(5)
+    raw = tmp_path / "raw.h5"
+    for a, b in itertools.combinations(sorted(gt), 2):
+        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.5)
+        if len(p0) >= 30:
+            h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.5}})
+    seeded = {"random_seed": 0, "num_threads": 1}
+    base = {"features": "sem+sift", "verify": seeded, "map": seeded,
+            "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}}
+    conf = from_dict(ReconstructConfig, {**base, "refine": {"enabled": True, "after_mapping": True}})
+    out = tmp_path / "out"
+    info = reconstruct(images, out, conf, reference_path=ref, raw_matches_path=raw, with_sift=True)
+    refined_dir = out / "hybrid" / "model_refined"
+    assert info["model_path"] == str(refined_dir / "sparse" / "0")
+    assert (refined_dir / "sparse" / "0" / "images.bin").is_file()
+    rows = {r[0]: r[2] for r in info["stage_table"]}
+    assert "refine_model" in rows and "hybrid_refine_model" in rows  # SEM's round and the hybrid's
+    assert "reprojection error" in rows["hybrid_refine_model"] and "observations moved" in rows["hybrid_refine_model"]
+    stats = json.loads((refined_dir / "config.json").read_text())["stats"]
+    assert stats["moved"] > 0
+    hm = info["metrics"]["SEM+SIFT"]
+    mapped = evaluate_model(out / "hybrid" / "model", ref)
+    again_eval = evaluate_model(refined_dir, ref)
+    # the column is the refined model, not the mapped one
+    assert hm["num_registered"] == len(gt) and hm["auc"]["5"] >= 90.0, hm
+    assert np.isclose(hm["mean_reprojection_error"], again_eval["mean_reprojection_error"])
+    assert np.isclose(hm["mean_reprojection_error"], stats["after"]["mean_reprojection_error"], atol=1e-6)
+    assert hm["mean_reprojection_error"] < mapped["mean_reprojection_error"], (hm, mapped)
+    assert hm["num_points3D"] == again_eval["num_points3D"]
+    assert "refine_model" in hm["timings"] and hm["timings"]["refine_model"] > 0
+    mt = hm["mixed_tracks"]
+    assert mt["tracks"] == hm["num_points3D"] and mt["mixed"] > 0
+    assert mt["keypoints_sift"] + mt["keypoints_sem"] + mt["keypoints_both"] + mt["keypoints_added_only"] == mt["tracks"]
+    assert 0 <= mt["observations_added"] <= stats["observations_added"]
+    table = info["table"].splitlines()
+    head = table[0].split()
+    err_row = next(r for r in table if r.startswith("mean reproj. error"))
+    col = head.index("SEM+SIFT") - 1  # (the header's first word is "metric")
+    assert float(err_row.split()[3 + col]) == pytest.approx(hm["mean_reprojection_error"], abs=6e-4)
+    # the hybrid's database keeps SIFT's keypoints where SIFT put them (no refinement before the database)
+    sift_kp = read_keypoints(out / "sift" / "database.db")
+    hybrid_kp = read_keypoints(out / "hybrid" / "database.db")
+    for n in gt:
+        np.testing.assert_allclose(hybrid_kp[n][: len(sift_kp[n])], sift_kp[n], atol=1e-4)
+    # a re-run reuses the round and reports the same column
+    stamp = (refined_dir / "config.json").stat().st_mtime_ns
+    again = reconstruct(images, out, conf, reference_path=ref, raw_matches_path=raw, with_sift=True)
+    assert again["stages"]["hybrid_refine_model"]["cached"] and again["stages"]["hybrid_map"]["cached"]
+    assert (refined_dir / "config.json").stat().st_mtime_ns == stamp
+    assert again["metrics"]["SEM+SIFT"]["mean_reprojection_error"] == hm["mean_reprojection_error"]
+    assert again["metrics"]["SEM+SIFT"]["auc"] == hm["auc"]
+    # refinement off: the mapped hybrid model is the column again, without the round's time
+    off = reconstruct(images, out, from_dict(ReconstructConfig, base), reference_path=ref, raw_matches_path=raw,
+                      with_sift=True)
+    assert off["model_path"] == str(out / "hybrid" / "model" / "sparse" / "0")
+    assert "hybrid_refine_model" not in {r[0] for r in off["stage_table"]}
+    assert "refine_model" not in off["metrics"]["SEM+SIFT"]["timings"]
+    assert np.isclose(off["metrics"]["SEM+SIFT"]["mean_reprojection_error"], mapped["mean_reprojection_error"])
