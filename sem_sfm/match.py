@@ -93,6 +93,12 @@ class MatchConfig:
     # against many others is encoded once; least recently used dropped beyond this many MiB (0 = no cache, every
     # pair encodes both images). Changes no match (tests/test_feature_cache.py), so it is not part of the record
     feature_cache_mb: int = 1024
+    # where the pairs are matched: "local" (this process) or "ray" (Ray actors, one SEM each, sem_sfm.distributed;
+    # pip install -e '.[ray]'). The driver alone writes matches_raw.h5 either way; the matches are the same, so
+    # neither the executor nor the two settings below are part of the record (switching executors reuses a cache)
+    executor: str = "local"
+    num_workers: int = 0  # ray: actors (0 = one per CPU of the cluster; with a GPU, one per GPU)
+    ray_address: str = ""  # ray: "HOST:PORT" of a running cluster (ray start --head); "" = start a local one
 
 
 PRESETS = Presets(
@@ -141,12 +147,12 @@ def model_identity(conf: MatchConfig) -> dict:
 def stage_record(conf: MatchConfig) -> dict:
     """The configuration recorded in ``matches_raw.h5`` (what must agree for a cache to be reused).
 
-    ``device``, ``batch_size``, ``num_threads`` and ``feature_cache_mb`` do not change the matches and are left out, so
-    a run started on a GPU can be finished on the CPU; ``rotation_search_size`` only counts when
+    ``device``, ``batch_size``, ``num_threads``, ``feature_cache_mb`` and the executor settings do not change the
+    matches and are left out, so a run started on a GPU can be finished on the CPU, or on a Ray cluster; ``rotation_search_size`` only counts when
     ``rotation_search`` is on.
     """
     d = to_dict(conf)
-    for k in ("device", "batch_size", "num_threads", "feature_cache_mb"):
+    for k in ("device", "batch_size", "num_threads", "feature_cache_mb", "executor", "num_workers", "ray_address"):
         d.pop(k)
     d.pop("checkpoint")
     if not conf.rotation_search:
@@ -502,6 +508,209 @@ def _prepare_output(output_path: Path, record: dict, overwrite: bool) -> None:
         output_path.unlink()
 
 
+class PairMatcher:
+    """SEM loaded once with its image and encoding caches: the per-pair work of :func:`run_match`, the same
+    in-process and in each Ray actor (:mod:`sem_sfm.distributed`).
+
+    :meth:`match_pairs` yields, per batch, the finished results of its pairs: ``(name0, name1, keypoints0 (K, 2),
+    keypoints1 (K, 2), scores (K,))`` float32, original-image pixels as stored (filters, masks and
+    ``max_matches`` applied), exactly what :func:`sem_sfm.h5io.write_raw_matches` stores. :meth:`stats` are the
+    counters of the pairs matched so far.
+    """
+
+    def __init__(self, image_path: str | Path, conf: MatchConfig, masks=None):
+        import torch
+
+        self.conf = conf
+        self.masks = masks  # a checked sem_sfm.images.MaskSet, or None
+        self.device = resolve_device(conf.device)
+        if conf.num_threads > 0:
+            torch.set_num_threads(conf.num_threads)
+        self.model = load_model(conf, self.device)
+        self.cache = _ImageCache(Path(image_path), conf.resize_max, upright=conf.exif_upright, upsample=conf.upsample)
+        from .safety import OomFallback
+
+        self.guard = OomFallback(self.model, self.device)
+        self.enc_cache = EncodingCache(conf.feature_cache_mb << 20) if conf.feature_cache_mb > 0 else None
+        self.fallbacks: dict[str, int] = {}
+        self.rot_counts: dict[int, int] = {}  # rotation_search: pairs per chosen rotation of image 1 (degrees)
+        self.n_matches = 0
+        self.n_dropped_by_masks = 0
+
+    def stats(self) -> dict:
+        """Counters of every pair matched so far (summed over workers by :func:`merge_stats`)."""
+        ec = self.enc_cache
+        return {"fallbacks": dict(self.fallbacks), "rot_counts": dict(self.rot_counts), "n_matches": self.n_matches,
+                "n_dropped_by_masks": self.n_dropped_by_masks, "oom_events": list(self.guard.events),
+                "encodings_computed": None if ec is None else ec.computed,
+                "encodings_reused": None if ec is None else ec.lookups - ec.computed}
+
+    def batches(self, pairs: Sequence[tuple[str, str]]) -> list[list[tuple[str, str]]]:
+        """``pairs`` in batches of equal resized sizes (each image's pairs together: the encoding cache hits)."""
+        def size_of(name):
+            return self.cache.get(name)[2]
+
+        groups: OrderedDict[tuple, list] = OrderedDict()
+        for p in pair_orders(pairs):
+            groups.setdefault((size_of(p[0]), size_of(p[1])), []).append(p)
+        bs = self.conf.batch_size
+        return [g[i : i + bs] for g in groups.values() for i in range(0, len(g), bs)]
+
+    def match_chunk(self, pairs: Sequence[tuple[str, str]]) -> tuple[list, dict]:
+        """Every result of ``pairs`` (one list) and :meth:`stats` after them: one Ray task."""
+        return [r for rs in self.match_pairs(pairs) for r in rs], self.stats()
+
+    def match_pairs(self, pairs: Sequence[tuple[str, str]]):
+        import torch
+
+        conf, model, guard, enc_cache, cache, masks = (self.conf, self.model, self.guard, self.enc_cache, self.cache,
+                                                       self.masks)
+        batches = self.batches(pairs)
+        use_amp = conf.mixed_precision and self.device.startswith("cuda")
+        from .safety import concat_outputs
+
+        def forward(names0, names1, a, c):
+            """SEM on ``a``/``c`` (B, 1, h, w) of images ``names0``/``names1``: each image encoded once per run
+            (``enc_cache``); out of memory: the guard's path (smaller batches, then the CPU)."""
+            if enc_cache is None:
+                return guard(a, c, use_amp)
+            from .safety import is_out_of_memory
+
+            try:
+                e0 = encode_cached(model, enc_cache, names0, a, guard.device, use_amp)
+                e1 = encode_cached(model, enc_cache, names1, c, guard.device, use_amp)
+                with torch.inference_mode(), torch.autocast(guard.device.split(":")[0], enabled=use_amp):
+                    # matches below min_confidence are dropped by filter_matches: not refined at all
+                    return model.match_encoded(e0, e1, {"min_confidence": conf.min_confidence})
+            except Exception as e:  # noqa: BLE001 - filtered just below
+                if not is_out_of_memory(e):
+                    raise
+            enc_cache.clear()
+            return guard(a, c, use_amp)
+
+        # CPU: pairs side by side, one per thread (each single-threaded inside): SEM is many small ops, and a pair
+        # per core beats splitting each pair's ops over the cores (sem_sfm.model.epipolar.for_blocks)
+        par = torch.get_num_threads() if (guard.device == "cpu" and enc_cache is not None and not conf.rotation_search) else 1
+        ahead: dict[int, dict] = {}
+
+        def images_of(batch):
+            return (torch.stack([cache.get(a)[0] for a, _ in batch]), torch.stack([cache.get(b)[0] for _, b in batch]))
+
+        def next_out(bi: int, batch, im0, im1) -> dict:
+            """The output of ``batches[bi]``; with ``par`` > 1 computed with the next ones, ``par`` at a time."""
+            if bi in ahead:
+                return ahead.pop(bi)
+            chunk = list(range(bi, min(len(batches), bi + 4 * par)))
+            if par <= 1 or len(chunk) < 2 or guard.device != "cpu":
+                return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+            from .model.epipolar import for_blocks
+
+            ims = {i: images_of(batches[i]) for i in chunk}
+            missing, seen = [], set()  # the chunk's images not yet encoded: encoded side by side first
+            for i in chunk:
+                for names, im in (([a for a, _ in batches[i]], ims[i][0]), ([b for _, b in batches[i]], ims[i][1])):
+                    for n, t in zip(names, im):
+                        key = enc_cache.key(n, t, guard.device, use_amp)
+                        if key not in enc_cache.items and key not in seen:
+                            seen.add(key)
+                            missing.append((key, t))
+            encs: list = [None] * len(missing)
+
+            def encode(_, j):
+                encs[j] = model.encode(missing[j][1][None])
+
+            from .safety import is_out_of_memory
+
+            try:
+                with torch.inference_mode():
+                    for_blocks(list(range(len(missing))), lambda: None, encode, par)
+            except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
+                if not is_out_of_memory(e):
+                    raise
+                return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+            for (key, _), e in zip(missing, encs):
+                enc_cache.put(key, e, model.encoded_nbytes(e))
+            pair_in = {i: (encode_cached(model, enc_cache, [a for a, _ in batches[i]], ims[i][0], guard.device, use_amp),
+                           encode_cached(model, enc_cache, [b for _, b in batches[i]], ims[i][1], guard.device, use_amp))
+                       for i in chunk}
+            outs: dict[int, dict] = {}
+
+            def match(_, i):
+                outs[i] = model.match_encoded(*pair_in[i], {"min_confidence": conf.min_confidence})
+
+            try:
+                with torch.inference_mode():
+                    for_blocks(chunk, lambda: None, match, par)
+            except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
+                if not is_out_of_memory(e):
+                    raise
+                return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
+            ahead.update(outs)
+            return ahead.pop(bi)
+
+        for bi, batch in enumerate(batches):
+            im0, im1 = images_of(batch)  # (B, 1, h0, w0), (B, 1, h1, w1)
+            if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
+                outs = []
+                for b in range(len(batch)):
+                    names = ([batch[b][0]], [batch[b][1]])
+                    o, k = forward_best_rotation(lambda a, c, names=names: forward(*names, a, c), im0[b : b + 1],
+                                                 im1[b : b + 1],
+                                                 search_size=conf.rotation_search_size)
+                    self.rot_counts[90 * k] = self.rot_counts.get(90 * k, 0) + 1
+                    outs.append(o)
+                out = outs[0]
+                for b, o in enumerate(outs[1:], 1):
+                    out = concat_outputs(out, o, b)
+            else:
+                # to the device; out of memory: smaller batches, then the CPU
+                out = next_out(bi, batch, im0, im1)
+            for k, v in out.get("fallbacks", {}).items():
+                self.fallbacks[k] = self.fallbacks.get(k, 0) + int(v)
+            kp0 = out["keypoints0"].float().cpu().numpy()
+            kp1 = out["keypoints1"].float().cpu().numpy()
+            conf_ = out["confidence"].float().cpu().numpy()
+            bidx = out["batch_indexes"].cpu().numpy()
+            std = out["fine_std"].float().cpu().numpy()
+            results = []
+            for b, (n0, n1) in enumerate(batch):
+                sel = np.flatnonzero(bidx == b)
+                sel = sel[filter_matches(im0[b, 0].numpy(), im1[b, 0].numpy(), kp0[sel], kp1[sel], conf_[sel],
+                                         std[sel], conf)]
+                _, o0, r0, a0 = cache.get(n0)
+                _, o1, r1, a1 = cache.get(n1)
+                k0 = _apply(a0, to_original(kp0[sel], r0, o0))
+                k1 = _apply(a1, to_original(kp1[sel], r1, o1))
+                if masks is not None:  # before the cap: max_matches counts kept matches
+                    on = mask_filter(masks, n0, n1, k0, k1)
+                    self.n_dropped_by_masks += int((~on).sum())
+                    sel, k0, k1 = sel[on], k0[on], k1[on]
+                if conf.max_matches > 0 and len(sel) > conf.max_matches:
+                    top = np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]
+                    sel, k0, k1 = sel[top], k0[top], k1[top]
+                self.n_matches += len(sel)
+                results.append((n0, n1, k0, k1, conf_[sel].astype(np.float32)))
+            yield results
+
+
+def merge_stats(parts: Sequence[dict]) -> dict:
+    """The :meth:`PairMatcher.stats` of several workers summed."""
+    out = {"fallbacks": {}, "rot_counts": {}, "n_matches": 0, "n_dropped_by_masks": 0, "oom_events": [],
+           "encodings_computed": None, "encodings_reused": None}
+    for s in parts:
+        for d in ("fallbacks", "rot_counts"):
+            for k, v in s[d].items():
+                out[d][k] = out[d].get(k, 0) + v
+        out["n_matches"] += s["n_matches"]
+        out["n_dropped_by_masks"] += s["n_dropped_by_masks"]
+        out["oom_events"] += s["oom_events"]
+        for k in ("encodings_computed", "encodings_reused"):
+            if s[k] is not None:
+                out[k] = (out[k] or 0) + s[k]
+    return out
+
+
+
 def run_match(
     image_path: str | Path,
     pairs_path: str | Path,
@@ -564,165 +773,48 @@ def run_match(
     if masks.path is not None:  # a bad mask stops the run before any matching
         n_masked = masks.check({n for p in todo for n in p})
         logger.info("match: %d of the images have a mask in %s", n_masked, masks.path)
-    n_dropped_by_masks = 0
 
-    import torch  # only now: a finished cache is checked without loading torch
     from tqdm import tqdm
 
-    device = resolve_device(conf.device)
-    if conf.num_threads > 0:
-        torch.set_num_threads(conf.num_threads)
-    model = load_model(conf, device)
-    cache = _ImageCache(image_path, conf.resize_max, upright=conf.exif_upright, upsample=conf.upsample)
-
-    # group pairs of equal resized sizes so that they can share a batch (order kept otherwise)
-    def size_of(name):
-        return cache.get(name)[2]
-
-    groups: OrderedDict[tuple, list] = OrderedDict()
-    for p in pair_orders(todo):  # each image's pairs together: the encoding cache hits
-        groups.setdefault((size_of(p[0]), size_of(p[1])), []).append(p)
-    batches = [g[i : i + conf.batch_size] for g in groups.values() for i in range(0, len(g), conf.batch_size)]
-
-    fallbacks: dict[str, int] = {}
-    rot_counts: dict[int, int] = {}  # rotation_search: pairs per chosen rotation of image 1 (degrees)
-    n_matches = 0
     t0 = time.time()
     attrs = {"config": _record_json(record)}
-    use_amp = conf.mixed_precision and device.startswith("cuda")
-    from .safety import OomFallback
-    from .safety import concat_outputs
-
-    guard = OomFallback(model, device)
-    enc_cache = EncodingCache(conf.feature_cache_mb << 20) if conf.feature_cache_mb > 0 else None
-
-    def forward(names0, names1, a, c):
-        """SEM on ``a``/``c`` (B, 1, h, w) of images ``names0``/``names1``: each image encoded once per run
-        (``enc_cache``); out of memory: the guard's path (smaller batches, then the CPU)."""
-        if enc_cache is None:
-            return guard(a, c, use_amp)
-        from .safety import is_out_of_memory
-
-        try:
-            e0 = encode_cached(model, enc_cache, names0, a, guard.device, use_amp)
-            e1 = encode_cached(model, enc_cache, names1, c, guard.device, use_amp)
-            with torch.inference_mode(), torch.autocast(guard.device.split(":")[0], enabled=use_amp):
-                # matches below min_confidence are dropped by filter_matches: not refined at all
-                return model.match_encoded(e0, e1, {"min_confidence": conf.min_confidence})
-        except Exception as e:  # noqa: BLE001 - filtered just below
-            if not is_out_of_memory(e):
-                raise
-        enc_cache.clear()
-        return guard(a, c, use_amp)
-
-    # CPU: pairs side by side, one per thread (each single-threaded inside): SEM is many small ops, and a pair
-    # per core beats splitting each pair's ops over the cores (sem_sfm.model.epipolar.for_blocks)
-    par = torch.get_num_threads() if (guard.device == "cpu" and enc_cache is not None and not conf.rotation_search) else 1
-    ahead: dict[int, dict] = {}
-
-    def images_of(batch):
-        return (torch.stack([cache.get(a)[0] for a, _ in batch]), torch.stack([cache.get(b)[0] for _, b in batch]))
-
-    def next_out(bi: int, batch, im0, im1) -> dict:
-        """The output of ``batches[bi]``; with ``par`` > 1 computed with the next ones, ``par`` at a time."""
-        if bi in ahead:
-            return ahead.pop(bi)
-        chunk = list(range(bi, min(len(batches), bi + 4 * par)))
-        if par <= 1 or len(chunk) < 2 or guard.device != "cpu":
-            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
-        from .model.epipolar import for_blocks
-
-        ims = {i: images_of(batches[i]) for i in chunk}
-        missing, seen = [], set()  # the chunk's images not yet encoded: encoded side by side first
-        for i in chunk:
-            for names, im in (([a for a, _ in batches[i]], ims[i][0]), ([b for _, b in batches[i]], ims[i][1])):
-                for n, t in zip(names, im):
-                    key = enc_cache.key(n, t, guard.device, use_amp)
-                    if key not in enc_cache.items and key not in seen:
-                        seen.add(key)
-                        missing.append((key, t))
-        encs: list = [None] * len(missing)
-
-        def encode(_, j):
-            encs[j] = model.encode(missing[j][1][None])
-
-        from .safety import is_out_of_memory
-
-        try:
-            with torch.inference_mode():
-                for_blocks(list(range(len(missing))), lambda: None, encode, par)
-        except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
-            if not is_out_of_memory(e):
-                raise
-            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
-        for (key, _), e in zip(missing, encs):
-            enc_cache.put(key, e, model.encoded_nbytes(e))
-        pair_in = {i: (encode_cached(model, enc_cache, [a for a, _ in batches[i]], ims[i][0], guard.device, use_amp),
-                       encode_cached(model, enc_cache, [b for _, b in batches[i]], ims[i][1], guard.device, use_amp))
-                   for i in chunk}
-        outs: dict[int, dict] = {}
-
-        def match(_, i):
-            outs[i] = model.match_encoded(*pair_in[i], {"min_confidence": conf.min_confidence})
-
-        try:
-            with torch.inference_mode():
-                for_blocks(chunk, lambda: None, match, par)
-        except Exception as e:  # noqa: BLE001 - out of memory: this pair alone, through the guard
-            if not is_out_of_memory(e):
-                raise
-            return forward([a for a, _ in batch], [b for _, b in batch], im0, im1)
-        ahead.update(outs)
-        return ahead.pop(bi)
-
     bar = tqdm(total=len(pairs), initial=len(done), unit="pair", desc="match", disable=not progress,
                dynamic_ncols=True)
+
+    def write(results) -> None:
+        """Store finished pairs (the only writer of ``output_path``, whichever executor matched them)."""
+        with h5io.open_h5(output_path, "a") as f:
+            for n0, n1, k0, k1, sc in results:
+                h5io.write_raw_matches(f, n0, n1, k0, k1, sc, attrs)
+        bar.update(len(results))
+
+    masks_arg = masks if masks.path is not None else None
     try:
-        for bi, batch in enumerate(batches):
-            im0, im1 = images_of(batch)  # (B, 1, h0, w0), (B, 1, h1, w1)
-            if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
-                outs = []
-                for b in range(len(batch)):
-                    names = ([batch[b][0]], [batch[b][1]])
-                    o, k = forward_best_rotation(lambda a, c, names=names: forward(*names, a, c), im0[b : b + 1],
-                                                 im1[b : b + 1],
-                                                 search_size=conf.rotation_search_size)
-                    rot_counts[90 * k] = rot_counts.get(90 * k, 0) + 1
-                    outs.append(o)
-                out = outs[0]
-                for b, o in enumerate(outs[1:], 1):
-                    out = concat_outputs(out, o, b)
-            else:
-                # to the device; out of memory: smaller batches, then the CPU
-                out = next_out(bi, batch, im0, im1)
-            for k, v in out.get("fallbacks", {}).items():
-                fallbacks[k] = fallbacks.get(k, 0) + int(v)
-            kp0 = out["keypoints0"].float().cpu().numpy()
-            kp1 = out["keypoints1"].float().cpu().numpy()
-            conf_ = out["confidence"].float().cpu().numpy()
-            bidx = out["batch_indexes"].cpu().numpy()
-            std = out["fine_std"].float().cpu().numpy()
-            with h5io.open_h5(output_path, "a") as f:
-                for b, (n0, n1) in enumerate(batch):
-                    sel = np.flatnonzero(bidx == b)
-                    sel = sel[filter_matches(im0[b, 0].numpy(), im1[b, 0].numpy(), kp0[sel], kp1[sel], conf_[sel],
-                                             std[sel], conf)]
-                    _, o0, r0, a0 = cache.get(n0)
-                    _, o1, r1, a1 = cache.get(n1)
-                    k0 = _apply(a0, to_original(kp0[sel], r0, o0))
-                    k1 = _apply(a1, to_original(kp1[sel], r1, o1))
-                    if masks.path is not None:  # before the cap: max_matches counts kept matches
-                        on = mask_filter(masks, n0, n1, k0, k1)
-                        n_dropped_by_masks += int((~on).sum())
-                        sel, k0, k1 = sel[on], k0[on], k1[on]
-                    if conf.max_matches > 0 and len(sel) > conf.max_matches:
-                        top = np.argsort(-conf_[sel], kind="stable")[: conf.max_matches]
-                        sel, k0, k1 = sel[top], k0[top], k1[top]
-                    h5io.write_raw_matches(f, n0, n1, k0, k1, conf_[sel].astype(np.float32), attrs)
-                    n_matches += len(sel)
-            bar.update(len(batch))
+        if conf.executor == "ray":
+            from .distributed import run_on_ray
+
+            # the workers' working folder is not this one: absolute paths (visible on every node, see --help)
+            from dataclasses import replace
+
+            wconf = replace(conf, checkpoint=str(Path(conf.checkpoint).resolve())) if conf.checkpoint else conf
+            if masks_arg is not None:
+                masks_arg = MaskSet(Path(masks.path).resolve(), image_path.resolve(), scan)
+            device, stats = run_on_ray(PairMatcher, (image_path.resolve(), wconf, masks_arg), pair_orders(todo), write,
+                                       num_workers=conf.num_workers, address=conf.ray_address,
+                                       want_gpu=conf.device != "cpu", merge=merge_stats)
+        elif conf.executor == "local":
+            matcher = PairMatcher(image_path, conf, masks_arg)
+            device = matcher.device
+            for results in matcher.match_pairs(todo):
+                write(results)
+            stats = matcher.stats()
+        else:
+            raise SemSfmError(f"match: unknown executor {conf.executor!r} (local | ray)")
     finally:
         bar.close()
+    fallbacks, rot_counts, n_matches = stats["fallbacks"], stats["rot_counts"], stats["n_matches"]
+    n_dropped_by_masks = stats["n_dropped_by_masks"]
+
     elapsed = time.time() - t0
     summary = {
         "config": to_dict(conf),
@@ -737,10 +829,11 @@ def run_match(
         "fallbacks_this_run": fallbacks,
         "matches_dropped_by_masks_this_run": n_dropped_by_masks if masks.path is not None else None,
         "rotations_chosen_this_run": {str(k): v for k, v in sorted(rot_counts.items())} if conf.rotation_search else None,
-        "out_of_memory_fallbacks": guard.events,  # batch splits / moves to the CPU (sem_sfm.safety)
-        # per-image encodings computed / reused from the in-memory cache (EncodingCache)
-        "encodings_computed_this_run": None if enc_cache is None else enc_cache.computed,
-        "encodings_reused_this_run": None if enc_cache is None else enc_cache.lookups - enc_cache.computed,
+        "out_of_memory_fallbacks": stats["oom_events"],  # batch splits / moves to the CPU (sem_sfm.safety)
+        # per-image encodings computed / reused from the in-memory cache (EncodingCache; summed over Ray workers)
+        "encodings_computed_this_run": stats["encodings_computed"],
+        "encodings_reused_this_run": stats["encodings_reused"],
+        "executor": conf.executor,
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
@@ -769,6 +862,7 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
     p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")
     add_match_filter_args(p)
+    add_executor_args(p)
     p.add_argument("--mask_path", type=Path, default=None,
                    help="masks, as COLMAP: MASK_PATH/<image name>.png of the image's size, zero = ignore; matches "
                    "with an endpoint on an ignored pixel are dropped (an image without a mask file is not masked)")
@@ -798,6 +892,24 @@ def add_match_filter_args(p) -> None:
                    "(window units; 0 = off)")
 
 
+#: MatchConfig fields of the executor flags (:func:`add_executor_args`), in `sem-sfm match` and `reconstruct`
+EXECUTOR_ARGS = ("executor", "num_workers", "ray_address")
+
+
+def add_executor_args(p) -> None:
+    """``--executor local|ray``, ``--num_workers``, ``--ray_address`` (unset = the preset's value)."""
+    p.add_argument("--executor", choices=["local", "ray"], help="where SEM matches the pairs: local (this process, "
+                   "the default) or ray (Ray actors, one SEM each, one GPU each when the cluster has GPUs; needs "
+                   "pip install -e '.[ray]'). The driver alone writes matches_raw.h5: resume and caches are the "
+                   "same, and so are the matches. The workers read the images (and masks) from the path given, "
+                   "which must be visible at that path on every node of the cluster (shared file system)")
+    p.add_argument("--num_workers", type=int, help="--executor ray: Ray workers (default 0 = one per CPU of the "
+                   "cluster, or per GPU); without --ray_address a local Ray cluster of this many CPUs is started "
+                   "and shut down at the end")
+    p.add_argument("--ray_address", help="--executor ray: HOST:PORT of a running Ray cluster to join "
+                   "(`ray start --head --port PORT` on one machine, `ray start --address HOST:PORT` on the others)")
+
+
 def _overrides(args, keys: Sequence[str]) -> dict:
     return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
 
@@ -807,7 +919,7 @@ def conf_from_args(args) -> MatchConfig:
     ``--database_path`` mode)."""
     return PRESETS.get_conf(
         args.preset, _overrides(args, ("device", "resize_max", "checkpoint", "batch_size", "max_matches", "num_threads",
-                                       *MATCH_FILTER_ARGS))
+                                       *MATCH_FILTER_ARGS, *EXECUTOR_ARGS))
     )
 
 

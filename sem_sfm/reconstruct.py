@@ -772,6 +772,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
     p.add_argument("--batch_size", type=int, help="pairs per SEM forward pass")
     p.add_argument("--num_threads", type=int, help="CPU threads for SEM (0 = torch's default)")
+    from .match import add_executor_args
+
+    add_executor_args(p)
     from .match import add_match_filter_args
 
     add_match_filter_args(p)
@@ -819,9 +822,9 @@ def conf_from_args(args) -> ReconstructConfig:
             over["pairs"][k] = getattr(args, k)
     if args.pairs_path is not None and args.pairs is None:
         over["pairs"]["mode"] = "file"
-    from .match import MATCH_FILTER_ARGS
+    from .match import EXECUTOR_ARGS, MATCH_FILTER_ARGS
 
-    for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads", *MATCH_FILTER_ARGS):
+    for k in ("device", "resize_max", "checkpoint", "batch_size", "num_threads", *MATCH_FILTER_ARGS, *EXECUTOR_ARGS):
         if getattr(args, k, None) is not None:
             over["match"][k] = getattr(args, k)
     for arg, key in (("cell_size", "cell_size"), ("merge", "method"), ("merge_radius", "radius"),

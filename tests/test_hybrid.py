@@ -360,13 +360,14 @@ def test_reconstruct_sem_plus_sift_refine_all_refines_the_hybrids_model(scene, t
     assert "refine_model" in hm["timings"] and hm["timings"]["refine_model"] > 0
     mt = hm["mixed_tracks"]
     assert mt["tracks"] == hm["num_points3D"] and mt["mixed"] > 0
-    assert mt["keypoints_sift"] + mt["keypoints_sem"] + mt["keypoints_both"] + mt["keypoints_added_only"] == mt["tracks"]
+    kinds = ("keypoints_sift", "keypoints_sem", "keypoints_both", "keypoints_added_only")
+    assert sum(mt[k] for k in kinds) == mt["tracks"]
     assert 0 <= mt["observations_added"] <= stats["observations_added"]
     table = info["table"].splitlines()
     head = table[0].split()
     err_row = next(r for r in table if r.startswith("mean reproj. error"))
-    col = head.index("SEM+SIFT") - 1  # (the header's first word is "metric")
-    assert float(err_row.split()[3 + col]) == pytest.approx(hm["mean_reprojection_error"], abs=6e-4)
+    value = err_row.split()[head.index("SEM+SIFT") - len(head)]  # (counted from the right: names have spaces)
+    assert float(value) == pytest.approx(hm["mean_reprojection_error"], abs=6e-4)
     # the hybrid's database keeps SIFT's keypoints where SIFT put them (no refinement before the database)
     sift_kp = read_keypoints(out / "sift" / "database.db")
     hybrid_kp = read_keypoints(out / "hybrid" / "database.db")
