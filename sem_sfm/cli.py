@@ -39,6 +39,10 @@ STAGE_MODULES = [
 ]
 
 
+# Libraries whose INFO log lines the command line hides (unless -v).
+THIRD_PARTY_LOGGERS = ("torch", "ray", "matplotlib", "PIL", "h5py", "urllib3")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sem-sfm",
@@ -73,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
         format="[%(asctime)s %(name)s] %(message)s",
         datefmt="%H:%M:%S",
     )
+    # sem-sfm's own progress is INFO; libraries' INFO lines are not for the user (torch, for one, logs
+    # its FakeTensor cache statistics at interpreter exit, after "sem-sfm: interrupted"). -v shows them.
+    for name in THIRD_PARTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.DEBUG if args.verbose else logging.WARNING)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
@@ -82,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sem-sfm: error: {e}", file=sys.stderr)
         return getattr(e, "exit_code", 2)
     except KeyboardInterrupt:
+        # "interrupted" is the last line the user sees: no library's INFO line at exit after it (an
+        # interrupt can land inside torch's own logging set-up, leaving its loggers at INFO).
+        logging.disable(logging.INFO)
         print("sem-sfm: interrupted", file=sys.stderr)
         return 130
     return int(rc or 0)
