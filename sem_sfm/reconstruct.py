@@ -437,23 +437,8 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
         st.run("verify", verify_key, do_verify, lambda r: r, watch=(M.verify_record_path(db_path),))
         st.run("map", map_key, do_map, lambda r: _map_detail(r, sem_dir), watch=(sem_dir / "config.json",))
         if conf.refine.enabled and conf.refine.after_mapping:  # the second round, with the model's geometry
-            from .refine import algorithm_dict as refine_dict, refine_model
-
-            result_dir = output_path / "sem_refined"
-            model_refine = _refine_conf_for_model(conf.refine, conf.map, sem_dir)
-            map_key = config_hash({"map": map_key, "refine_model": refine_dict(model_refine)})
-
-            def model_line(r):
-                rs = json.loads((result_dir / "config.json").read_text())["stats"]
-                return (f"{rs['moved']} of {rs['searches']} observations moved (median {rs['median_move']:.2f} px), "
-                        f"reprojection error {rs['before']['mean_reprojection_error']:.3f} -> "
-                        f"{rs['after']['mean_reprojection_error']:.3f} px after bundle adjustment, "
-                        f"{rs['observations_filtered']} observations filtered")
-
-            st.run("refine_model", map_key,
-                   lambda reuse: refine_model(sem_dir / "sparse" / "0", image_path, result_dir, model_refine),
-                   model_line, watch=(result_dir / "config.json",))
-            sem_dir = result_dir
+            sem_dir, map_key = _refine_model_stage(st, "refine_model", image_path, conf, sem_dir,
+                                                   output_path / "sem_refined", map_key)
     except NothingReconstructed as e:
         error = e
         st.data["stages"].pop("map", None)
@@ -543,7 +528,7 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     """``--features sem+sift``: SIFT extraction and matching (the SIFT baseline's own, in ``sift/``), the
     hybrid (``hybrid/``: :func:`sem_sfm.hybrid.run_hybrid`), its database, verification and mapping
     (``hybrid/model``), with ``--refine all`` the model round (``hybrid/model_refined``,
-    :func:`_hybrid_refine_model`), evaluated into ``metrics["SEM+SIFT"]`` with the tracks mixing the two sources.
+    :func:`_refine_model_stage`), evaluated into ``metrics["SEM+SIFT"]`` with the tracks mixing the two sources.
     Returns the folder of the evaluated model, or None when nothing was reconstructed."""
     from . import database as D
     from . import mapping as M
@@ -613,8 +598,8 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
         return None
     result_dir = model_dir
     if conf.refine.enabled and conf.refine.after_mapping:  # --refine all: the model round on the hybrid's model too
-        result_dir, map_key = _hybrid_refine_model(st, image_path, conf, model_dir, hybrid_dir / "model_refined",
-                                                   map_key)
+        result_dir, map_key = _refine_model_stage(st, "hybrid_refine_model", image_path, conf, model_dir,
+                                                  hybrid_dir / "model_refined", map_key)
 
     def do_evaluate(reuse):
         m = evaluate_model(result_dir, reference_path)
@@ -635,14 +620,15 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     return result_dir
 
 
-def _hybrid_refine_model(st: "_Stages", image_path: Path, conf: ReconstructConfig, model_dir: Path,
-                         result_dir: Path, map_key: str) -> tuple[Path, str]:
-    """``--features sem+sift --refine all``: the model round of :func:`sem_sfm.refine.refine_model` on the hybrid's
-    model (``hybrid/model``) into ``result_dir`` (``hybrid/model_refined``), with the distortion kept fixed when the
-    mapper did, as for SEM's. Its observations, SIFT keypoints among them, are refined against each point's
-    best-fitting one, bundle-adjusted, filtered and completed; the hybrid's keypoints and matches
-    (``features.h5``, the database) are left as they are (no refinement before the database: it would move SIFT's
-    keypoints). Returns ``(result_dir, the key of what is evaluated)``."""
+def _refine_model_stage(st: "_Stages", stage: str, image_path: Path, conf: ReconstructConfig, model_dir: Path,
+                        result_dir: Path, map_key: str) -> tuple[Path, str]:
+    """``--refine all``: the model round of :func:`sem_sfm.refine.refine_model` on a mapped model
+    (``model_dir/sparse/0``: SEM's ``sem/``, or the hybrid's ``hybrid/model``) into ``result_dir``, as the
+    stage ``stage``, with the distortion kept fixed when the mapper did. Its observations are refined
+    against each point's best-fitting one, bundle-adjusted, filtered and completed. For the hybrid
+    (``--features sem+sift``) only this round runs: its keypoints and matches (``features.h5``, the
+    database) are left as they are, since a refinement before the database would move SIFT's keypoints.
+    Returns ``(result_dir, the key of what is evaluated)``."""
     from .refine import algorithm_dict as refine_dict, refine_model
 
     model_refine = _refine_conf_for_model(conf.refine, conf.map, model_dir)
@@ -655,7 +641,7 @@ def _hybrid_refine_model(st: "_Stages", image_path: Path, conf: ReconstructConfi
                 f"{rs['after']['mean_reprojection_error']:.3f} px after bundle adjustment, "
                 f"{rs['observations_filtered']} observations filtered, {rs['observations_added']} added")
 
-    st.run("hybrid_refine_model", key,
+    st.run(stage, key,
            lambda reuse: refine_model(model_dir / "sparse" / "0", image_path, result_dir, model_refine),
            line, watch=(result_dir / "config.json",))
     return result_dir, key
