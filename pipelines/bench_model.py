@@ -467,7 +467,6 @@ def time_verification(db: Path) -> dict:
     beside it (``<db>.verify.json``; else the defaults), on scratch copies: with and without
     ``VerifyConfig.size_trials_per_pair``, timed, with match counts and the outcome of every pair."""
     import dataclasses
-    import shutil
     import sqlite3
     import tempfile
 

@@ -47,7 +47,7 @@ import numpy as np
 
 from .config import Presets, atomic_write_text, config_hash, to_dict
 from .errors import SemSfmError
-from .tracks import TracksConfig, _one_to_one, _source_signature, merge_matches, track_statistics
+from .tracks import TracksConfig, _one_to_one, _source_signature, merge_matches, track_statistics, write_track_files
 
 logger = logging.getLogger(__name__)
 
@@ -456,17 +456,8 @@ def run_hybrid(matches_path: str | Path, sift_database: str | Path, output_path:
     tmp = [f.with_name(f".{f.name}.tmp") for f in files]
     for p in tmp:
         p.unlink(missing_ok=True)
-    with h5io.open_h5(tmp[0], "a") as f:
-        for n in sorted(result.keypoints):
-            h5io.write_features(f, n, result.keypoints[n], result.scores[n], attrs)
-        f.attrs["num_sift"] = json.dumps(result.num_sift, sort_keys=True)
-    with h5io.open_h5(tmp[1], "a") as f:
-        for (a, b), m in result.matches.items():
-            m0 = np.full(len(result.keypoints[a]), -1, np.int32)
-            s0 = np.zeros(len(result.keypoints[a]), np.float32)
-            m0[m[:, 0]] = m[:, 1]
-            s0[m[:, 0]] = result.match_scores[(a, b)]
-            h5io.write_matches(f, a, b, m0, s0, attrs)
+    write_track_files(tmp[0], tmp[1], result, attrs,
+                      features_attrs={"num_sift": json.dumps(result.num_sift, sort_keys=True)})
     with h5py.File(tmp[2], "w") as f:
         f.attrs["bits"] = json.dumps({"SEM": SEM, "SIFT": SIFT})
         for (a, b), m in result.matches.items():

@@ -272,7 +272,6 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
     ``k`` in ``[-radius, radius]^2``; returns best offset (sub-sample, pixels), its correlation,
     and whether the peak lies inside the window (not on its border)."""
     import torch
-    import torch.nn.functional as F
 
     n = len(ref_img)
     r = conf.patch_radius
@@ -797,29 +796,6 @@ def read_tracks_files(input_path: Path):
     return names, keypoints, scores, matches, match_scores
 
 
-def write_tracks_files(output_path: Path, res: RefineResult, attrs: dict) -> None:
-    """``features.h5`` / ``matches.h5`` (hloc layout) of a :class:`RefineResult`, replaced atomically."""
-    from . import h5io
-
-    features_h5, matches_h5 = output_path / "features.h5", output_path / "matches.h5"
-    tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
-    tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
-    for p in (tmp_f, tmp_m):
-        p.unlink(missing_ok=True)
-    with h5io.open_h5(tmp_f, "a") as f:
-        for n in sorted(res.keypoints):
-            h5io.write_features(f, n, res.keypoints[n], res.scores[n], attrs)
-    with h5io.open_h5(tmp_m, "a") as f:
-        for (n0, n1), m in res.matches.items():
-            m0 = np.full(len(res.keypoints[n0]), -1, dtype=np.int32)
-            s0 = np.zeros(len(res.keypoints[n0]), dtype=np.float32)
-            m0[m[:, 0]] = m[:, 1]
-            s0[m[:, 0]] = res.match_scores[(n0, n1)]
-            h5io.write_matches(f, n0, n1, m0, s0, attrs)
-    tmp_f.replace(features_h5)
-    tmp_m.replace(matches_h5)
-
-
 def run_refine(image_path: str | Path, input_path: str | Path, output_path: str | Path,
                conf: RefineConfig | None = None, overwrite: bool = False) -> Path:
     """Refine the tracks of ``input_path/features.h5`` + ``matches.h5`` into ``output_path`` (same files,
@@ -858,7 +834,9 @@ def run_refine(image_path: str | Path, input_path: str | Path, output_path: str 
     res = refine_tracks(names, keypoints, scores, matches, match_scores, conf=conf,
                         extract=lambda i: extract(image_path / names[i]))
     attrs = {"config": algorithm_dict(conf), "refine_hash": key, "source": str(input_path)}
-    write_tracks_files(output_path, res, attrs)
+    from .tracks import write_track_files
+
+    write_track_files(output_path / "features.h5", output_path / "matches.h5", res, attrs)
     elapsed = time.perf_counter() - t0
     summary = {"hash": key, "config": to_dict(conf), "input": str(input_path), "stats": res.stats,
                "seconds": round(elapsed, 3)}

@@ -679,6 +679,37 @@ def format_histogram(hist: Mapping[int, int], width: int = 40) -> str:
     return "\n".join(lines)
 
 
+def write_track_files(features_h5: Path, matches_h5: Path, result, attrs: Mapping,
+                      features_attrs: Mapping | None = None, matches_attrs: Mapping | None = None) -> None:
+    """Write per-image keypoints and per-pair matches in hloc's layout, each file replaced atomically.
+
+    ``result``: anything with ``keypoints`` / ``scores`` (``{name: (N, 2) / (N,)}``, pixel-centre
+    original-image pixels) and ``matches`` / ``match_scores`` (``{(name0, name1): (M, 2) index pairs /
+    (M,)}``): a :class:`MergeResult`, a refinement or a SEM+SIFT union. ``attrs`` go on every group
+    (:func:`sem_sfm.h5io.write_features`); ``features_attrs`` / ``matches_attrs`` on a file's root.
+    """
+    from . import h5io
+
+    tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
+    tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
+    for p in (tmp_f, tmp_m):
+        p.unlink(missing_ok=True)
+    with h5io.open_h5(tmp_f, "a") as f:
+        f.attrs.update(dict(features_attrs or {}))
+        for n in sorted(result.keypoints):
+            h5io.write_features(f, n, result.keypoints[n], result.scores[n], attrs)
+    with h5io.open_h5(tmp_m, "a") as f:
+        f.attrs.update(dict(matches_attrs or {}))
+        for (n0, n1), m in result.matches.items():
+            m0 = np.full(len(result.keypoints[n0]), -1, dtype=np.int32)
+            s0 = np.zeros(len(result.keypoints[n0]), dtype=np.float32)
+            m0[m[:, 0]] = m[:, 1]
+            s0[m[:, 0]] = result.match_scores[(n0, n1)]
+            h5io.write_matches(f, n0, n1, m0, s0, attrs)
+    tmp_f.replace(features_h5)
+    tmp_m.replace(matches_h5)
+
+
 def run_tracks(
     matches_path: str | Path,
     output_path: str | Path,
@@ -735,24 +766,8 @@ def run_tracks(
     result = merge_matches(raw, conf)
     stats = track_statistics({n: len(k) for n, k in result.keypoints.items()}, result.matches)
     attrs = {"config": conf, "tracks_hash": key, "source": str(matches_path)}
-    tmp_f = features_h5.with_name(f".{features_h5.name}.tmp")
-    tmp_m = matches_h5.with_name(f".{matches_h5.name}.tmp")
-    for p in (tmp_f, tmp_m):
-        p.unlink(missing_ok=True)
-    with h5io.open_h5(tmp_f, "a") as f:
-        f.attrs["config"] = json.dumps(to_dict(conf), sort_keys=True)
-        for n in sorted(result.keypoints):
-            h5io.write_features(f, n, result.keypoints[n], result.scores[n], attrs)
-    with h5io.open_h5(tmp_m, "a") as f:
-        f.attrs["config"] = json.dumps(to_dict(conf), sort_keys=True)
-        for (n0, n1), m in result.matches.items():
-            m0 = np.full(len(result.keypoints[n0]), -1, dtype=np.int32)
-            s0 = np.zeros(len(result.keypoints[n0]), dtype=np.float32)
-            m0[m[:, 0]] = m[:, 1]
-            s0[m[:, 0]] = result.match_scores[(n0, n1)]
-            h5io.write_matches(f, n0, n1, m0, s0, attrs)
-    tmp_f.replace(features_h5)
-    tmp_m.replace(matches_h5)
+    file_config = {"config": json.dumps(to_dict(conf), sort_keys=True)}
+    write_track_files(features_h5, matches_h5, result, attrs, features_attrs=file_config, matches_attrs=file_config)
     elapsed = time.time() - t0
     summary = {
         "hash": key,

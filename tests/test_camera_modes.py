@@ -138,7 +138,7 @@ def test_exif_camera_is_read_from_handwritten_app1(tmp_path, big_endian):
     img = _noise(96, 64, 0)
     plain = write_jpeg(tmp_path / "plain.jpg", img)
     tagged = write_jpeg(tmp_path / "tagged.jpg", img, big_endian=big_endian, orientation=6, **CANON)
-    partial = write_jpeg(tmp_path / "partial.jpg", _noise(96, 64, 1), make="Canon", big_endian=big_endian)
+    write_jpeg(tmp_path / "partial.jpg", _noise(96, 64, 1), make="Canon", big_endian=big_endian)
     scan = scan_images(tmp_path)
     assert scan.exif["tagged.jpg"] == ExifCamera("Canon", "EOS 5D", 24.0, 24.0)
     assert scan.exif["tagged.jpg"].key == ("Canon", "EOS 5D", 24.0)

@@ -257,7 +257,6 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     import pycolmap
 
     from sem_sfm.refine import _model_observations, refine_model
-    from sem_sfm.scenes.gt import write_colmap_text
 
     images, gt = scene
     views, truth = _truth(gt, step=20)

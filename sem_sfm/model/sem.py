@@ -509,7 +509,6 @@ class SEM(nn.Module):
                 raise ValueError(f"SEM: {name} must be a (B, 1, H, W) tensor, got {getattr(img, 'shape', type(img))}")
         if img0.shape[0] != img1.shape[0]:
             raise ValueError(f"SEM: image0 and image1 batch sizes differ ({img0.shape[0]} vs {img1.shape[0]})")
-        B = img0.shape[0]
         x0, x1 = self._pad(img0), self._pad(img1)
         # ---- per-image part: backbone + tokens, one image batch at a time (exactly what encode does, so
         # that forward and the cached per-image path of sem_sfm.match give the same bits) ----
