@@ -26,7 +26,7 @@ STAGE_MODULES = [
     "sem_sfm.sift",
     "sem_sfm.evaluate",
     "sem_sfm.report",  # `compare`: SEM vs SIFT, run or reused, report.html
-    "sem_sfm.retrieval",  # registers the "retrieval" pairs mode (no subcommand of its own)
+    "sem_sfm.retrieval",  # registers the "retrieval" pairs mode and its flags of `sem-sfm pairs` (no subcommand)
     "sem_sfm.match",
     "sem_sfm.match_pair",
     "sem_sfm.tracks",
@@ -51,8 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sem-sfm {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in STAGE_MODULES:
-        importlib.import_module(name).add_cli(sub)
+    # Every module first, then the parsers: a module may register a pairs mode (retrieval, covisibility) that
+    # `sem-sfm pairs`, registered by a module below it, must list with its flags.
+    modules = [importlib.import_module(name) for name in STAGE_MODULES]
+    for module in modules:
+        module.add_cli(sub)
     return parser
 
 

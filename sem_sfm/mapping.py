@@ -7,8 +7,11 @@ Two stages, each a function over paths with a thin CLI:
   matches (``two_view_geometries``) into the database. Pairs already verified are kept (so an
   interrupted run resumes); a different configuration than the one recorded re-verifies all.
   The configuration is recorded in ``<database>.verify.json`` beside the database.
-- :func:`run_mapping` reconstructs with pycolmap's incremental mapper (``mapper="incremental"``)
-  or GLOMAP's global mapper (``mapper="global"``). Every model is kept under
+- :func:`run_mapping` reconstructs with pycolmap's incremental mapper (``mapper="incremental"``),
+  GLOMAP's global mapper (``mapper="global"``) or COLMAP's hierarchical mapper (``mapper="hierarchical"``:
+  the scene graph is cut into clusters of at most ``hierarchical_leaf_max_num_images`` images, grown to overlap, the
+  clusters are mapped in parallel by the incremental mapper, then merged where they share images; for large
+  scenes, whose incremental mapping grows faster than linearly in time). Every model is kept under
   ``output_path/models/<i>`` (binary); the largest (most registered images, then most points)
   is copied to ``output_path/sparse/0`` in binary AND text. ``config.json`` (configuration,
   inputs, a summary of the models) and ``timings.json`` (seconds per stage) are written in
@@ -16,7 +19,7 @@ Two stages, each a function over paths with a thin CLI:
   returned as is; any other non-empty output is refused unless ``overwrite``.
 
 CLI: ``sem-sfm verify --database_path DB [--pairs_path P]`` and
-``sem-sfm map --database_path DB --image_path DIR --output_path OUT [--mapper global]``.
+``sem-sfm map --database_path DB --image_path DIR --output_path OUT [--mapper global|hierarchical]``.
 """
 
 from __future__ import annotations
@@ -43,7 +46,9 @@ from .images import ImageScan, scan_for
 
 logger = logging.getLogger(__name__)
 
-MAPPERS = ("incremental", "global")
+MAPPERS = ("incremental", "global", "hierarchical")
+#: MapConfig.mapper values: a mapper, or "auto" (:func:`choose_mapper`: by the number of images)
+MAPPER_CHOICES = (*MAPPERS, "auto")
 
 
 @dataclass(frozen=True)
@@ -76,9 +81,21 @@ class VerifyConfig:
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Sparse mapping with pycolmap: incremental (COLMAP) or global (GLOMAP)."""
+    """Sparse mapping with pycolmap: incremental (COLMAP), global (GLOMAP) or hierarchical (COLMAP's clusters).
 
-    mapper: str = "incremental"  # incremental | global
+    The ``incremental:`` settings also apply to ``hierarchical``, whose clusters are each mapped by the incremental
+    mapper (so are the distortion fallback and the pair re-check, over the merged model: see :func:`_map`).
+    """
+
+    mapper: str = "incremental"  # incremental | global | hierarchical | auto (choose_mapper: by the number of images)
+    # auto: the incremental mapper up to this many images of the database, the hierarchical mapper above.
+    # Incremental mapping's time grows faster than linearly with the images (every registration is followed by
+    # bundle adjustments over a model that keeps growing, and the search for the next image looks at all the
+    # images left), while one model of the whole scene, with no merge, is the most accurate: below ~100 images the
+    # incremental mapper takes a small part of a reconstruction's time (matching, at ~10 pairs per image, takes
+    # most), above it the clusters of the hierarchical mapper keep each incremental run at this size. A judgement
+    # from the scene sizes sem-sfm is used on, not a measured break-even point.
+    auto_incremental_max_images: int = 100
     min_num_matches: int = 15  # pairs with fewer verified inliers are ignored by the mapper
     multiple_models: bool = True  # start a new model when registration stops (keeps them all)
     min_model_size: int = 10  # incremental: once one model exists, smaller further models are dropped
@@ -115,6 +132,19 @@ class MapConfig:
     recheck_max_error: float = 4.0  # pixels, symmetric epipolar distance: COLMAP's verification threshold
     recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
+    # hierarchical (COLMAP's SceneClusteringOptions, with its names): the scene graph (each image's
+    # hierarchical_num_image_matches strongest verified pairs) is cut in two, recursively, until no cluster has more
+    # than hierarchical_leaf_max_num_images images; each cluster is then grown by up to hierarchical_image_overlap
+    # images of its neighbours, on which the merge aligns the clusters' models. COLMAP's defaults are 500 and 50
+    # (for photo collections of thousands); sem-sfm's are auto_incremental_max_images, so that "auto" really
+    # clusters a scene above that size, and a quarter of it, the images two clusters' models are aligned on
+    # (COLMAP's share, 10 %, would leave 10).
+    hierarchical_leaf_max_num_images: int = 100
+    hierarchical_image_overlap: int = 25
+    hierarchical_num_image_matches: int = 20
+    # hierarchical: clusters mapped at the same time (threads split among them); -1 = COLMAP's choice,
+    # min(8, clusters, cores)
+    hierarchical_num_workers: int = -1
 
 
 MAP_PRESETS = Presets(
@@ -122,6 +152,7 @@ MAP_PRESETS = Presets(
     {
         "default": {},  # COLMAP's incremental mapper with its defaults
         "global": {"mapper": "global"},  # GLOMAP global SfM
+        "hierarchical": {"mapper": "hierarchical"},  # COLMAP's hierarchical mapper: clusters mapped, then merged
         "small": {"min_model_size": 3, "init_min_num_inliers": 50},  # scenes of a few images
         # COLMAP's incremental mapper as it is: without the distortion fallback and the pair re-check
         "colmap": {"distortion_fallback": False, "recheck_rounds": 0},
@@ -444,15 +475,50 @@ def _global_options(conf: MapConfig, image_path: Path):
     return o
 
 
+def choose_mapper(conf: MapConfig, num_images: int) -> str:
+    """The mapper of a scene of ``num_images`` images: ``conf.mapper``, or for ``"auto"`` the incremental mapper up
+    to ``conf.auto_incremental_max_images`` images and the hierarchical mapper above (see :class:`MapConfig`)."""
+    if conf.mapper != "auto":
+        return conf.mapper
+    return "incremental" if num_images <= conf.auto_incremental_max_images else "hierarchical"
+
+
+def _hierarchical_options(conf: MapConfig, image_path: Path):
+    """``pycolmap.HierarchicalPipelineOptions``: the clustering of :class:`MapConfig` and, in every cluster, the
+    incremental mapper of :func:`_incremental_options`."""
+    import pycolmap
+
+    o = pycolmap.HierarchicalPipelineOptions()
+    o.image_path = str(image_path)
+    o.num_threads = conf.num_threads
+    o.num_workers = conf.hierarchical_num_workers
+    c = o.clustering_options
+    c.leaf_max_num_images = conf.hierarchical_leaf_max_num_images
+    c.image_overlap = conf.hierarchical_image_overlap
+    c.num_image_matches = conf.hierarchical_num_image_matches
+    inc = _incremental_options(conf, image_path)
+    # COLMAP warns that clusters refining rig extrinsics independently do not merge robustly; sem-sfm's
+    # databases have one camera per rig, whose sensor_from_rig is the identity and is not refined anyway
+    inc.ba_refine_sensor_from_rig = False
+    o.incremental_options = inc
+    return o
+
+
 def _check_map_config(conf: MapConfig) -> None:
-    if conf.mapper not in MAPPERS:
-        raise SemSfmError(f"unknown mapper {conf.mapper!r} (known: {', '.join(MAPPERS)})")
+    if conf.mapper not in MAPPER_CHOICES:
+        raise SemSfmError(f"unknown mapper {conf.mapper!r} (known: {', '.join(MAPPER_CHOICES)})")
     if conf.recheck_rounds < 0 or not 0 < conf.recheck_min_ratio <= 1 or conf.recheck_max_error <= 0:
         raise SemSfmError(f"recheck_rounds must be >= 0, recheck_min_ratio in (0, 1] and recheck_max_error > 0, "
                           f"got {conf.recheck_rounds}, {conf.recheck_min_ratio}, {conf.recheck_max_error}")
     if conf.min_model_size < 1 or conf.global_min_model_size < 1:
         raise SemSfmError(f"min_model_size must be at least 1, got {conf.min_model_size}, "
                           f"{conf.global_min_model_size}")
+    if conf.hierarchical_leaf_max_num_images < 2 or conf.hierarchical_image_overlap < 0 \
+            or conf.hierarchical_num_image_matches < 1 or conf.hierarchical_num_workers < -1:
+        raise SemSfmError(
+            f"hierarchical: leaf_max_num_images must be at least 2, image_overlap >= 0, num_image_matches >= 1 and "
+            f"num_workers >= -1, got {conf.hierarchical_leaf_max_num_images}, {conf.hierarchical_image_overlap}, "
+            f"{conf.hierarchical_num_image_matches}, {conf.hierarchical_num_workers}")
 
 
 def _map(database_path: Path, image_path: Path, output_path: Path,
@@ -482,6 +548,11 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
             f"geometric verification has "
             f"{conf.min_num_matches} or more inlier matches (the images do not overlap, or no match "
             f"survived geometric verification)")
+    mapper = choose_mapper(conf, num_images)
+    if mapper != conf.mapper:
+        logger.info("mapper auto: %s for %d images (incremental up to %d)", mapper, num_images,
+                    conf.auto_incremental_max_images)
+        conf = dataclasses.replace(conf, mapper=mapper)
     models_dir = output_path / "models"
     sparse_dir = output_path / "sparse"
     for d in (models_dir, sparse_dir):
@@ -493,7 +564,10 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     logger.info("%s mapping of %d images from %s", conf.mapper, num_images, database_path)
     fallback: dict[str, Any] | None = None
     recheck: dict[str, Any] | None = None
-    if conf.mapper == "incremental":
+    # incremental and hierarchical (COLMAP's incremental mapper in every cluster) share the distortion fallback
+    # (a cluster's camera can diverge past COLMAP's bogus limit as a whole scene's can) and the pair re-check
+    # (against the merged model; each round maps the whole scene again, clusters and merge)
+    if conf.mapper in ("incremental", "hierarchical"):
         recs, fallback = _incremental_with_fallback(database_path, image_path, models_dir, conf, num_images)
         if conf.recheck_rounds > 0:
             recs, fallback, recheck = _recheck_pairs(database_path, image_path, output_path, conf, num_images,
@@ -517,7 +591,7 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
             f"{num_verified} verified pairs): no image pair could start a model"
             + (f" (it needs {conf.init_min_num_inliers} inliers and a {conf.init_min_tri_angle:g} deg "
                f"triangulation angle: too few views, too little baseline, or a pure rotation)"
-               if conf.mapper == "incremental" else ""))
+               if conf.mapper != "global" else ""))
     best = max(models, key=lambda m: (m["num_reg_images"], m["num_points3D"]))
     rec = recs[best["index"]]
     out = sparse_dir / "0"
@@ -527,7 +601,7 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     timings["export"] = time.perf_counter() - t1
     logger.info("%d model(s); largest: %d/%d images, %d points -> %s", len(models),
                 best["num_reg_images"], num_images, best["num_points3D"], out)
-    summary = {"num_images": int(num_images), "models": models, "largest": best["index"]}
+    summary = {"num_images": int(num_images), "mapper": mapper, "models": models, "largest": best["index"]}
     if fallback is not None:
         summary["distortion_fallback"] = fallback
     if recheck is not None:
@@ -537,7 +611,7 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
 
 def _incremental_with_fallback(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
                                num_images: int) -> tuple[dict, dict[str, Any] | None]:
-    """Incremental mapping into ``models_dir`` with the distortion fallback of :class:`MapConfig`.
+    """Incremental (or hierarchical) mapping into ``models_dir`` with the distortion fallback of :class:`MapConfig`.
 
     Returns ``(models, fallback record or None)``.
     """
@@ -718,15 +792,36 @@ def _recheck_pairs(database_path: Path, image_path: Path, output_path: Path, con
 
 def _incremental(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
                  num_images: int) -> dict:
+    """One run of the incremental mapper, or of the hierarchical one (``conf.mapper``), into ``models_dir``."""
     import pycolmap
     from tqdm import tqdm
 
+    if conf.mapper == "hierarchical":
+        return _hierarchical(database_path, image_path, models_dir, conf, num_images)
     with tqdm(total=num_images, desc="mapping (registration steps)", unit="img") as bar:
         return pycolmap.incremental_mapping(
             str(database_path), str(image_path), str(models_dir),
             _incremental_options(conf, image_path),
             next_image_callback=lambda: bar.update(1),
         )
+
+
+def _hierarchical(database_path: Path, image_path: Path, models_dir: Path, conf: MapConfig,
+                  num_images: int) -> dict:
+    import pycolmap
+
+    logger.info("hierarchical mapping of %d images: clusters of at most %d images (+ up to %d shared), mapped "
+                "%s at a time, then merged", num_images, conf.hierarchical_leaf_max_num_images,
+                conf.hierarchical_image_overlap,
+                conf.hierarchical_num_workers if conf.hierarchical_num_workers > 0 else "up to 8")
+    try:
+        return pycolmap.hierarchical_mapping(str(database_path), str(image_path), str(models_dir),
+                                             _hierarchical_options(conf, image_path))
+    except (RuntimeError, ValueError, IndexError) as e:
+        # COLMAP checks that the merge left a model with registered images; none: nothing to reconstruct
+        logger.warning("hierarchical mapping of %s built no model: %s", database_path,
+                       str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__)
+        return {}
 
 
 def _largest_size(recs: dict) -> int:
@@ -901,19 +996,31 @@ def add_cli(subparsers) -> None:
     m.add_argument("--database_path", required=True, help="COLMAP database with verified pairs")
     m.add_argument("--image_path", required=True, help="the image folder")
     m.add_argument("--output_path", required=True, help="output folder")
-    m.add_argument("--mapper", choices=MAPPERS, default=None,
-                   help="incremental (COLMAP, default) or global (GLOMAP)")
+    m.add_argument("--mapper", choices=MAPPER_CHOICES, default=None,
+                   help="incremental (COLMAP, default), global (GLOMAP), hierarchical (COLMAP's hierarchical "
+                   "mapper for large scenes: overlapping clusters of the scene graph mapped in parallel by the "
+                   "incremental mapper, then merged) or auto (incremental up to %d images, hierarchical above)"
+                   % MapConfig.auto_incremental_max_images)
     m.add_argument("--preset", default="default", choices=sorted(MAP_PRESETS),
                    help="named MapConfig (default %(default)s)")
     m.add_argument("--min_model_size", type=int, default=None, help="smallest model kept (MapConfig.min_model_size, or "
                    "global_min_model_size with --mapper global)")
     m.add_argument("--num_threads", type=int, default=None, help="override MapConfig.num_threads")
+    m.add_argument("--leaf_max_num_images", dest="hierarchical_leaf_max_num_images", type=int, default=None,
+                   metavar="N",
+                   help="hierarchical: most images per cluster (default %d)"
+                   % MapConfig.hierarchical_leaf_max_num_images)
+    m.add_argument("--image_overlap", dest="hierarchical_image_overlap", type=int, default=None, metavar="N",
+                   help="hierarchical: images a cluster shares with its neighbours, to merge them on (default %d)"
+                   % MapConfig.hierarchical_image_overlap)
+    m.add_argument("--hierarchical_num_workers", type=int, default=None,
+                   help="hierarchical: clusters mapped at once (default -1: up to 8, as COLMAP)")
     m.add_argument("--no_distortion_fallback", dest="distortion_fallback", action="store_false", default=None,
-                   help="incremental: keep the run even when its distortion diverges past COLMAP's bogus "
-                   "limit (default: map again with the distortion fixed, MapConfig.distortion_fallback)")
+                   help="incremental, hierarchical: keep the run even when its distortion diverges past COLMAP's "
+                   "bogus limit (default: map again with the distortion fixed, MapConfig.distortion_fallback)")
     m.add_argument("--recheck_rounds", type=int, default=None,
-                   help="incremental: times to re-check every verified pair against the model and map again "
-                   "without the contradicting ones (MapConfig.recheck_rounds, default 3; 0 = off)")
+                   help="incremental, hierarchical: times to re-check every verified pair against the model and map "
+                   "again without the contradicting ones (MapConfig.recheck_rounds, default 3; 0 = off)")
     m.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
     m.set_defaults(func=_cli_map)
 
@@ -926,8 +1033,9 @@ def _cli_verify(args) -> int:
 
 
 def _cli_map(args) -> int:
-    overrides = {k: getattr(args, k) for k in ("mapper", "num_threads", "distortion_fallback", "recheck_rounds")
-                 if getattr(args, k) is not None}
+    keys = ("mapper", "num_threads", "distortion_fallback", "recheck_rounds", "hierarchical_leaf_max_num_images",
+            "hierarchical_image_overlap", "hierarchical_num_workers")
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     mapper = args.mapper or MAP_PRESETS[args.preset].get("mapper", "incremental")
     if args.min_model_size is not None:
         key = "global_min_model_size" if mapper == "global" else "min_model_size"

@@ -1,4 +1,4 @@
-"""Image pairs to match: exhaustive, sequential (with optional loop closure), or from a file.
+"""Image pairs to match: exhaustive, sequential (with optional loop closure), from a file, or a registered mode.
 
 A pairs file (``pairs.txt``) holds one pair per line, ``name0 name1``, where the names are
 the relative POSIX image names of :func:`sem_sfm.images.list_images`. Pairs are unordered and
@@ -6,11 +6,18 @@ unique: ``a b`` and ``b a`` are the same pair and only the first occurrence is k
 lines and lines starting with ``#`` are ignored. The stage :func:`main` writes the pairs file
 and records its configuration beside it (``<output>.config.json``).
 
-More pairing modes (e.g. retrieval) plug in with :func:`register_pairs_mode`::
+More pairing modes plug in with :func:`register_pairs_mode`::
 
     def pairs_retrieval(image_names, conf, image_path, pairs_path):
         ...  # -> list[tuple[str, str]]
     register_pairs_mode("retrieval", pairs_retrieval)
+
+Modes registered by modules above this one: ``retrieval`` (:mod:`sem_sfm.retrieval`, the ``num_neighbours`` most
+similar images by a global descriptor) and ``covisibility`` (:mod:`sem_sfm.workflow`, the ``num_covisible`` images
+of a COLMAP model sharing the most 3D points; the model is the mode's input, ``pairs_path``). A mode may bring
+flags of its own to ``sem-sfm pairs`` (:class:`PairsModeCli`: retrieval's device, weights and ``--executor``);
+``sem-sfm`` imports every stage module before it builds its parsers, so ``sem-sfm pairs`` offers every mode
+without this module importing those above it.
 
 Names containing spaces are supported when reading with ``image_names`` given: a line
 with more than two whitespace-separated tokens is split where both halves are known names.
@@ -24,7 +31,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from .config import Presets, atomic_write_text, from_dict, to_dict, write_config_json
 from .errors import SemSfmError
@@ -40,6 +47,8 @@ class PairsConfig:
     mode: str = "exhaustive"  # exhaustive | sequential | file | any mode added by register_pairs_mode
     overlap: int = 10  # sequential: each image is paired with the next `overlap` images in name order
     loop_closure_every: int = 0  # sequential: every N-th image is a keyframe, all keyframes are paired (0 = off)
+    num_neighbours: int = 10  # retrieval: each image is paired with its k most similar images (global descriptor)
+    num_covisible: int = 20  # covisibility: each image with the N images sharing the most 3D points of the model
 
 
 PRESETS = Presets(
@@ -49,6 +58,8 @@ PRESETS = Presets(
         "sequential": {"mode": "sequential", "overlap": 10},
         "sequential-loop": {"mode": "sequential", "overlap": 10, "loop_closure_every": 10},
         "file": {"mode": "file"},
+        "retrieval": {"mode": "retrieval", "num_neighbours": 10},
+        "covisibility": {"mode": "covisibility", "num_covisible": 20},
     },
 )
 
@@ -57,15 +68,40 @@ PairsModeFn = Callable[[list[str], PairsConfig, Path, "Path | None"], list[Pair]
 _MODES: dict[str, PairsModeFn] = {}
 
 
-def register_pairs_mode(name: str, fn: PairsModeFn, replace: bool = False) -> None:
+@dataclass(frozen=True)
+class PairsModeCli:
+    """The command-line flags a pairs mode adds to ``sem-sfm pairs`` (e.g. retrieval's weights and executor).
+
+    ``add_arguments(group)`` adds them to an argument group of the mode's name; ``options(args)`` builds the
+    mode's settings from the parsed flags (a frozen dataclass, given to the mode function as ``options=``);
+    ``record(options)`` is what of them decides the pairs (recorded beside the pairs file and compared on a
+    re-run; default: all of them).
+    """
+
+    add_arguments: Callable[[Any], None]
+    options: Callable[[argparse.Namespace], Any]
+    record: Callable[[Any], dict] | None = None
+
+
+_CLIS: dict[str, PairsModeCli] = {}
+
+
+def register_pairs_mode(name: str, fn: PairsModeFn, replace: bool = False, cli: PairsModeCli | None = None) -> None:
     """Make ``fn`` available as ``PairsConfig(mode=name)`` and ``sem-sfm pairs --mode name``.
 
     ``fn(image_names, conf, image_path, pairs_path)`` gets the sorted image names, the config,
-    the image folder and the optional input pairs file, and returns a list of pairs.
+    the image folder and the optional input pairs file, and returns a list of pairs. Keyword arguments it
+    may also take (given only when it names them): ``mask_path`` (masks), ``options`` (the mode's own settings,
+    ``cli.options(args)`` or :func:`main`'s ``mode_options``), ``output_path`` (the pairs file to be written,
+    e.g. to keep a cache beside it). ``cli``: the mode's own flags of ``sem-sfm pairs`` (:class:`PairsModeCli`).
     """
     if name in _MODES and not replace:
         raise ValueError(f"pairs mode {name!r} is already registered")
     _MODES[name] = fn
+    if cli is not None:
+        _CLIS[name] = cli
+    else:
+        _CLIS.pop(name, None)
 
 
 def pairs_modes() -> list[str]:
@@ -221,6 +257,18 @@ def _names_digest(names: Sequence[str]) -> str:
     return hashlib.sha1("\n".join(names).encode()).hexdigest()[:16]
 
 
+def _input_digest(path: Path) -> str | None:
+    """Hash of a mode's input: a pairs file's bytes, or the files of a folder (a COLMAP model), by name."""
+    if path.is_file():
+        return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+    if path.is_dir():
+        h = hashlib.sha1()
+        for f in sorted(q for q in path.iterdir() if q.is_file()):
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+        return h.hexdigest()[:16]
+    return None
+
+
 def main(
     conf: PairsConfig | None,
     image_path: str | Path,
@@ -229,14 +277,18 @@ def main(
     overwrite: bool = False,
     image_list: Sequence[str] | None = None,
     mask_path: str | Path | None = None,
+    mode_options: Any = None,
 ) -> Path:
     """Write the pairs of the images in ``image_path`` to ``output_path``; returns the path.
 
+    ``pairs_path``: the mode's input (``file``: a pairs file; ``covisibility``: a COLMAP model folder).
     ``mask_path``: COLMAP-style masks (``MASK_PATH/<image name>.png``, zero = ignore), given to a
     mode that takes them (``retrieval``: masked pixels are not pooled); other modes ignore them.
+    ``mode_options``: the mode's own settings (a frozen dataclass, e.g. :class:`sem_sfm.retrieval.RetrievalConfig`),
+    given to a mode function that takes ``options``; recorded (:attr:`PairsModeCli.record` of them).
 
     ``image_list`` restricts the images (default: all of :func:`list_images`). If the output
-    exists and was made by the same config from the same images and input pairs file, it is
+    exists and was made by the same config from the same images and input (file or model), it is
     reused; if it differs it is replaced only with ``overwrite=True``, else :class:`SemSfmError`.
     """
     conf = conf or PairsConfig()
@@ -246,6 +298,9 @@ def main(
         raise SemSfmError(f"pairs: overlap must be at least 1, got {conf.overlap}")
     if conf.loop_closure_every < 0:
         raise SemSfmError(f"pairs: loop_closure_every must be >= 0, got {conf.loop_closure_every}")
+    if conf.num_neighbours < 1 or conf.num_covisible < 1:
+        raise SemSfmError(f"pairs: num_neighbours and num_covisible must be at least 1, got {conf.num_neighbours}, "
+                          f"{conf.num_covisible}")
     image_path, output_path = Path(image_path), Path(output_path)
     names = list_images(image_path)
     if image_list is not None:
@@ -254,35 +309,41 @@ def main(
             raise SemSfmError(f"image(s) not found in {image_path}: {', '.join(missing[:5])}")
         names = sorted(set(image_list))
     pairs_path = Path(pairs_path) if pairs_path is not None else None
-    source = None
-    if pairs_path is not None and pairs_path.is_file():
-        source = hashlib.sha1(pairs_path.read_bytes()).hexdigest()[:16]
     record = {
         "image_path": str(image_path),
         "num_images": len(names),
         "images_sha1": _names_digest(names),
         "pairs_path": str(pairs_path) if pairs_path else None,
-        "pairs_sha1": source,
+        "pairs_sha1": _input_digest(pairs_path) if pairs_path is not None else None,
     }
     fn = _MODES[conf.mode]
-    extra = {}
-    if mask_path is not None:
-        import inspect
+    import inspect
 
-        if "mask_path" in inspect.signature(fn).parameters:
+    takes = inspect.signature(fn).parameters
+    extra: dict[str, Any] = {}
+    if mask_path is not None:
+        if "mask_path" in takes:
             from .images import mask_identity
 
-            extra = {"mask_path": mask_path}
+            extra["mask_path"] = mask_path
             record["masks"] = mask_identity(mask_path, names)
         else:
             logger.info("pairs: masks do not change %s pairs (--mask_path ignored)", conf.mode)
+    if mode_options is not None:
+        if "options" not in takes:
+            raise SemSfmError(f"pairs mode {conf.mode!r} takes no options of its own")
+        extra["options"] = mode_options
+        cli = _CLIS.get(conf.mode)
+        record["mode_options"] = (cli.record if cli is not None and cli.record else to_dict)(mode_options)
+    if "output_path" in takes:
+        extra["output_path"] = output_path
     cpath = config_path_for(output_path)
     if output_path.exists():
         if not overwrite:
             try:
                 old = json.loads(cpath.read_text())
                 same = old.get("config") == to_dict(conf) and all(
-                    old.get(k) == record.get(k) for k in ("images_sha1", "pairs_sha1", "masks")
+                    old.get(k) == record.get(k) for k in ("images_sha1", "pairs_sha1", "masks", "mode_options")
                 )
             except (OSError, ValueError):
                 same = False
@@ -300,37 +361,80 @@ def main(
     return output_path
 
 
+#: flags of `sem-sfm pairs` that only one mode reads (a warning when given with another)
+_MODE_FLAGS = {"overlap": "sequential", "loop_closure_every": "sequential", "num_neighbours": "retrieval",
+               "num_covisible": "covisibility", "reference_model": "covisibility"}
+
+
 def _cli(args: argparse.Namespace) -> int:
     output_path = Path(args.output_path)
     if output_path.exists() and not args.overwrite:
         raise SemSfmError(f"output {output_path} exists; pass --overwrite to replace it")
     base = PRESETS.get_conf(args.preset)
-    overrides = {k: getattr(args, k) for k in ("mode", "overlap", "loop_closure_every") if getattr(args, k) is not None}
-    if args.pairs_path is not None and "mode" not in overrides:
+    keys = ("mode", "overlap", "loop_closure_every", "num_neighbours", "num_covisible")
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+    source = args.pairs_path
+    if args.reference_model is not None:
+        if args.pairs_path is not None:
+            raise SemSfmError("pairs: give the mode's input once: --reference_model MODEL (covisibility) or "
+                              "--pairs_path")
+        source = args.reference_model
+        overrides.setdefault("mode", "covisibility")
+    elif args.pairs_path is not None and "mode" not in overrides and base.mode in ("exhaustive", "sequential"):
         overrides["mode"] = "file"
     conf = from_dict(PairsConfig, {**to_dict(base), **overrides})
-    main(conf, args.image_path, output_path, pairs_path=args.pairs_path, overwrite=args.overwrite,
-         mask_path=getattr(args, "mask_path", None))
+    legacy = {"retrieval": "num_neighbours", "covisibility": "num_covisible"}.get(conf.mode)
+    if legacy and args.overlap is not None and getattr(args, legacy) is None:
+        # the form before these modes had fields of their own: --overlap N as their count
+        logger.warning("pairs: --overlap as the count of mode %s is deprecated; use --%s", conf.mode, legacy)
+        conf = from_dict(PairsConfig, {**to_dict(conf), legacy: args.overlap, "overlap": base.overlap})
+    for flag, mode in _MODE_FLAGS.items():
+        if flag == "overlap" and legacy and getattr(args, legacy) is None:
+            continue
+        if getattr(args, flag, None) is not None and conf.mode != mode:
+            logger.warning("pairs: --%s is for mode %s; mode %s ignores it", flag, mode, conf.mode)
+    cli = _CLIS.get(conf.mode)
+    mode_options = cli.options(args) if cli is not None else None
+    main(conf, args.image_path, output_path, pairs_path=source, overwrite=args.overwrite,
+         mask_path=getattr(args, "mask_path", None), mode_options=mode_options)
     return 0
 
 
 def add_cli(subparsers) -> None:
+    """``sem-sfm pairs``: every mode registered so far (``sem_sfm.cli`` imports all stage modules first), each with
+    the flags of its :class:`PairsModeCli`."""
+    modes = pairs_modes()
     p = subparsers.add_parser(
         "pairs",
-        help="list the image pairs to match (exhaustive, sequential, from a file)",
+        help=f"list the image pairs to match ({', '.join(modes)})",
         description="Write a pairs file 'name0 name1' per line for the images of a folder.",
     )
     p.add_argument("--image_path", required=True, help="image folder")
     p.add_argument("--output_path", required=True, help="pairs file to write, e.g. pairs.txt")
     p.add_argument("--preset", default="exhaustive", choices=sorted(PRESETS), help="base configuration")
-    p.add_argument("--mode", default=None, help=f"pairing mode ({' | '.join(pairs_modes())}); default: the preset's")
+    p.add_argument("--mode", default=None, choices=modes,
+                   help=f"pairing mode ({' | '.join(modes)}); default: the preset's (file with --pairs_path, "
+                   "covisibility with --reference_model)")
     p.add_argument("--overlap", type=int, default=None, help="sequential: neighbours after each image (default 10)")
     p.add_argument(
         "--loop_closure_every", type=int, default=None, help="sequential: pair every N-th image with each other (0 = off)"
     )
-    p.add_argument("--pairs_path", default=None, help="input pairs file (mode 'file')")
+    p.add_argument("--num_neighbours", type=int, default=None,
+                   help="retrieval: pairs per image, its K most similar images by SEM-backbone global descriptor "
+                   f"(default {PairsConfig.num_neighbours})")
+    p.add_argument("--reference_model", default=None,
+                   help="covisibility: the COLMAP model (folder of cameras/images/points3D) whose shared 3D points "
+                   "pair the images (implies --mode covisibility)")
+    p.add_argument("--num_covisible", type=int, default=None,
+                   help="covisibility: pairs per image, its N most co-visible images "
+                   f"(default {PairsConfig.num_covisible})")
+    p.add_argument("--pairs_path", default=None, help="the mode's input: a pairs file (mode 'file'), or the model "
+                   "folder (mode 'covisibility', as --reference_model)")
     p.add_argument("--mask_path", default=None,
                    help="mode retrieval: masks as COLMAP (MASK_PATH/<image name>.png, zero = ignore); masked "
                    "pixels are left out of the global descriptors")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    for name in modes:
+        if name in _CLIS:
+            _CLIS[name].add_arguments(p.add_argument_group(f"mode {name}"))
     p.set_defaults(func=_cli)

@@ -16,9 +16,13 @@ not contribute (a fully masked image falls back to the unmasked pooling, with a 
 Descriptors are cached in ``global_descriptors.h5`` (one dataset per image, the configuration and
 the weights' identity in ``attrs["config"]``; a different configuration starts a fresh file).
 
-As a pairs mode: importing this module registers ``retrieval`` with :mod:`sem_sfm.pairs`, so
-``sem-sfm pairs --mode retrieval --overlap K`` works; there ``overlap`` is the number of
-neighbours per image (PairsConfig has no separate field for it).
+As a pairs mode: importing this module registers ``retrieval`` with :mod:`sem_sfm.pairs`, with flags of its own, so
+``sem-sfm pairs --mode retrieval --num_neighbours K [--device D] [--checkpoint C] [--executor ray]`` works (K is
+``PairsConfig.num_neighbours``); the descriptors are cached in ``global_descriptors.h5`` beside the pairs file.
+
+On Ray (``executor="ray"``): :class:`Describer` (one backbone) runs in each actor of
+:func:`sem_sfm.distributed.run_on_ray` on chunks of images; the driver writes their descriptors to the cache as
+chunks arrive, so resume and the cache are those of the in-process run, and a chunk of a dead worker is redone.
 """
 
 from __future__ import annotations
@@ -49,6 +53,11 @@ class RetrievalConfig:
     checkpoint: str = ""  # SEM checkpoint; "" = the shipped weights (else random, with a warning)
     preset: str = "cpu"  # SEM preset used when no checkpoint exists
     num_threads: int = 0  # CPU threads for torch (0 = torch's default)
+    # where the descriptors are computed: local (this process) | ray (Ray actors, one backbone each; the driver
+    # alone writes the cache). Like device and num_threads, not part of the cache's record: the same descriptors.
+    executor: str = "local"
+    num_workers: int = 0  # ray: actors (0 = one per CPU of the cluster; with a GPU, one per GPU)
+    ray_address: str = ""  # ray: "HOST:PORT" of a running cluster (ray start --head); "" = start a local one
 
 
 PRESETS = Presets(RetrievalConfig, {"default": {}, "wide": {"num_neighbours": 20}})
@@ -82,10 +91,77 @@ def _record(conf: RetrievalConfig) -> dict:
     from .match import MatchConfig, model_identity
 
     d = to_dict(conf)
-    d.pop("device")
-    d.pop("num_threads")
+    for k in ("device", "num_threads", "executor", "num_workers", "ray_address"):
+        d.pop(k)
     ident = model_identity(MatchConfig(checkpoint=conf.checkpoint, preset=conf.preset))
     return {"format": "sem_sfm.retrieval/1", "retrieval": d, "model": ident}
+
+
+class Describer:
+    """SEM's backbone, loaded once, and the GeM descriptors of images: the body of the in-process loop of
+    :func:`compute_descriptors` and of each Ray actor (``executor="ray"``)."""
+
+    def __init__(self, conf: RetrievalConfig, image_path: str | Path, mask_path: str | Path | None = None):
+        import torch
+
+        from .images import MaskSet
+        from .match import MatchConfig, load_model, resolve_device
+
+        self.conf, self.image_path = conf, Path(image_path)
+        self.masks = MaskSet(mask_path, image_path)
+        self.device = resolve_device(conf.device)
+        if conf.num_threads > 0:
+            torch.set_num_threads(conf.num_threads)
+        self.backbone = load_model(MatchConfig(checkpoint=conf.checkpoint, preset=conf.preset), self.device).backbone
+        self._deep: dict = {}
+        self._hook = None
+        if hasattr(self.backbone, "layer5"):  # the 1/32 ResNet stage (non-negative after its ReLU)
+            self._hook = self.backbone.layer5.register_forward_hook(lambda m, i, o: self._deep.__setitem__("x", o))
+
+    def close(self) -> None:
+        if self._hook is not None:
+            self._hook.remove()
+            self._hook = None
+
+    def describe(self, name: str) -> np.ndarray:
+        """The L2-normalised descriptor ``(D,) float32`` of image ``name`` (``D`` = C of the 1/32 stage, plus C of
+        the 1/8 map with ``levels="32+8"``)."""
+        import cv2
+        import torch
+
+        from .images import decode_gray, mask_to_upright
+
+        conf = self.conf
+        img = decode_gray(self.image_path / name, apply_orientation=True)  # upright, as SEM matches it
+        w, h = _size32(img.shape[1], img.shape[0], conf.resize_max)
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None].to(self.device)
+        mask = self.masks.get(name)
+        if mask is not None:
+            mask = mask_to_upright(mask, self.image_path / name)
+            if not mask.any():
+                logger.warning("retrieval: the mask of %s hides every pixel; pooling the whole image", name)
+                mask = None
+        with torch.inference_mode():
+            f32, f8, _ = self.backbone(x)
+            base = self._deep.get("x", f32)
+
+            def weight(fmap):
+                if mask is None:
+                    return None
+                wgt = cell_weights(mask, (w, h), tuple(fmap.shape[-2:]))
+                return torch.from_numpy(wgt) if wgt.sum() > 0 else None
+
+            parts = [torch.nn.functional.normalize(gem(base, conf.gem_p, weight=weight(base)), dim=-1)]
+            if conf.levels == "32+8":
+                parts.append(torch.nn.functional.normalize(gem(f8, conf.gem_p, weight=weight(f8)), dim=-1))
+            d = torch.nn.functional.normalize(torch.cat(parts, -1), dim=-1)[0]
+        return d.float().cpu().numpy()
+
+    def match_chunk(self, names: Sequence[str]) -> tuple[list[tuple[str, np.ndarray]], dict]:
+        """``[(name, descriptor (D,))]`` of a chunk of images, and no statistics: the interface
+        :func:`sem_sfm.distributed.run_on_ray` asks of a worker (named for matching, its first use)."""
+        return [(n, self.describe(n)) for n in names], {}
 
 
 def compute_descriptors(
@@ -98,20 +174,22 @@ def compute_descriptors(
 ) -> np.ndarray:
     """L2-normalised global descriptors ``(N, D) float32`` of ``names`` (rows in that order).
 
-    With ``cache_path`` descriptors are read from / added to that h5 file. ``mask_path``: masks
-    (module doc); their identity (names, content hashes) is part of the cache's record.
+    With ``cache_path`` descriptors are read from / added to that h5 file (written by this process only, as each
+    image, or each Ray chunk, is done: an interrupted run resumes). ``mask_path``: masks (module doc); their
+    identity (names, content hashes) is part of the cache's record. ``conf.executor == "ray"``: the images left to
+    describe are cut into chunks for Ray actors, one backbone each (:mod:`sem_sfm.distributed`); the workers read
+    the images (and masks) from the same path, which every node must see.
     """
-    import cv2
     import h5py
-    import torch
     from tqdm import tqdm
 
-    from .images import MaskSet, decode_gray, mask_identity, mask_to_upright
-    from .match import MatchConfig, load_model, resolve_device
+    from .images import MaskSet, mask_identity
 
     conf = conf or RetrievalConfig()
     if conf.levels not in ("32", "32+8"):
         raise SemSfmError(f"retrieval: unknown levels {conf.levels!r} (32 | 32+8)")
+    if conf.executor not in ("local", "ray"):
+        raise SemSfmError(f"retrieval: unknown executor {conf.executor!r} (local | ray)")
     image_path = Path(image_path)
     masks_ident = mask_identity(mask_path, names)
     rec = _record(conf)
@@ -139,53 +217,39 @@ def compute_descriptors(
     todo = [n for n in names if n not in cached]
     if todo and masks.path is not None:
         masks.check(todo)  # a bad mask stops before any work
-    if todo:
-        device = resolve_device(conf.device)
-        if conf.num_threads > 0:
-            torch.set_num_threads(conf.num_threads)
-        model = load_model(MatchConfig(checkpoint=conf.checkpoint, preset=conf.preset), device)
-        backbone = model.backbone
-        deep = {}
-        hook = None
-        if hasattr(backbone, "layer5"):  # the 1/32 ResNet stage (non-negative after its ReLU)
-            hook = backbone.layer5.register_forward_hook(lambda m, i, o: deep.__setitem__("x", o))
+
+    def store(results) -> None:
+        for n, d in results:
+            cached[n] = d
+        if cache_path is not None:
+            with h5py.File(cache_path, "a") as f:
+                f.attrs["config"] = record
+                for n, d in results:
+                    key = n.replace("/", "|")
+                    if key in f:
+                        del f[key]
+                    f[key] = d
+
+    if todo and conf.executor == "ray":
+        from .distributed import run_on_ray
+
+        with tqdm(total=len(todo), desc="retrieval (ray)", unit="img", disable=not progress) as bar:
+
+            def write(results):
+                store(results)
+                bar.update(len(results))
+
+            device, _ = run_on_ray(Describer, (conf, image_path, masks.path), todo, write,
+                                   num_workers=conf.num_workers, address=conf.ray_address,
+                                   want_gpu=conf.device != "cpu", threads=conf.num_threads)
+        logger.info("retrieval: %d descriptors on Ray workers (%s)", len(todo), device)
+    elif todo:
+        worker = Describer(conf, image_path, masks.path)
         try:
             for n in tqdm(todo, desc="retrieval", unit="img", disable=not progress):
-                img = decode_gray(image_path / n, apply_orientation=True)  # upright, as SEM matches it
-                w, h = _size32(img.shape[1], img.shape[0], conf.resize_max)
-                img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-                x = torch.from_numpy(img.astype(np.float32) / 255.0)[None, None].to(device)
-                mask = masks.get(n)
-                if mask is not None:
-                    mask = mask_to_upright(mask, image_path / n)
-                    if not mask.any():
-                        logger.warning("retrieval: the mask of %s hides every pixel; pooling the whole image", n)
-                        mask = None
-                with torch.inference_mode():
-                    f32, f8, _ = backbone(x)
-                    base = deep.get("x", f32)
-
-                    def weight(fmap):
-                        if mask is None:
-                            return None
-                        wgt = cell_weights(mask, (w, h), tuple(fmap.shape[-2:]))
-                        return torch.from_numpy(wgt) if wgt.sum() > 0 else None
-
-                    parts = [torch.nn.functional.normalize(gem(base, conf.gem_p, weight=weight(base)), dim=-1)]
-                    if conf.levels == "32+8":
-                        parts.append(torch.nn.functional.normalize(gem(f8, conf.gem_p, weight=weight(f8)), dim=-1))
-                    d = torch.nn.functional.normalize(torch.cat(parts, -1), dim=-1)[0]
-                cached[n] = d.float().cpu().numpy()
-                if cache_path is not None:
-                    with h5py.File(cache_path, "a") as f:
-                        f.attrs["config"] = record
-                        key = n.replace("/", "|")
-                        if key in f:
-                            del f[key]
-                        f[key] = cached[n]
+                store([(n, worker.describe(n))])
         finally:
-            if hook is not None:
-                hook.remove()
+            worker.close()
     return np.stack([cached[n] for n in names]).astype(np.float32) if names else np.zeros((0, 0), np.float32)
 
 
@@ -217,18 +281,64 @@ def pairs_retrieval(
     return pairs
 
 
-def _pairs_mode(names, pconf, image_path, pairs_path, mask_path=None):
-    return pairs_retrieval(image_path, names, RetrievalConfig(num_neighbours=pconf.overlap), mask_path=mask_path)
+#: the cache of ``sem-sfm pairs --mode retrieval``, beside the pairs file (the name ``sem-sfm reconstruct`` uses in its
+#: output folder)
+CACHE_NAME = "global_descriptors.h5"
+
+
+def _pairs_mode(names, pconf, image_path, pairs_path, mask_path=None, options=None, output_path=None):
+    from dataclasses import replace
+
+    conf = replace(options or RetrievalConfig(), num_neighbours=pconf.num_neighbours)
+    cache = Path(output_path).with_name(CACHE_NAME) if output_path is not None else None
+    return pairs_retrieval(image_path, names, conf, cache_path=cache, mask_path=mask_path)
+
+
+def _add_pairs_arguments(g) -> None:
+    """The flags of ``sem-sfm pairs --mode retrieval`` (K is ``--num_neighbours``, a field of PairsConfig)."""
+    d = RetrievalConfig()
+    g.add_argument("--device", default=None, help=f"retrieval: auto | cpu | cuda | cuda:N (default {d.device})")
+    g.add_argument("--checkpoint", default=None, help="retrieval: SEM checkpoint whose backbone describes the images "
+                   "(default: the shipped weights; give the one `sem-sfm match` uses)")
+    g.add_argument("--resize_max", type=int, default=None,
+                   help=f"retrieval: longest image side fed to the backbone (default {d.resize_max})")
+    g.add_argument("--num_threads", type=int, default=None, help="retrieval: CPU threads for torch (0 = its default)")
+    g.add_argument("--executor", choices=["local", "ray"], default=None,
+                   help="retrieval: where the descriptors are computed: local (this process, the default) or ray "
+                   "(Ray actors, one SEM backbone each, one GPU each when the cluster has GPUs; needs "
+                   "pip install -e '.[ray]'). The workers read the images (and masks) from --image_path, which must "
+                   "be visible at that path on every node; this process alone writes the descriptors' cache, "
+                   f"{CACHE_NAME} beside --output_path (a re-run reuses it)")
+    g.add_argument("--num_workers", type=int, default=None, help="--executor ray: Ray workers (default 0 = one per "
+                   "CPU of the cluster, or per GPU); without --ray_address a local cluster of this many CPUs is "
+                   "started and shut down at the end")
+    g.add_argument("--ray_address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster to join "
+                   "(`ray start --head --port PORT` on one machine, `ray start --address HOST:PORT` on the others)")
+
+
+def _options_from_args(args) -> RetrievalConfig:
+    from .config import from_dict
+
+    keys = ("device", "checkpoint", "resize_max", "num_threads", "executor", "num_workers", "ray_address")
+    return from_dict(RetrievalConfig, {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None})
+
+
+def _options_record(conf: RetrievalConfig) -> dict:
+    """What decides the pairs: the descriptors' settings and the weights' identity, not where they ran."""
+    rec = _record(conf)
+    rec["retrieval"].pop("num_neighbours")  # PairsConfig.num_neighbours, recorded as the pairs' config
+    return rec
 
 
 try:  # register as a pairs mode of sem_sfm.pairs
-    from .pairs import register_pairs_mode
+    from .pairs import PairsModeCli, register_pairs_mode
 
-    register_pairs_mode("retrieval", _pairs_mode, replace=True)
+    register_pairs_mode("retrieval", _pairs_mode, replace=True,
+                        cli=PairsModeCli(_add_pairs_arguments, _options_from_args, _options_record))
 except ImportError:  # pragma: no cover - pairs module absent
     pass
 
 
 def add_cli(subparsers) -> None:
-    """Retrieval is a pairs mode (``sem-sfm pairs --mode retrieval``); importing registers it."""
+    """Retrieval is a pairs mode (``sem-sfm pairs --mode retrieval``); importing registers it and its flags."""
     return None

@@ -29,8 +29,8 @@ Without ``--output_path`` SEM's cache is kept beside the database, in ``EXISTING
 
 Covisibility pairs: :func:`pairs_from_covisibility` pairs every image of a COLMAP model with the
 ``num_covisible`` images that observe the most 3D points in common with it (hloc's recipe); the
-pairs mode ``covisibility`` (``sem-sfm pairs --mode covisibility --pairs_path MODEL_DIR
---overlap N``) exposes it, with the model folder given as the mode's input and ``overlap`` as N.
+pairs mode ``covisibility`` (``sem-sfm pairs --reference_model MODEL_DIR --num_covisible N``)
+exposes it, with the model folder given as the mode's input and ``PairsConfig.num_covisible`` as N.
 """
 
 from __future__ import annotations
@@ -159,7 +159,7 @@ def pairs_from_covisibility(
 def _mode_covisibility(names, conf, image_path, pairs_path):
     if pairs_path is None:
         raise SemSfmError("pairs mode 'covisibility' needs the reference model folder as its input (--pairs_path MODEL)")
-    return pairs_from_covisibility(pairs_path, conf.overlap, names)
+    return pairs_from_covisibility(pairs_path, conf.num_covisible, names)
 
 
 register_pairs_mode("covisibility", _mode_covisibility)

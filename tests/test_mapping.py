@@ -207,7 +207,7 @@ def test_bad_inputs_one_line_errors(synth, tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "mine" and (out / "sparse" / "0").is_dir()
 
     with pytest.raises(SemSfmError, match="unknown mapper"):
-        run_mapping(db, synth["images"], tmp_path / "o3", MapConfig(mapper="hierarchical"))
+        run_mapping(db, synth["images"], tmp_path / "o3", MapConfig(mapper="spectral"))
 
 
 def test_map_into_the_folder_of_the_database(synth, tmp_path):

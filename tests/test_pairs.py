@@ -116,7 +116,8 @@ def test_stage_writes_pairs_and_config_and_caches(tmp_path):
     ns = [f"seq/{i:02d}.png" for i in range(12)]
     assert got == P.pairs_sequential(ns, 2, 5)
     rec = json.loads(P.config_path_for(out).read_text())
-    assert rec["config"] == {"mode": "sequential", "overlap": 2, "loop_closure_every": 5}
+    assert rec["config"] == {"mode": "sequential", "overlap": 2, "loop_closure_every": 5, "num_neighbours": 10,
+                             "num_covisible": 20}
     assert rec["num_pairs"] == len(got) and rec["num_images"] == 12
     # same config: reused; different config: refused without overwrite, replaced with it
     mtime = out.stat().st_mtime_ns
