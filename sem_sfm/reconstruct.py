@@ -42,7 +42,7 @@ from .database import DatabaseConfig
 from .errors import NothingReconstructed, SemSfmError
 from .hybrid import FEATURE_MODES, HybridConfig
 from .images import ImageScan
-from .mapping import MapConfig, VerifyConfig
+from .mapping import MAPPER_CHOICES, MapConfig, VerifyConfig
 from .match import MatchConfig
 from .sift import SiftConfig
 from .refine import RefineConfig
@@ -93,7 +93,11 @@ class ReconstructConfig:
     database: DatabaseConfig = field(default_factory=DatabaseConfig)  # cameras of the database
     # geometric verification of SEM's matches: COLMAP's options, but a pair needs SEM_MIN_NUM_INLIERS inliers
     verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0, min_num_inliers=SEM_MIN_NUM_INLIERS))
-    map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0))  # COLMAP mapping
+    # COLMAP mapping. mapper "auto" (sem_sfm.mapping.choose_mapper): the incremental mapper up to
+    # MapConfig.auto_incremental_max_images (100) images, the hierarchical mapper above (clusters of at most 100
+    # images mapped in parallel, then merged), which keeps each incremental run at that size (the threshold's
+    # reasons: MapConfig). --mapper chooses one for any size. The SIFT baseline keeps COLMAP's incremental default.
+    map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0, mapper="auto"))
     # the SIFT baseline (--with-sift): COLMAP's defaults, seeded like SEM's stages
     sift: SiftConfig = field(default_factory=lambda: SiftConfig(verify=VerifyConfig(random_seed=0, size_trials_per_pair=False),
                                                                 map=MapConfig(random_seed=0)))
@@ -192,7 +196,8 @@ def _compute_pairs(image_path: Path, output_path: Path, names: list[str], conf: 
 
         rconf = RetrievalConfig(num_neighbours=pc.num_neighbours, device=conf.match.device,
                                 checkpoint=conf.match.checkpoint, preset=conf.match.preset,
-                                num_threads=conf.match.num_threads)
+                                num_threads=conf.match.num_threads, executor=conf.match.executor,
+                                num_workers=conf.match.num_workers, ray_address=conf.match.ray_address)
         pairs = pairs_retrieval(image_path, names, rconf, cache_path=output_path / "global_descriptors.h5",
                                 mask_path=mask_path)
     else:
@@ -629,7 +634,7 @@ def _refine_model_stage(st: "_Stages", stage: str, image_path: Path, conf: Recon
     (``--features sem+sift``) only this round runs: its keypoints and matches (``features.h5``, the
     database) are left as they are, since a refinement before the database would move SIFT's keypoints.
     Returns ``(result_dir, the key of what is evaluated)``."""
-    from .refine import algorithm_dict as refine_dict, refine_model
+    from .refine import algorithm_dict as refine_dict, describe_rounds, refine_model
 
     model_refine = _refine_conf_for_model(conf.refine, conf.map, model_dir)
     key = config_hash({"map": map_key, "refine_model": refine_dict(model_refine)})
@@ -639,7 +644,8 @@ def _refine_model_stage(st: "_Stages", stage: str, image_path: Path, conf: Recon
         return (f"{rs['moved']} of {rs['searches']} observations moved (median {rs['median_move']:.2f} px), "
                 f"reprojection error {rs['before']['mean_reprojection_error']:.3f} -> "
                 f"{rs['after']['mean_reprojection_error']:.3f} px after bundle adjustment, "
-                f"{rs['observations_filtered']} observations filtered, {rs['observations_added']} added")
+                f"{rs['observations_filtered']} observations filtered, {rs['observations_added']} added, "
+                f"{describe_rounds(rs)}")
 
     st.run(stage, key,
            lambda reuse: refine_model(model_dir / "sparse" / "0", image_path, result_dir, model_refine),
@@ -771,8 +777,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--fuse_radius", type=float, help="tracks: fuse keypoints the track graph links within this "
                    "many pixels (0 = drop such matches)")
     p.add_argument("--refine", choices=REFINE_MODES, help="multi-view refinement of SEM's tracks (sem_sfm.refine): "
-                   "off (default), tracks (between tracks and database), all (also a second round after mapping, "
-                   "with the model's geometry, then bundle adjustment)")
+                   "off, tracks (between tracks and database), all (default: also rounds after mapping, "
+                   "with the model's geometry, and bundle adjustment)")
     p.add_argument("--min_num_inliers", type=int, help="verification: inliers a pair needs (default "
                    f"{SEM_MIN_NUM_INLIERS} for SEM's dense matches; the SIFT baseline keeps COLMAP's 15)")
     p.add_argument("--camera_mode", choices=["AUTO", "SINGLE", "PER_FOLDER", "PER_IMAGE"],
@@ -781,7 +787,10 @@ def add_cli(subparsers) -> None:
                    "all have one size); SINGLE; PER_FOLDER; PER_IMAGE")
     p.add_argument("--camera_model", help="COLMAP camera model (default SIMPLE_RADIAL)")
     p.add_argument("--camera_params", help="known intrinsics 'f,cx,cy[,k]' in the camera model's order")
-    p.add_argument("--mapper", choices=["incremental", "global"], help="COLMAP mapper, for SEM and the SIFT baseline")
+    p.add_argument("--mapper", choices=MAPPER_CHOICES, help="COLMAP mapper, for SEM and the SIFT baseline: "
+                   "incremental, global (GLOMAP), hierarchical (clusters mapped in parallel, then merged) or auto. "
+                   f"Default: auto for SEM, the incremental mapper up to {MapConfig.auto_incremental_max_images} images and the "
+                   "hierarchical one above (large scenes); the SIFT baseline keeps COLMAP's incremental mapper")
     p.add_argument("--recheck_rounds", type=int, help="mapping: re-check rounds of the verified pairs against the "
                    "model, for SEM and the SIFT baseline (MapConfig.recheck_rounds; 0 = off)")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")

@@ -78,11 +78,11 @@ FEATURES = ("image", "backbone")
 class RefineConfig:
     """Multi-view refinement of track observations against a reference view (see the module doc)."""
 
-    # reconstruct: run the refinement between tracks and database (off by default: see bench_refine.py);
-    # `sem-sfm refine` always runs. Not part of the cache key of the refinement itself.
-    enabled: bool = False
-    # reconstruct: a second round after mapping with the model's geometry (refine_model); needs `enabled`
-    after_mapping: bool = False
+    # reconstruct: run the refinement between tracks and database (on by default since it pays off on every scene
+    # measured: README, pipelines/bench_refine.py); `sem-sfm refine` always runs. Not part of its cache key.
+    enabled: bool = True
+    # reconstruct: the rounds after mapping with the model's geometry (refine_model); needs `enabled`
+    after_mapping: bool = True
     # dense features: image (gray, blurred, NCC) | backbone (SEM's 1/2 fine map, read-only). Warped patches on demo
     # views 1-2 apart, start 1 px off: median error 0.20-0.22 px with the image, 0.60-0.67 px with the backbone
     # (radius 3 at 2 px) and 0.67-0.76 (radius 4 at 1 px); its 1/2-resolution map is too coarse, and slower
@@ -122,6 +122,10 @@ class RefineConfig:
     model_max_error: float = 0.5
     model_error_factor: float = 4.0
     model_filter_rounds: int = 2
+    # after mapping: rounds of refinement + adjustment + filter + completion, each on the previous round's model
+    # (the dense features are computed once). AUC@1 after 1/2/3 rounds: demo 96.9/97.3/97.8, temple
+    # 10.9/12.9/14.0 (pipelines/bench_refine.py models, `sem-sfm refine` on the model again)
+    model_rounds: int = 3
     # after mapping: track completion (_complete_tracks): a point is added to an image it projects into when its
     # reference patch is found within complete_max_distance px of the projection at this correlation
     complete: bool = True
@@ -132,10 +136,10 @@ class RefineConfig:
 PRESETS = Presets(
     RefineConfig,
     {
-        "default": {},
-        # on: the refinement as the reconstruct stage, before and after mapping
+        "default": {},  # reconstruct: before the database and after mapping (--refine all)
         "on": {"enabled": True, "after_mapping": True},
-        "before": {"enabled": True},
+        "before": {"enabled": True, "after_mapping": False},  # --refine tracks
+        "off": {"enabled": False, "after_mapping": False},  # --refine off
         # SEM's backbone features instead of the gray image
         "backbone": {"enabled": True, "features": "backbone", "patch_radius": 3, "patch_step": 2.0},
         # refine only: no track joins
@@ -157,6 +161,8 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: moves are bounded: max_move and search_radius must be at most 16 pixels")
     if conf.chunk < 1 or conf.max_group_tracks < 1:
         raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
+    if conf.model_rounds < 1:
+        raise ConfigError(f"refine: model_rounds must be >= 1 (got {conf.model_rounds})")
 
 
 def algorithm_dict(conf: RefineConfig) -> dict:
@@ -996,22 +1002,10 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     rec.update_point_3d_errors()  # (a model written without them reads as error 0)
     before = {"points": int(rec.num_points3D()), "observations": int(rec.compute_num_observations()),
               "mean_reprojection_error": float(rec.compute_mean_reprojection_error())}
-    img_ids, p2d, p3d, xy, err = _model_observations(rec)
     uimg = np.array(sorted(rec.reg_image_ids()), np.int64)  # every registered image (track completion too)
     dense_index = {int(i): k for k, i in enumerate(uimg.tolist())}
-    obs_img = np.searchsorted(uimg, img_ids).astype(np.int64)
     extract = feature_extractor(conf)
     fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
-    _, track = np.unique(p3d, return_inverse=True)
-    ref = _first_per(track, -err)  # the best-fitting observation of each point
-    ref_obs = ref[track]
-    jobs = np.flatnonzero(ref_obs != np.arange(len(obs_img)))
-    affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs) if conf.warp else None
-    new_xy, ok, ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs], conf, affine)
-    moved = np.linalg.norm(new_xy - xy[jobs], axis=1)
-    for j in np.flatnonzero(ok).tolist():  # write the moves back into the model
-        o = jobs[j]
-        rec.image(int(img_ids[o])).points2D[int(p2d[o])].xy = new_xy[j] + 0.5
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
@@ -1032,12 +1026,47 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
             pycolmap.bundle_adjustment(rec, opts)
         return n_filtered
 
-    filtered = adjust()
-    added = 0
-    if conf.complete:
-        added = _complete_tracks(rec, fmaps, dense_index, conf)
-        if added:
-            filtered += adjust()
+    def one_round() -> dict:
+        """Refine every observation against its point's best-fitting one, adjust, filter, complete."""
+        img_ids, p2d, p3d, xy, err = _model_observations(rec)
+        obs_img = np.searchsorted(uimg, img_ids).astype(np.int64)
+        _, track = np.unique(p3d, return_inverse=True)
+        ref = _first_per(track, -err)  # the best-fitting observation of each point
+        ref_obs = ref[track]
+        jobs = np.flatnonzero(ref_obs != np.arange(len(obs_img)))
+        affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs) if conf.warp else None
+        new_xy, ok, _ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs], conf,
+                                  affine)
+        moved = np.linalg.norm(new_xy - xy[jobs], axis=1)
+        for j in np.flatnonzero(ok).tolist():  # write the moves back into the model
+            o = jobs[j]
+            rec.image(int(img_ids[o])).points2D[int(p2d[o])].xy = new_xy[j] + 0.5
+        filtered = adjust()
+        added = 0
+        if conf.complete:
+            added = _complete_tracks(rec, fmaps, dense_index, conf)
+            if added:
+                filtered += adjust()
+        return {"searches": int(len(jobs)), "moved": int(ok.sum()),
+                "median_move": round(float(np.median(moved[ok])), 4) if ok.any() else 0.0,
+                "observations_added": int(added), "observations_filtered": int(filtered),
+                "mean_reprojection_error": float(rec.compute_mean_reprojection_error())}
+
+    # up to conf.model_rounds rounds on the same dense features: each starts from the previous round's adjusted
+    # model, whose better poses and points choose better reference observations and completions. A later round is
+    # kept only when it lowers the model's mean reprojection error (what bundle adjustment minimises); otherwise
+    # the previous round's model stays and the rounds end
+    import copy
+
+    rounds = [one_round()]
+    while len(rounds) < conf.model_rounds:
+        previous = copy.deepcopy(rec)
+        r = one_round()
+        r["kept"] = r["mean_reprojection_error"] < rounds[-1]["mean_reprojection_error"]
+        rounds.append(r)
+        if not r["kept"]:
+            rec = previous
+            break
     tmp = output_path / ".sparse.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -1052,9 +1081,11 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         "before": before,
         "after": {"points": int(rec.num_points3D()), "observations": int(rec.compute_num_observations()),
                   "mean_reprojection_error": float(rec.compute_mean_reprojection_error())},
-        "searches": int(len(jobs)), "moved": int(ok.sum()),
-        "median_move": round(float(np.median(moved[ok])), 4) if ok.any() else 0.0,
-        "observations_added": int(added), "observations_filtered": int(filtered), "seconds": round(elapsed, 3),
+        # the first round's searches and moves (later rounds move the same observations by less: see "rounds")
+        "searches": rounds[0]["searches"], "moved": rounds[0]["moved"], "median_move": rounds[0]["median_move"],
+        "observations_added": sum(r["observations_added"] for r in rounds),
+        "observations_filtered": sum(r["observations_filtered"] for r in rounds), "seconds": round(elapsed, 3),
+        "rounds": rounds,
     }
     num_images = None
     for cand in (model_dir.parent.parent / "config.json",):
@@ -1066,9 +1097,17 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
                **({"num_images": num_images} if isinstance(num_images, int) else {})}
     atomic_write_text(record, json.dumps(payload, indent=2, sort_keys=True) + "\n")
     logger.info("refine (model): %d of %d observations moved (median %.2f px), reprojection error %.3f -> %.3f px, "
-                "%d observations filtered, in %.1fs", stats["moved"], stats["searches"], stats["median_move"],
-                before["mean_reprojection_error"], stats["after"]["mean_reprojection_error"], filtered, elapsed)
+                "%d observations filtered, %s, in %.1fs", stats["moved"], stats["searches"], stats["median_move"],
+                before["mean_reprojection_error"], stats["after"]["mean_reprojection_error"],
+                stats["observations_filtered"], describe_rounds(stats), elapsed)
     return output_path
+
+
+def describe_rounds(stats: dict) -> str:
+    """'2 of 3 rounds kept' for the statistics of :func:`refine_model` (older records: '1 round')."""
+    rounds = stats.get("rounds") or [{}]
+    kept = sum(1 for r in rounds if r.get("kept", True))
+    return f"{kept} round{'s' if kept != 1 else ''} kept" + (f" of {len(rounds)}" if len(rounds) != kept else "")
 
 
 # ----------------------------------------------------------------------------- command line
@@ -1114,7 +1153,8 @@ def _cli(args) -> int:
         st = json.loads((out / "config.json").read_text())["stats"]
         print(f"{st['moved']} of {st['searches']} observations moved (median {st['median_move']:.2f} px); "
               f"reprojection error {st['before']['mean_reprojection_error']:.3f} -> "
-              f"{st['after']['mean_reprojection_error']:.3f} px; {st['observations_filtered']} observations filtered")
+              f"{st['after']['mean_reprojection_error']:.3f} px; {st['observations_filtered']} observations filtered; "
+              f"{describe_rounds(st)}")
         print(f"wrote {out / 'sparse' / '0'}")
         return 0
     out = run_refine(args.image_path, inp, args.output_path, conf, overwrite=args.overwrite)

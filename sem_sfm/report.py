@@ -125,7 +125,7 @@ def _sem_stage_times(output_path: Path) -> dict[str, float]:
     that computed each stage (``compute_seconds``, as ``reconstruct``'s own table), else that of the last run."""
     data = _read_json(output_path / "reconstruct.json") or {}
     out = {}
-    for name in ("pairs", "match", "tracks", "database", "verify", "map"):
+    for name in ("pairs", "match", "tracks", "refine", "database", "verify", "map", "refine_model"):
         st = (data.get("stages") or {}).get(name) or {}
         sec = st.get("compute_seconds", st.get("seconds"))
         if isinstance(sec, (int, float)):
@@ -156,6 +156,17 @@ def side_from_path(label: str, path: str | Path) -> Side:
     return Side(label, model_dir, _find_database(given, model_dir), times)
 
 
+def _result_model(output_path: Path, label: str, fallback: Path) -> Path:
+    """The model ``reconstruct`` made its result for ``label`` ("SEM" | "SEM+SIFT"): the refined one of
+    ``--refine all`` (``sem_refined/``, ``hybrid/model_refined/``) as recorded in ``reconstruct.json``, else
+    ``fallback`` (the mapped model)."""
+    m = ((_read_json(output_path / "reconstruct.json") or {}).get("metrics") or {}).get(label) or {}
+    rec = m.get("model") if isinstance(m, dict) else None
+    if rec and (Path(rec) / "images.bin").is_file() and Path(rec).resolve().is_relative_to(output_path.resolve()):
+        return Path(rec)
+    return fallback
+
+
 def _error_line(e: BaseException) -> str:
     msg = str(e).strip().splitlines()
     return f"{type(e).__name__}: {msg[-1] if msg else ''}".strip(": ")
@@ -181,7 +192,7 @@ def _run_sem_and_sift(image_path: Path, output_path: Path, conf, reference_path,
         sem.error = _error_line(e)
     sem.stage_times = _sem_stage_times(output_path)
     if sem.error is None:
-        sem.model_path = sem_dir / "sparse" / "0"
+        sem.model_path = _result_model(output_path, "SEM", sem_dir / "sparse" / "0")
     if (output_path / "database.db").is_file():
         sem.database_path = output_path / "database.db"
     if not with_sift:
@@ -208,7 +219,7 @@ def _hybrid_side(output_path: Path) -> Side:
     side = Side("SEM+SIFT")
     data = _read_json(output_path / "reconstruct.json") or {}
     m = (data.get("metrics") or {}).get("SEM+SIFT") or {}
-    model = output_path / "hybrid" / "model" / "sparse" / "0"
+    model = _result_model(output_path, "SEM+SIFT", output_path / "hybrid" / "model" / "sparse" / "0")
     if (model / "images.bin").is_file() and not m.get("failed"):
         side.model_path = model
     else:

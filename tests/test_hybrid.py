@@ -18,6 +18,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# the hybrid's own stages without the refinement (--refine off; its rounds are tested on their own)
+NO_REFINE = {"enabled": False, "after_mapping": False}
+
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
@@ -185,7 +188,7 @@ def test_reconstruct_sem_plus_sift_maps_and_shows_three_columns(scene, tmp_path)
         if len(p0) >= 30:
             h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.3}})
     seeded = {"random_seed": 0, "num_threads": 1}
-    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded,
+    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
                                          "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}})
     out = tmp_path / "out"
     info = reconstruct(images, out, conf, reference_path=ref, raw_matches_path=raw, with_sift=True)
@@ -307,7 +310,7 @@ def test_sem_failing_alone_does_not_stop_sem_plus_sift(scene, tmp_path):
         if len(p0) >= 8:
             h5io.write_raw_matches(raw, a, b, p0[:40], p1[:40], s[:40], {"config": {"oracle": 0.3}})
     seeded = {"random_seed": 0, "num_threads": 1}
-    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded,
+    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
                                          "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}})
     info = reconstruct(images, tmp_path / "out", conf, reference_path=ref, raw_matches_path=raw)
     assert list(info["metrics"]) == ["SEM", "SEM+SIFT"]
@@ -335,7 +338,7 @@ def test_reconstruct_sem_plus_sift_refine_all_refines_the_hybrids_model(scene, t
         if len(p0) >= 30:
             h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.5}})
     seeded = {"random_seed": 0, "num_threads": 1}
-    base = {"features": "sem+sift", "verify": seeded, "map": seeded,
+    base = {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
             "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}}
     conf = from_dict(ReconstructConfig, {**base, "refine": {"enabled": True, "after_mapping": True}})
     out = tmp_path / "out"

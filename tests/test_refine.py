@@ -204,7 +204,7 @@ def test_stage_files_cache_and_command_line(scene, tmp_path, capsys):
 
 def test_bad_configuration_is_refused(tmp_path):
     from sem_sfm.config import ConfigError, from_dict
-    from sem_sfm.refine import PRESETS, RefineConfig, run_refine
+    from sem_sfm.refine import PRESETS, RefineConfig, refine_model, run_refine
 
     with pytest.raises(ConfigError, match="unknown key"):
         from_dict(RefineConfig, {"max_mvoe": 2.0})
@@ -214,7 +214,10 @@ def test_bad_configuration_is_refused(tmp_path):
         with pytest.raises(ConfigError):
             run_refine(tmp_path, tmp_path / "in", tmp_path / "out", from_dict(RefineConfig, bad))
     assert PRESETS.get_conf("on").enabled and PRESETS.get_conf("on").after_mapping
-    assert not RefineConfig().enabled  # off by default in reconstruct
+    assert RefineConfig().enabled and RefineConfig().after_mapping  # --refine all by default in reconstruct
+    assert not PRESETS.get_conf("off").enabled and not PRESETS.get_conf("before").after_mapping
+    with pytest.raises(ConfigError, match="model_rounds"):
+        refine_model(tmp_path, tmp_path, tmp_path / "out", from_dict(RefineConfig, {"model_rounds": 0}))
 
 
 def _gt_model(tmp_path, gt, views, truth, noisy, observed):
@@ -279,6 +282,14 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     assert np.percentile(np.concatenate(err_after), 90) < 1.0
     # the filter drops what refinement could not fix (1.5 px noise left where a move was refused), not more
     assert stats["after"]["observations"] >= 0.6 * 4 * len(truth[views[0]])
+    # rounds after the first are kept only while they lower the reprojection error, and the result is the last
+    # kept round's model
+    rounds = stats["rounds"]
+    assert 1 <= len(rounds) <= 3 and all("kept" not in r for r in rounds[:1])
+    kept = [rounds[0]] + [r for r in rounds[1:] if r["kept"]]
+    assert all(b["mean_reprojection_error"] < a["mean_reprojection_error"] for a, b in zip(kept, kept[1:]))
+    assert stats["after"]["mean_reprojection_error"] == pytest.approx(kept[-1]["mean_reprojection_error"])
+    assert all(not r["kept"] for r in rounds[len(kept):])
     # cached
     stamp = (out / "config.json").stat().st_mtime_ns
     refine_model(model, images, tmp_path / "refined")
@@ -333,7 +344,8 @@ def test_reconstruct_refine_stages_run_and_cache(scene, tmp_path):
     for stage in ("tracks", "refine", "database", "verify", "map", "refine_model"):
         assert again["stages"][stage]["cached"], stage
     # off again: the database is rebuilt from the unrefined tracks; no refine stage in this run
-    off = reconstruct(img, out, from_dict(ReconstructConfig, {"verify": {"random_seed": 0, "num_threads": 1},
+    off = reconstruct(img, out, from_dict(ReconstructConfig, {"refine": {"enabled": False, "after_mapping": False},
+                                                               "verify": {"random_seed": 0, "num_threads": 1},
                                                                "map": {"random_seed": 0, "num_threads": 1}}),
                       raw_matches_path=raw)
     assert "refine" not in {r[0] for r in off["stage_table"]}
@@ -347,6 +359,8 @@ def test_reconstruct_command_line_refine_flag():
     from sem_sfm.reconstruct import conf_from_args
 
     conf = conf_from_args(parse_args(["reconstruct", "imgs", "out"]))
+    assert conf.refine.enabled and conf.refine.after_mapping  # --refine all by default
+    conf = conf_from_args(parse_args(["reconstruct", "imgs", "out", "--refine", "off"]))
     assert not conf.refine.enabled and not conf.refine.after_mapping
     conf = conf_from_args(parse_args(["reconstruct", "imgs", "out", "--refine", "tracks"]))
     assert conf.refine.enabled and not conf.refine.after_mapping
