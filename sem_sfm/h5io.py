@@ -548,6 +548,18 @@ def read_raw_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarr
 
 
 @_reader
+def count_raw_matches(path, name0: str, name1: str) -> int:
+    """``K``, the number of dense matches of the pair (either order) in ``matches_raw.h5``, without reading them."""
+    with _use(path, "r") as f:
+        g, _ = _read_pair_group(f, name0, name1)
+        d = g.get("scores")
+        if not isinstance(d, h5py.Dataset):
+            raise SemSfmError(f"h5 file {_fname(f)}: pair {name0!r} {name1!r} has no dataset 'scores' "
+                              "(corrupt or foreign layout)")
+        return int(np.prod(d.shape))
+
+
+@_reader
 def list_raw_pairs(path, image_names=None) -> list[tuple[str, str]]:
     """Pairs ``(name0, name1)`` in ``matches_raw.h5`` in stored orientation, sorted by key."""
     return _list_pairs(path, image_names, "keypoints0")

@@ -46,6 +46,14 @@ Tracks are then the connected components of the match graph over all (image, key
 (union-find); :func:`track_statistics` reports the track-length histogram and how many tracks
 hold two keypoints of the same image ("conflicting" tracks, which COLMAP splits).
 
+Memory: the merge streams over images (:func:`_merge`). :func:`run_tracks` reads a pair from
+``matches_raw.h5`` only when one of its two images is clustered, so coordinates are held for one
+image's neighbourhood at a time; the whole scene's state is compact: keypoint positions
+(16 bytes a keypoint), every pair's matches as ``int32`` indices and float32 scores
+(:class:`_PairMatches`, 12 bytes a raw match) and the union-find's ``int32`` arrays. On
+``pipelines/bench_tracks_memory.py`` (400 images, 3.9 M raw matches) the peak above the process's
+baseline went from 2836 MB to 269 MB with outputs identical bit for bit (tests/test_tracks_streaming.py).
+
 Coordinates everywhere are original-image pixels with the pixel-CENTRE origin (pixel (0,0)'s
 centre is (0,0)), as in ``matches_raw.h5``, ``features.h5`` and ``matches.h5``; the +0.5 shift to
 COLMAP's corner origin happens when importing into a database (:mod:`sem_sfm.database`).
@@ -315,70 +323,148 @@ def merge_matches(
     Returns:
         :class:`MergeResult` with per-image keypoints and one-to-one per-pair matches.
     """
-    conf = conf or TracksConfig()
+    pairs = list(raw.keys())
+    counts = [len(np.asarray(raw[p][2]).reshape(-1)) for p in pairs]
+    exact32 = all(np.asarray(raw[p][2]).dtype == np.float32 for p in pairs)
+    return _merge(pairs, lambda pi: raw[pairs[pi]], counts, conf or TracksConfig(),
+                  np.float32 if exact32 else np.float64, np.int64)
+
+
+class _PairMatches:
+    """Every pair's current matches in three whole-scene arrays, ``i0 (C,) int32``, ``i1 (C,) int32``
+    (keypoint indices in the pair's two images) and ``s (C,)`` (scores, float32 when exact), ``C``
+    = the raw matches of the scene: pair ``pi`` owns ``[start[pi], start[pi] + count[pi])`` and
+    its current matches are the first ``length[pi]`` of them (each step keeps a subset, written
+    back in place; :func:`_consistent_tracks` packs them, and ``count`` becomes ``length``). One
+    allocation each instead of small arrays per pair."""
+
+    def __init__(self, counts: Sequence[int], score_dtype):
+        self.count = np.asarray(counts, dtype=np.int64).reshape(-1)
+        self.start = np.r_[0, np.cumsum(self.count)[:-1]].astype(np.int64) if len(self.count) else self.count
+        cap = int(self.count.sum())
+        self.i0 = np.empty(cap, np.int32)
+        self.i1 = np.empty(cap, np.int32)
+        self.s = np.empty(cap, score_dtype)
+        self.length = np.zeros(len(self.count), dtype=np.int64)
+
+    def get(self, pi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a, k = int(self.start[pi]), int(self.length[pi])
+        return self.i0[a : a + k], self.i1[a : a + k], self.s[a : a + k]
+
+    def set(self, pi: int, i0: np.ndarray, i1: np.ndarray, s: np.ndarray) -> None:
+        a, k = int(self.start[pi]), len(s)
+        if k > self.count[pi]:
+            raise SemSfmError(f"tracks: pair {pi} has more matches ({k}) than room for them ({self.count[pi]})")
+        self.i0[a : a + k], self.i1[a : a + k], self.s[a : a + k] = i0, i1, s
+        self.length[pi] = k
+
+    def __iter__(self):
+        return (self.get(pi) for pi in range(len(self.count)))
+
+    def total(self) -> int:
+        return int(self.length.sum())
+
+
+def _load_pair(load, pi: int, pair: tuple[str, str], conf: TracksConfig):
+    """Pair ``pi``'s raw matches as float64, those below ``min_score`` or not finite removed:
+    ``(kp0 (K,2), kp1 (K,2), s (K,), K before filtering)``."""
+    n0, n1 = pair
+    kp0, kp1, s = load(pi)
+    kp0 = np.asarray(kp0, dtype=np.float64).reshape(-1, 2)
+    kp1 = np.asarray(kp1, dtype=np.float64).reshape(-1, 2)
+    s = np.asarray(s, dtype=np.float64).reshape(-1)
+    if not (len(kp0) == len(kp1) == len(s)):
+        raise SemSfmError(f"tracks: pair {n0} {n1} has {len(kp0)} / {len(kp1)} keypoints and {len(s)} scores")
+    ok = np.isfinite(kp0).all(1) & np.isfinite(kp1).all(1) & np.isfinite(s) & (s >= conf.min_score)
+    return kp0[ok], kp1[ok], s[ok], len(ok)
+
+
+def _merge(pairs: Sequence[tuple[str, str]], load, counts: Sequence[int], conf: TracksConfig,
+           score_dtype=np.float64, index_dtype=np.int64) -> MergeResult:
+    """The merge, streamed over images.
+
+    ``load(pi)`` gives pair ``pi``'s raw matches ``(keypoints0 (K,2), keypoints1 (K,2), scores (K,))``
+    and is called twice per pair, once for each of its images, when that image is clustered
+    (:func:`run_tracks` reads the pair from ``matches_raw.h5`` then); ``counts[pi]`` = its ``K``.
+    Only one image's pairs are held as coordinates at a time. Kept for the whole scene, compactly:
+    the keypoint positions ``(T,2) float64`` of all images in one array, and every pair's matches
+    as ``int32`` keypoint indices and scores in the three arrays of :class:`_PairMatches` (a pair
+    waiting for its second image holds there the keypoint of each endpoint on its first). The
+    result equals the all-in-memory merge bit for bit. ``score_dtype``: float32 when every raw
+    score is float32, else float64; ``index_dtype``: dtype of :attr:`MergeResult.matches`.
+    """
+    from tqdm import tqdm
+
     if conf.method not in ("cells", "cluster"):
         raise SemSfmError(f"tracks: unknown merge method {conf.method!r} (cells | cluster)")
     if conf.cell_size <= 0:
         raise SemSfmError(f"tracks: cell_size must be positive, got {conf.cell_size}")
-    pairs = list(raw.keys())
+    pairs = [tuple(p) for p in pairs]
     names = sorted({n for p in pairs for n in p})
-    # --- gather the endpoints of every image -------------------------------------------------
-    parts: dict[str, list[tuple[int, int, np.ndarray, np.ndarray]]] = {n: [] for n in names}
-    filtered: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    n_raw = 0
-    for pi, (n0, n1) in enumerate(pairs):
-        kp0, kp1, s = raw[(n0, n1)]
-        kp0 = np.asarray(kp0, dtype=np.float64).reshape(-1, 2)
-        kp1 = np.asarray(kp1, dtype=np.float64).reshape(-1, 2)
-        s = np.asarray(s, dtype=np.float64).reshape(-1)
-        if not (len(kp0) == len(kp1) == len(s)):
-            raise SemSfmError(
-                f"tracks: pair {n0} {n1} has {len(kp0)} / {len(kp1)} keypoints and {len(s)} scores"
-            )
-        n_raw += len(s)
-        ok = np.isfinite(kp0).all(1) & np.isfinite(kp1).all(1) & np.isfinite(s) & (s >= conf.min_score)
-        kp0, kp1, s = kp0[ok], kp1[ok], s[ok]
-        filtered.append((kp0, kp1, s))
+    for n0, n1 in pairs:
         if n0 == n1:
             raise SemSfmError(f"tracks: pair {n0} {n1} matches an image with itself")
-        parts[n0].append((pi, 0, kp0, s))
-        parts[n1].append((pi, 1, kp1, s))
-
-    # --- quantise per image --------------------------------------------------------------------
-    positions: dict[str, np.ndarray] = {}
-    endpoint_kp: dict[tuple[int, int], np.ndarray] = {}
-    for n in names:
-        if not parts[n] or sum(len(p[3]) for p in parts[n]) == 0:
-            positions[n] = np.zeros((0, 2))
-            for pi, side, _, _ in parts[n]:
-                endpoint_kp[(pi, side)] = np.zeros(0, dtype=np.int64)
-            continue
-        xy = np.concatenate([p[2] for p in parts[n]])
-        s = np.concatenate([p[3] for p in parts[n]])
-        if conf.method == "cluster":
-            src = np.concatenate([np.full(len(p[3]), p[0], dtype=np.int64) for p in parts[n]])
-            pos, _, inv = _cluster(xy, s, src, conf)
-        else:
-            pos, _, inv = _quantise(xy, s, conf)
-        positions[n] = pos
-        start = 0
-        for pi, side, kp, _ in parts[n]:
-            endpoint_kp[(pi, side)] = inv[start : start + len(kp)]
-            start += len(kp)
-    n_cells = sum(len(p) for p in positions.values())
-
-    # --- one-to-one per pair ---------------------------------------------------------------------
-    pm: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    # per image: its pairs (pair index, side) in pair order
+    sides: dict[str, list[tuple[int, int]]] = {n: [] for n in names}
     for pi, (n0, n1) in enumerate(pairs):
-        i0, i1, s = endpoint_kp[(pi, 0)], endpoint_kp[(pi, 1)], filtered[pi][2]
-        keep = _one_to_one(i0, i1, s, conf.max_rounds)
-        pm.append((i0[keep], i1[keep], s[keep]))
-    n_one_to_one = sum(len(m[2]) for m in pm)
+        sides[n0].append((pi, 0))
+        sides[n1].append((pi, 1))
+    pm = _PairMatches(counts, score_dtype)
+    # all positions in one array; its pages are touched only as far as it is filled
+    allpos = np.empty((2 * int(pm.count.sum()), 2), dtype=np.float64)
+    sizes: dict[str, int] = {}
+    waiting = np.zeros(len(pairs), dtype=bool)  # first image done: pm.i0 holds its endpoints' keypoints
+
+    # --- per image: gather its endpoints, quantise / cluster; one-to-one per pair once both are done
+    n_raw = n_one_to_one = n_cells = 0
+    for n in tqdm(names, desc="tracks: images", unit="image", disable=len(names) < 50, leave=False):
+        xys, ss = [], []
+        for pi, side in sides[n]:
+            kp0, kp1, s, k = _load_pair(load, pi, pairs[pi], conf)
+            if k > pm.count[pi]:
+                raise SemSfmError(f"tracks: pair {pairs[pi][0]} {pairs[pi][1]} has {k} raw matches, "
+                                  f"{int(pm.count[pi])} expected")
+            if side == 0:
+                n_raw += k
+            xys.append(kp1 if side else kp0)
+            ss.append(s)
+        if not xys or sum(len(s) for s in ss) == 0:
+            pos, inv = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+        else:
+            xy = np.concatenate(xys)
+            s = np.concatenate(ss)
+            if conf.method == "cluster":
+                src = np.concatenate([np.full(len(si), pi, dtype=np.int64) for (pi, _), si in zip(sides[n], ss)])
+                pos, _, inv = _cluster(xy, s, src, conf)
+            else:
+                pos, _, inv = _quantise(xy, s, conf)
+        xys = xy = None  # free the image's coordinates before the next image
+        allpos[n_cells : n_cells + len(pos)] = pos
+        sizes[n] = len(pos)
+        n_cells += len(pos)
+        start = 0
+        for (pi, side), s in zip(sides[n], ss):
+            kp = inv[start : start + len(s)]
+            start += len(s)
+            a = int(pm.start[pi])
+            if not waiting[pi]:
+                pm.i0[a : a + len(s)] = kp
+                waiting[pi] = True
+                continue
+            other = pm.i0[a : a + len(s)]
+            i0, i1 = (other, kp) if side == 1 else (kp, other)
+            keep = _one_to_one(i0, i1, s, conf.max_rounds)
+            pm.set(pi, i0[keep], i1[keep], s[keep])
+            n_one_to_one += len(keep)
+    waiting = ss = None
+    ends = np.cumsum([sizes[n] for n in names]).tolist()
+    positions = {n: allpos[e - sizes[n] : e] for n, e in zip(names, ends)}
 
     # --- cap keypoints per image, re-assign matches of dropped ones -------------------------------
     def accumulated() -> dict[str, np.ndarray]:
         acc = {n: np.zeros(len(positions[n])) for n in names}
         for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+            s = s.astype(np.float64)
             np.add.at(acc[n0], i0, s)
             np.add.at(acc[n1], i1, s)
         return acc
@@ -392,10 +478,10 @@ def merge_matches(
         for n in names:
             m = len(positions[n])
             if m <= conf.max_keypoints:
-                remap[n] = np.arange(m)
+                remap[n] = np.arange(m, dtype=np.int32)
                 continue
             kept = np.sort(np.argsort(-acc[n], kind="stable")[: conf.max_keypoints])
-            r = np.full(m, -1, dtype=np.int64)
+            r = np.full(m, -1, dtype=np.int32)
             r[kept] = kept
             dropped = np.setdiff1d(np.arange(m), kept)
             if len(dropped) and conf.max_error > 0:
@@ -405,26 +491,25 @@ def merge_matches(
                 n_reassigned += int(ok.sum())
             n_dropped += len(dropped)
             remap[n] = r
-        new_pm = []
-        for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+        del acc
+        for pi, (n0, n1) in enumerate(pairs):
+            i0, i1, s = pm.get(pi)
             a, b = remap[n0][i0], remap[n1][i1]
             ok = (a >= 0) & (b >= 0)
             a, b, s = a[ok], b[ok], s[ok]
-            keep = _one_to_one(a, b, s, conf.max_rounds)
-            new_pm.append((a[keep], b[keep], s[keep]))
-        pm = new_pm
+            keep = _one_to_one(a, b, s.astype(np.float64), conf.max_rounds)
+            pm.set(pi, a[keep], b[keep], s[keep])
+        del remap
 
     # --- consistent tracks: no track may hold two keypoints of the same image ------------------
     n_inconsistent = n_fused = 0
     if conf.consistent:
+        fuse = (conf.fuse_radius, allpos[:n_cells]) if conf.fuse_radius > 0 else None
+        n_inconsistent, fused = _consistent_tracks(pairs, names, sizes, pm, conf.track_priority, fuse)
         fuse = None
-        if conf.fuse_radius > 0:
-            fuse = (conf.fuse_radius, positions)
-        pm, n_inconsistent, groups = _consistent_tracks(
-            pairs, names, {n: len(positions[n]) for n in names}, pm, conf.track_priority, fuse
-        )
-        if groups:
-            pm, positions, n_fused = _fuse_keypoints(pairs, names, pm, positions, groups, conf)
+        if fused is not None:
+            n_fused = _fuse_keypoints(pairs, names, pm, positions, fused, conf)
+        fused = None
 
     # --- compact: keep matched keypoints only ------------------------------------------------------
     acc = accumulated()
@@ -436,13 +521,14 @@ def merge_matches(
     newidx = {}
     for n in names:
         idx = np.flatnonzero(used[n])
-        ni = np.full(len(positions[n]), -1, dtype=np.int64)
+        ni = np.full(len(positions[n]), -1, dtype=np.int32)
         ni[idx] = np.arange(len(idx))
         newidx[n] = ni
         result.keypoints[n] = positions[n][idx].astype(np.float32).reshape(-1, 2)
         result.scores[n] = acc[n][idx].astype(np.float32)
+    acc = used = positions = allpos = None  # freed before the result's matches are made
     for (n0, n1), (i0, i1, s) in zip(pairs, pm):
-        result.matches[(n0, n1)] = np.stack([newidx[n0][i0], newidx[n1][i1]], axis=1).astype(np.int64).reshape(-1, 2)
+        result.matches[(n0, n1)] = np.stack([newidx[n0][i0], newidx[n1][i1]], axis=1).astype(index_dtype).reshape(-1, 2)
         result.match_scores[(n0, n1)] = s.astype(np.float32)
     result.stats = {
         "images": len(names),
@@ -460,7 +546,10 @@ def merge_matches(
     return result
 
 
-def _consistent_tracks(pairs, names, sizes, pm, priority="degree", fuse=None):
+_CHUNK = 1 << 16  # matches / nodes turned into Python lists at a time by the union-find
+
+
+def _consistent_tracks(pairs, names, sizes, pm: _PairMatches, priority="degree", fuse=None):
     """Greedy track-consistent union-find over all pairs' matches, best score first.
 
     A match joins the tracks of its two keypoints only if the two tracks observe disjoint sets of
@@ -469,45 +558,72 @@ def _consistent_tracks(pairs, names, sizes, pm, priority="degree", fuse=None):
     observation per image, which stops the chaining of neighbouring cells across many pairs into
     giant components.
 
-    ``fuse = (radius, positions)``: a match that would join two tracks which share images is kept
-    when, in every shared image, the two tracks' keypoints lie within ``radius`` pixels of each
-    other: the match graph itself then says that they are one point seen by two routes (typically a
-    matcher's query-grid point of an image and a refined point of another pair next to it), and
-    those keypoints are fused afterwards (:func:`_fuse_keypoints`).
+    ``fuse = (radius, positions (T,2) float64)`` (all images' keypoints, in name order): a match
+    that would join two tracks which share images is kept when, in every shared image, the two
+    tracks' keypoints lie within ``radius`` pixels of each other: the match graph itself then says
+    that they are one point seen by two routes (typically a matcher's query-grid point of an image
+    and a refined point of another pair next to it), and those keypoints are fused afterwards
+    (:func:`_fuse_keypoints`). The keypoint of a track in an image that is compared (its
+    *representative* there) is that of the track with more images (on a tie, of the match's
+    second keypoint's track).
 
-    Returns the filtered per-pair matches, the number dropped and the groups of keypoints to fuse
-    (``[(image index, keypoint indices)]``, empty without ``fuse``).
+    The dropped matches are removed from ``pm`` in place. The state is compact whatever the
+    scene's size: over the ``T`` keypoints (nodes) of the scene, ``int32`` union-find parents,
+    ``int32`` next node of the same track (each track is a circular list, so two merge by swapping
+    two links), a byte per node (is it its track's representative in its image) and the node's
+    image; over the ``M`` matches, the ``int32`` order and a byte (kept or not); ``pm``'s arrays
+    are used in place (indices shifted to node numbers and back). No Python object is held per
+    match, keypoint or track: the matches are walked in chunks of ``_CHUNK``.
+
+    Returns the number of matches dropped and, with ``fuse``, ``(roots (T,) int, matched (T,)
+    bool)``: each node's track root and whether a kept match uses it (None without ``fuse``).
     """
     offset, total = {}, 0
     for n in names:
         offset[n] = total
         total += sizes[n]
-    image_bit = {n: 1 << k for k, n in enumerate(names)}
-    u_all, v_all, s_all, pid_all = [], [], [], []
-    for pi, ((n0, n1), (i0, i1, s)) in enumerate(zip(pairs, pm)):
-        u_all.append(i0 + offset[n0])
-        v_all.append(i1 + offset[n1])
-        s_all.append(s)
-        pid_all.append(np.full(len(s), pi, dtype=np.int64))
-    if not s_all or sum(len(s) for s in s_all) == 0:
-        return pm, 0, []
-    u = np.concatenate(u_all)
-    v = np.concatenate(v_all)
-    s = np.concatenate(s_all)
+    if total >= 2**31:
+        raise SemSfmError(f"tracks: {total} keypoints in the scene, more than 2^31")
+    m_total = pm.total()
+    if m_total == 0:
+        return 0, None
+    # pack the matches to the front of pm's arrays (pairs in order), as node numbers
+    a = 0
+    for pi, (n0, n1) in enumerate(pairs):
+        b, k = int(pm.start[pi]), int(pm.length[pi])
+        if b != a:
+            pm.i0[a : a + k], pm.i1[a : a + k], pm.s[a : a + k] = pm.i0[b : b + k], pm.i1[b : b + k], pm.s[b : b + k]
+        pm.start[pi], pm.count[pi] = a, k  # its room is now what it holds
+        pm.i0[a : a + k] += offset[n0]
+        pm.i1[a : a + k] += offset[n1]
+        a += k
+    u, v = pm.i0[:m_total], pm.i1[:m_total]
+    key = pm.s[:m_total].astype(np.float64)
     if priority == "degree":
         # keypoints touched by many matches are where several views agree on one point: join
         # those first, so that a multi-view track forms before chance neighbours block it
-        deg = np.bincount(np.r_[u, v], weights=np.r_[s, s], minlength=total)
-        key = s * (deg[u] + deg[v])
-    else:
-        key = s
-    order = np.argsort(-key, kind="stable")
-    node_image = np.empty(total, dtype=np.int64)
-    for n in names:
-        node_image[offset[n] : offset[n] + sizes[n]] = names.index(n)
-    bits = [1 << int(k) for k in range(len(names))]
-    parent = list(range(total))
-    mask: dict[int, int] = {}
+        # (deg: bincount over the concatenation [u, v], its sums added in that order)
+        deg = np.bincount(u, weights=key, minlength=total)
+        np.add.at(deg, v, key)
+        key *= deg[u] + deg[v]
+        del deg
+    np.negative(key, out=key)
+    order = np.argsort(key, kind="stable").astype(np.int32)
+    del key
+    node_image = np.empty(total, dtype=np.int32)
+    for k, n in enumerate(names):
+        node_image[offset[n] : offset[n] + sizes[n]] = k
+    # Python-int access without a copy of each array (memoryview indexing is as fast as a list's)
+    img = memoryview(node_image)
+    parent_a = np.arange(total, dtype=np.int32)
+    nxt_a = np.arange(total, dtype=np.int32)  # circular list of a track's nodes: a single node links to itself
+    parent, nxt = memoryview(parent_a), memoryview(nxt_a)
+    isrep = bytearray(b"\x01") * total  # the track's keypoint in its image (the others get fused into it)
+    keep_a = np.zeros(m_total, dtype=np.uint8)
+    keep = memoryview(keep_a)
+    if fuse is not None:
+        radius2 = float(fuse[0]) ** 2
+        xy = memoryview(np.ascontiguousarray(fuse[1], dtype=np.float64)).cast("B").cast("d")  # x0, y0, x1, ...
 
     def find(x: int) -> int:
         root = x
@@ -517,104 +633,126 @@ def _consistent_tracks(pairs, names, sizes, pm, priority="degree", fuse=None):
             parent[x], x = root, parent[x]
         return root
 
-    keep = np.zeros(len(s), dtype=bool)
-    uo, vo = u[order].tolist(), v[order].tolist()
-    if fuse is not None:
-        radius2 = float(fuse[0]) ** 2
-        node_xy = np.concatenate([np.asarray(fuse[1][n], dtype=np.float64).reshape(-1, 2) for n in names]).tolist()
-        # per track root: {image index: first keypoint node of the track in that image}
-        rep: dict[int, dict[int, int]] = {}
-    for k, a, b in zip(order.tolist(), uo, vo):
-        ra, rb = find(a), find(b)
-        if ra == rb:
-            keep[k] = True
-            continue
-        ma = mask.get(ra, bits[node_image[a]])
-        mb = mask.get(rb, bits[node_image[b]])
-        if fuse is not None:
-            da = rep.pop(ra, None) or {int(node_image[a]): a}
-            db = rep.pop(rb, None) or {int(node_image[b]): b}
-            small, large = (da, db) if len(da) <= len(db) else (db, da)
-        if ma & mb:
-            ok = fuse is not None
-            if ok:
-                for im, na in small.items():
-                    nb = large.get(im)
-                    if nb is not None:
-                        pa, pb = node_xy[na], node_xy[nb]
-                        if (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 > radius2:
+    def reps(r: int) -> dict[int, int]:
+        """{image: representative node} of the track of root ``r``."""
+        out = {img[r]: r} if isrep[r] else {}
+        x = nxt[r]
+        while x != r:
+            if isrep[x]:
+                out[img[x]] = x
+            x = nxt[x]
+        return out
+
+    for c in range(0, m_total, _CHUNK):
+        ks = order[c : c + _CHUNK]
+        for k, a, b in zip(ks.tolist(), u[ks].tolist(), v[ks].tolist()):
+            ra, rb = find(a), find(b)
+            if ra == rb:
+                keep[k] = 1
+                continue
+            if nxt[ra] == ra and nxt[rb] == rb:  # two single keypoints: the common case, no dicts
+                if img[ra] == img[rb]:
+                    if fuse is None:
+                        continue
+                    dx, dy = xy[2 * ra] - xy[2 * rb], xy[2 * ra + 1] - xy[2 * rb + 1]
+                    if dx ** 2 + dy ** 2 > radius2:
+                        continue
+                    isrep[ra] = 0  # equal sizes: the first keypoint's track is the smaller one
+            else:
+                da, db = reps(ra), reps(rb)
+                small, large = (da, db) if len(da) <= len(db) else (db, da)
+                shared = [(na, large[im]) for im, na in small.items() if im in large]
+                if shared:
+                    if fuse is None:
+                        continue
+                    ok = True
+                    for na, nb in shared:
+                        dx, dy = xy[2 * na] - xy[2 * nb], xy[2 * na + 1] - xy[2 * nb + 1]
+                        if dx ** 2 + dy ** 2 > radius2:
                             ok = False
                             break
-            if not ok:
-                if fuse is not None:  # put the maps back: nothing joined
-                    rep[ra], rep[rb] = da, db
-                continue
-        if ra < rb:
-            ra, rb = rb, ra
-        parent[ra] = rb
-        mask[rb] = ma | mb
-        mask.pop(ra, None)
-        if fuse is not None:
-            for im, na in small.items():  # the larger track's keypoint stays the representative
-                large.setdefault(im, na)
-            rep[rb] = large
-        keep[k] = True
-    groups: list[tuple[int, np.ndarray]] = []
+                    if not ok:
+                        continue
+                    for na, _ in shared:  # the larger track's keypoint stays the representative
+                        isrep[na] = 0
+            if ra < rb:
+                ra, rb = rb, ra
+            parent[ra] = rb
+            nxt[ra], nxt[rb] = nxt[rb], nxt[ra]  # splice the two circular lists into one
+            keep[k] = 1
+    order = nxt = nxt_a = isrep = None
+    keep_b = keep_a.view(bool)
+    fused = None
     if fuse is not None:
-        roots = np.array([find(x) for x in range(total)], dtype=np.int64)
-        # matched nodes only: a node's track is its root; fuse nodes of one image in one track
+        del xy
+        for c in range(0, total, _CHUNK):  # every node's root, in place of its parent
+            parent_a[c : c + _CHUNK] = [find(x) for x in range(c, min(c + _CHUNK, total))]
         matched = np.zeros(total, dtype=bool)
-        matched[u[keep]] = True
-        matched[v[keep]] = True
-        idx = np.flatnonzero(matched)
-        key = roots[idx] * len(names) + node_image[idx]
-        o = np.argsort(key, kind="stable")
-        ks, idx = key[o], idx[o]
-        starts = np.r_[0, np.flatnonzero(np.diff(ks)) + 1]
-        ends = np.r_[starts[1:], len(ks)]
-        for a0, b0 in zip(starts.tolist(), ends.tolist()):
-            if b0 - a0 > 1:
-                im = int(node_image[idx[a0]])
-                groups.append((im, idx[a0:b0] - offset[names[im]]))
-    out = []
-    start = 0
-    for i0, i1, sc in pm:
-        kk = keep[start : start + len(sc)]
-        out.append((i0[kk], i1[kk], sc[kk]))
-        start += len(sc)
-    return out, int((~keep).sum()), groups
+        matched[u[keep_b]] = True
+        matched[v[keep_b]] = True
+        fused = (parent_a, matched)
+    # keep the consistent matches, back to keypoint indices within each image
+    for pi, (n0, n1) in enumerate(pairs):
+        a, k = int(pm.start[pi]), int(pm.length[pi])
+        kk = keep_b[a : a + k]
+        pm.set(pi, pm.i0[a : a + k][kk] - offset[n0], pm.i1[a : a + k][kk] - offset[n1], pm.s[a : a + k][kk])
+    return int(m_total - keep_b.sum()), fused
 
 
-def _fuse_keypoints(pairs, names, pm, positions, groups, conf):
-    """Fuse the keypoint groups found by :func:`_consistent_tracks` (one image's keypoints of one
-    track) into one keypoint each, at the group's mean position weighted by accumulated match
-    score; matches are re-indexed and made one-to-one again. Returns ``(pm, positions, n_fused)``
-    (``n_fused`` = keypoints removed by fusing)."""
+def _fuse_keypoints(pairs, names, pm: _PairMatches, positions, fused, conf) -> int:
+    """Fuse, in each image, the matched keypoints of one track (as found by
+    :func:`_consistent_tracks`: ``fused = (roots (T,), matched (T,))`` over all images' keypoints,
+    in name order) into one keypoint, at their mean position weighted by accumulated match score;
+    the matches of the images concerned are re-indexed and made one-to-one again. Done image by
+    image; ``positions`` (``{name: (N,2) float64}``) and ``pm`` are updated in place. Returns the
+    number of keypoints removed by fusing."""
+    roots, matched = fused
     acc = {n: np.zeros(len(positions[n])) for n in names}
     for (n0, n1), (i0, i1, s) in zip(pairs, pm):
+        s = s.astype(np.float64)
         np.add.at(acc[n0], i0, s)
         np.add.at(acc[n1], i1, s)
-    remap = {n: np.arange(len(positions[n])) for n in names}
-    newpos = {n: np.array(positions[n], dtype=np.float64, copy=True).reshape(-1, 2) for n in names}
+    remap: dict[str, np.ndarray] = {}
     n_fused = 0
-    for im, idx in groups:
-        n = names[im]
-        w = np.maximum(acc[n][idx], 1e-9)
-        target = int(idx[np.argmax(w)])
-        newpos[n][target] = (newpos[n][idx] * w[:, None]).sum(0) / w.sum()
-        remap[n][idx] = target
-        n_fused += len(idx) - 1
-    out = []
-    for (n0, n1), (i0, i1, s) in zip(pairs, pm):
-        a, b = remap[n0][i0], remap[n1][i1]
-        keep = _one_to_one(a, b, s, conf.max_rounds)
-        out.append((a[keep], b[keep], s[keep]))
-    return out, newpos, n_fused
+    off = 0
+    for n in names:
+        size = len(positions[n])
+        idx_all = np.flatnonzero(matched[off : off + size])
+        r = roots[off : off + size][idx_all]
+        off += size
+        o = np.argsort(r, kind="stable")  # groups: one track's keypoints, in index order
+        rs, idx_all = r[o], idx_all[o]
+        starts = np.r_[0, np.flatnonzero(np.diff(rs)) + 1]
+        ends = np.r_[starts[1:], len(rs)]
+        multi = np.flatnonzero(ends - starts > 1)
+        if not len(multi):
+            continue
+        pos = positions[n]
+        rm = np.arange(size, dtype=np.int32)
+        for a0, b0 in zip(starts[multi].tolist(), ends[multi].tolist()):
+            idx = idx_all[a0:b0]
+            w = np.maximum(acc[n][idx], 1e-9)
+            target = int(idx[np.argmax(w)])
+            pos[target] = (pos[idx] * w[:, None]).sum(0) / w.sum()
+            rm[idx] = target
+            n_fused += len(idx) - 1
+        remap[n] = rm
+    del acc
+    for pi, (n0, n1) in enumerate(pairs):
+        if n0 not in remap and n1 not in remap:  # one-to-one already, nothing re-indexed
+            continue
+        i0, i1, s = pm.get(pi)
+        a = remap[n0][i0] if n0 in remap else i0
+        b = remap[n1][i1] if n1 in remap else i1
+        keep = _one_to_one(a, b, s.astype(np.float64), conf.max_rounds)
+        pm.set(pi, a[keep], b[keep], s[keep])
+    return n_fused
 
 
 def track_statistics(
     keypoints_per_image: Mapping[str, int],
     matches: Mapping[tuple[str, str], np.ndarray],
+    labels: bool = True,
 ) -> dict:
     """Tracks = connected components of the match graph (union-find over (image, keypoint) nodes).
 
@@ -625,46 +763,82 @@ def track_statistics(
     Returns a dict with ``tracks`` (number of components with >= 2 observations), ``mean_length``
     (observations per track), ``histogram`` (``{length: count}``, the last bin ``">=20"`` style key
     is not used: exact lengths), ``conflicting`` (tracks holding two keypoints of one image),
-    ``labels`` (per image ``(N,)`` track id or -1 for unmatched keypoints).
+    ``labels`` (per image ``(N,)`` track id or -1 for unmatched keypoints; left out with
+    ``labels=False``). Components by :func:`_components`, on ``int32`` node numbers.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     names = sorted(keypoints_per_image)
     offset = {}
     total = 0
     for n in names:
         offset[n] = total
         total += int(keypoints_per_image[n])
-    rows, cols = [], []
+    if total == 0:
+        return {"tracks": 0, "mean_length": 0.0, "histogram": {}, "conflicting": 0,
+                **({"labels": {}} if labels else {})}
+    idt = np.int32 if total < 2**31 else np.int64
+    n_m = sum(len(np.asarray(m).reshape(-1, 2)) for m in matches.values())
+    r = np.empty(n_m, dtype=idt)
+    c = np.empty(n_m, dtype=idt)
+    a = 0
     for (n0, n1), m in matches.items():
         m = np.asarray(m).reshape(-1, 2)
-        rows.append(m[:, 0] + offset[n0])
-        cols.append(m[:, 1] + offset[n1])
-    if total == 0:
-        return {"tracks": 0, "mean_length": 0.0, "histogram": {}, "conflicting": 0, "labels": {}}
-    r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
-    c = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int64)
-    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(total, total))
-    _, labels = connected_components(graph, directed=False)
-    size = np.bincount(labels)
-    image_of = np.repeat(np.arange(len(names)), [int(keypoints_per_image[n]) for n in names])
-    # distinct images per component
-    pairs_ci = np.unique(labels.astype(np.int64) * len(names) + image_of)
-    n_images = np.bincount(pairs_ci // len(names), minlength=len(size))
+        r[a : a + len(m)] = m[:, 0] + offset[n0]
+        c[a : a + len(m)] = m[:, 1] + offset[n1]
+        a += len(m)
+    root = _components(total, r, c)  # each node's component, named by its smallest node
+    del r, c
+    size = np.zeros(total, dtype=idt)  # indexed by root node; 0 for the other nodes
+    np.add.at(size, root, 1)
+    # conflicting components: two nodes of one image with the same root, found image by image
+    dup = []
+    for n in names:
+        rr = np.sort(root[offset[n] : offset[n] + int(keypoints_per_image[n])])
+        d = rr[1:][rr[1:] == rr[:-1]]
+        if len(d):
+            dup.append(d)
+    n_conflicting = len(np.unique(np.concatenate(dup))) if dup else 0
     is_track = size >= 2
     lengths = size[is_track]
     hist_len, hist_cnt = np.unique(lengths, return_counts=True)
-    track_id = np.full(len(size), -1, dtype=np.int64)
-    track_id[is_track] = np.arange(int(is_track.sum()))
-    lab = track_id[labels]
-    return {
+    out = {
         "tracks": int(is_track.sum()),
         "mean_length": float(lengths.mean()) if len(lengths) else 0.0,
         "histogram": {int(k): int(v) for k, v in zip(hist_len, hist_cnt)},
-        "conflicting": int((is_track & (n_images < size)).sum()),
-        "labels": {n: lab[offset[n] : offset[n] + int(keypoints_per_image[n])] for n in names},
+        "conflicting": int(n_conflicting),
     }
+    if labels:
+        # track ids in the order of the components' smallest nodes (as scipy's connected_components numbers them)
+        track_id = np.full(total, -1, dtype=np.int64)
+        track_id[is_track] = np.arange(int(is_track.sum()))
+        lab = track_id[root]
+        out["labels"] = {n: lab[offset[n] : offset[n] + int(keypoints_per_image[n])] for n in names}
+    return out
+
+
+def _components(total: int, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Connected components of the undirected graph on ``total`` nodes with edges ``r[k] - c[k]``
+    (``(E,)`` int arrays): ``(total,)`` the smallest node of each node's component.
+
+    Hooking and pointer jumping (Shiloach-Vishkin) in numpy: every label is a node of the same
+    component and never above the node, so the component's smallest node ends as its label.
+    Memory: the labels and ~3 temporaries of the edges' size, in the edges' dtype
+    (:func:`scipy.sparse.csgraph.connected_components` makes a float64 CSR graph and its
+    transpose, ~2.5x more, which was the tracks stage's peak on large scenes).
+    """
+    lab = np.arange(total, dtype=r.dtype)
+    while True:
+        lr, lc = lab[r], lab[c]
+        if np.array_equal(lr, lc):
+            return lab
+        m = np.minimum(lr, lc)
+        np.minimum.at(lab, lr, m)  # hook each edge's roots on the smaller one
+        np.minimum.at(lab, lc, m)
+        del lr, lc, m
+        while True:  # jump until every node points at a root
+            nl = lab[lab]
+            if np.array_equal(nl, lab):
+                break
+            lab = nl
 
 
 def format_histogram(hist: Mapping[int, int], width: int = 40) -> str:
@@ -760,14 +934,17 @@ def run_tracks(
             return output_path
 
     t0 = time.time()
-    raw = {}
-    for n0, n1 in all_pairs:
-        raw[(n0, n1)] = h5io.read_raw_matches(matches_path, n0, n1)
-    result = merge_matches(raw, conf)
-    stats = track_statistics({n: len(k) for n, k in result.keypoints.items()}, result.matches)
+    # streamed: each pair is read from the file when one of its images is clustered (_merge)
+    with h5io.open_h5(matches_path) as f:
+        counts = [h5io.count_raw_matches(f, n0, n1) for n0, n1 in all_pairs]
+        result = _merge(all_pairs, lambda pi: h5io.read_raw_matches(f, *all_pairs[pi]), counts, conf,
+                        np.float32, np.int32)
     attrs = {"config": conf, "tracks_hash": key, "source": str(matches_path)}
     file_config = {"config": json.dumps(to_dict(conf), sort_keys=True)}
     write_track_files(features_h5, matches_h5, result, attrs, features_attrs=file_config, matches_attrs=file_config)
+    sizes = {n: len(k) for n, k in result.keypoints.items()}
+    result.keypoints, result.scores, result.match_scores = {}, {}, {}  # written: only the matches are needed now
+    stats = track_statistics(sizes, result.matches, labels=False)
     elapsed = time.time() - t0
     summary = {
         "hash": key,

@@ -1,0 +1,349 @@
+"""Scale benchmark: ``sem-sfm reconstruct`` with retrieval pairs on 50, 100 and 200 images of one long capture.
+
+    python pipelines/bench_scale.py [--sizes 50,100,200] [--quick] [--work DIR] [--size 384x288]
+        [--num_neighbours 10] [--mapper MODE] [--ray_workers 1,2] [--ray_pairs 40] [--json PATH]
+
+The scene (rendered at run time into ``WORK/scene``, never committed; reused by a later run with
+the same settings): a street of the project's scene generator (:func:`sem_sfm.scenes.generate.make_street`,
+facades on both sides, furniture, sky), walked along by a camera at eye height that looks across the
+street at the far facades, one view every ``--spacing`` metres, yawing slowly by up to 20 degrees
+either way, as a person filming a long street front does. Run ``N`` takes the first ``N`` views,
+so the views are equally dense in every run and only the path gets longer; retrieval neighbours
+are then the views just before and after (see :func:`neighbour_spread`). The exact ground truth
+(the rendered poses) of each run's views is written as a COLMAP model beside it.
+
+Each run is ``sem-sfm reconstruct IMAGES OUT --pairs retrieval --num_neighbours K --reference_model GT``
+(plus ``--mapper`` when given and when reconstruct accepts it, otherwise reconstruct's default, and
+``--reconstruct_args``; the other settings are reconstruct's defaults), in
+a child process of its own, through the real command line (:func:`sem_sfm.cli.main`). Per-stage
+peak RSS: the child wraps the stage runner of :mod:`sem_sfm.reconstruct` (``_Stages.run``, not
+edited) so that before each stage it resets the process's peak RSS (``5 > /proc/self/clear_refs``,
+Linux) and after it reads ``VmHWM``: the figure is the whole process's peak *during that stage*
+(what earlier stages left loaded, such as torch and SEM, included; the RSS at the stage's start
+is reported beside it, and the acceptance line gives the tracks stage's ratio both ways). Time per image: the run's wall time / N.
+
+Then ``sem-sfm match --executor ray --num_workers W`` (W in ``--ray_workers``) on the first
+``--ray_pairs`` pairs of the smallest run, each in its own output file, timed (pairs per second);
+its matches are checked to equal the in-process ones of the same pairs.
+
+Prints one table and writes ``WORK/bench_scale.json``. Acceptance (issue 18): the largest run
+registers >= 95 % of its images; its time per image is <= 1.3x that of the smallest; its tracks
+stage's peak RSS is <= 2x that of the smallest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SCENE_SEED = 7
+TRACKS_STAGE = "tracks"
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+def street_views(layout, n: int, size: tuple[int, int], spacing: float, hfov: float = 65.0,
+                 rng: np.random.Generator | None = None) -> list[dict]:
+    """``n`` views along the street of ``layout`` (a :func:`make_street` layout, street along x):
+    eye 1.6 m high near one side, looking across at the far facades (+y), one view every
+    ``spacing`` metres from the street's start, yawing by up to 20 degrees (a slow sine over ~60
+    views) and pitching up 4 degrees. Each view: ``name``, ``K`` (pixel-centre), ``size``,
+    ``cam_from_world``."""
+    from sem_sfm.scenes.cameras import intrinsics, look_at
+
+    rng = rng or np.random.default_rng(0)
+    K = intrinsics(size, hfov)
+    x0, y0 = float(layout.eye_lo[0]) + 1.0, float(layout.eye_lo[1]) + 0.5
+    views = []
+    for i in range(n):
+        yaw = np.radians(20.0) * np.sin(2 * np.pi * i / 60.0)
+        eye = np.array([x0 + i * spacing, y0 + rng.uniform(-0.1, 0.1), 1.6 + rng.uniform(-0.05, 0.05)])
+        d = np.array([np.sin(yaw), np.cos(yaw), np.tan(np.radians(4.0))])
+        views.append({"name": f"view_{i:04d}.png", "K": K, "size": size,
+                      "cam_from_world": look_at(eye, eye + d, roll=np.radians(rng.uniform(-2, 2)))})
+    return views
+
+
+def street_layout(n: int, spacing: float, seed: int = SCENE_SEED):
+    """The first street (seeds ``seed``, ``seed + 1``, ...) long enough for ``n`` views ``spacing`` apart."""
+    from sem_sfm.scenes.generate import make_scene
+
+    for s in range(seed, seed + 200):
+        layout = make_scene("street", np.random.default_rng(s))
+        if float(layout.eye_hi[0] - layout.eye_lo[0]) - 2.0 >= (n - 1) * spacing:
+            return s, layout
+    raise SystemExit(f"no street of the generator is {(n - 1) * spacing:.0f} m long: lower --spacing")
+
+
+def render_scene(folder: Path, n: int, size: tuple[int, int], spacing: float) -> list[dict]:
+    """Render ``n`` views into ``folder/images`` (reused when ``folder/scene.json`` says the same);
+    returns the views (ground truth)."""
+    from tqdm import tqdm
+
+    from sem_sfm.scenes.gt import write_image_png
+    from sem_sfm.scenes.render import CameraEffects, RenderConfig, render
+    from sem_sfm.scenes.textures import TextureBank
+
+    seed, layout = street_layout(n, spacing)
+    views = street_views(layout, n, size, spacing, rng=np.random.default_rng(seed))
+    meta = {"generator": "street", "seed": seed, "n": n, "size": list(size), "spacing": spacing}
+    info = folder / "scene.json"
+    if info.is_file() and json.loads(info.read_text()) == meta and all(
+            (folder / "images" / v["name"]).is_file() for v in views):
+        return views
+    if folder.exists():
+        shutil.rmtree(folder)
+    (folder / "images").mkdir(parents=True)
+    bank = TextureBank(size=1024, cache=64)
+    for v in tqdm(views, desc="render street", unit="view"):
+        img, _ = render(layout.scene, bank, v["K"], v["cam_from_world"], size, CameraEffects.none(), RenderConfig())
+        write_image_png(folder / "images" / v["name"], img)
+    info.write_text(json.dumps(meta, indent=2) + "\n")
+    return views
+
+
+def subset(scene: Path, views: list[dict], n: int, folder: Path) -> tuple[Path, Path]:
+    """``folder/images`` (links to the first ``n`` views) and ``folder/gt`` (their exact poses)."""
+    from sem_sfm.scenes.gt import write_colmap_text
+
+    images = folder / "images"
+    if images.exists():
+        shutil.rmtree(images)
+    images.mkdir(parents=True)
+    for v in views[:n]:
+        (images / v["name"]).symlink_to((scene / "images" / v["name"]).resolve())
+    gt = write_colmap_text(folder / "gt", views[:n])
+    return images, gt
+
+
+def neighbour_spread(pairs_path: Path) -> dict:
+    """How local the retrieval pairs are: view-index distance of each pair (views are numbered
+    along the path), median and 95th percentile."""
+    d = []
+    for line in pairs_path.read_text().splitlines():
+        a, b = line.split()[:2]
+        d.append(abs(int(Path(a).stem.split("_")[1]) - int(Path(b).stem.split("_")[1])))
+    d = np.asarray(d)
+    return {"pairs": int(len(d)), "median_index_distance": float(np.median(d)),
+            "p95_index_distance": float(np.percentile(d, 95))}
+
+
+# ----------------------------------------------------------------------------- one reconstruct run
+
+
+def _hwm_kb() -> tuple[int, int]:
+    f = {ln.split(":")[0]: int(ln.split()[1]) for ln in Path("/proc/self/status").read_text().splitlines()
+         if ln.startswith(("VmRSS", "VmHWM"))}
+    return f["VmRSS"], f["VmHWM"]
+
+
+def _child(record: Path, argv: list[str]) -> int:
+    """In the child: ``sem-sfm`` ``argv`` with every reconstruct stage's peak RSS recorded."""
+    from sem_sfm import reconstruct as R
+    from sem_sfm.cli import main
+
+    stages: list[dict] = []
+    run = R._Stages.run
+
+    def measured(self, name, key, fn, *a, **k):
+        Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS
+        rss0, _ = _hwm_kb()
+        t0 = time.perf_counter()
+        try:
+            return run(self, name, key, fn, *a, **k)
+        finally:
+            _, hwm = _hwm_kb()
+            stages.append({"stage": name, "seconds": time.perf_counter() - t0,
+                           "rss_start_mb": rss0 / 1024, "peak_rss_mb": hwm / 1024})
+            record.write_text(json.dumps(stages, indent=1))
+
+    R._Stages.run = measured
+    return main(argv)
+
+
+def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
+    cmd = ["reconstruct", str(images), str(out), "--pairs", "retrieval", "--num_neighbours", str(args.num_neighbours),
+           "--reference_model", str(gt), "--resize_max", str(max(args.size)), "--num_threads", str(args.num_threads)]
+    if args.mapper:
+        cmd += ["--mapper", args.mapper]
+    cmd += args.reconstruct_args.split()
+    if out.exists():
+        shutil.rmtree(out)
+    record = out.with_name(out.name + ".stages.json")
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, __file__, "--_child", str(record), "--", *cmd], cwd=REPO,
+                         capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"reconstruct failed ({' '.join(cmd)}):\n{res.stderr[-4000:]}")
+    summary = json.loads((out / "reconstruct.json").read_text())
+    m = summary["metrics"]["SEM"]
+    return {"wall_seconds": wall, "stages": json.loads(record.read_text()), "num_images": m["num_images"],
+            "num_registered": m["num_registered"], "auc5": m.get("auc", {}).get("5"),
+            "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
+            "retrieval": neighbour_spread(out / "pairs.txt")}
+
+
+def mapper_accepted(mapper: str) -> bool:
+    res = subprocess.run([sys.executable, "-m", "sem_sfm", "reconstruct", "--help"], capture_output=True, text=True,
+                         cwd=REPO)
+    text = res.stdout.replace("\n", " ")
+    return "--mapper" in text and mapper in text.split("--mapper", 1)[1][:300]
+
+
+# ----------------------------------------------------------------------------- Ray matching
+
+
+def ray_matching(images: Path, pairs_path: Path, reference_raw: Path, work: Path, workers: list[int],
+                 n_pairs: int, args) -> list[dict]:
+    from sem_sfm import h5io
+
+    lines = pairs_path.read_text().splitlines()[:n_pairs]
+    sub = work / "ray_pairs.txt"
+    sub.write_text("\n".join(lines) + "\n")
+    rows = []
+    for w in workers:
+        out = work / f"ray_{w}.h5"
+        out.unlink(missing_ok=True)
+        cmd = [sys.executable, "-m", "sem_sfm", "match", "--image_path", str(images), "--pairs_path", str(sub),
+               "--output_path", str(out), "--resize_max", str(max(args.size)), "--executor", "ray",
+               "--num_workers", str(w), "--num_threads", str(args.num_threads)]
+        t0 = time.perf_counter()
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+        sec = time.perf_counter() - t0
+        if res.returncode != 0:
+            rows.append({"workers": w, "error": res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "?"})
+            continue
+        same = all(all(np.array_equal(a, b) for a, b in zip(h5io.read_raw_matches(out, *ln.split()[:2]),
+                                                             h5io.read_raw_matches(reference_raw, *ln.split()[:2])))
+                   for ln in lines)
+        rows.append({"workers": w, "pairs": len(lines), "seconds": sec, "pairs_per_second": len(lines) / sec,
+                     "same_as_in_process": bool(same)})
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _stage(run: dict, name: str) -> dict | None:
+    got = [s for s in run["stages"] if s["stage"] == name]
+    return got[-1] if got else None
+
+
+def _above(s: dict) -> float:
+    return s["peak_rss_mb"] - s["rss_start_mb"]
+
+
+def report(runs: dict[int, dict], ray: list[dict]) -> str:
+    sizes = sorted(runs)
+    names = []
+    for n in sizes:
+        for s in runs[n]["stages"]:
+            if s["stage"] not in names:
+                names.append(s["stage"])
+    lines = [f"{'images':>6} {'registered':>10} {'AUC@5':>6} {'s/image':>8} {'pairs':>6} {'nb dist':>7}  mapper"]
+    for n in sizes:
+        r = runs[n]
+        auc = f"{r['auc5']:.1f}" if r["auc5"] is not None else "-"
+        lines.append(f"{n:>6} {r['num_registered']:>4}/{r['num_images']:<5} {auc:>6} {r['wall_seconds'] / n:>8.2f} "
+                     f"{r['retrieval']['pairs']:>6} {r['retrieval']['median_index_distance']:>7.1f}  {r['mapper']}")
+    lines.append("")
+    lines.append("per stage: seconds / peak RSS MB (RSS at the stage's start MB)")
+    lines.append(f"{'stage':<12}" + "".join(f"{n:>26}" for n in sizes))
+    for name in names:
+        cells = []
+        for n in sizes:
+            s = _stage(runs[n], name)
+            cells.append(f"{s['seconds']:8.1f} s {s['peak_rss_mb']:7.0f} ({s['rss_start_mb']:5.0f})" if s else "-")
+        lines.append(f"{name:<12}" + "".join(f"{c:>26}" for c in cells))
+    if ray:
+        lines.append("")
+        lines.append("matching with Ray (sem-sfm match --executor ray):")
+        for r in ray:
+            if "error" in r:
+                lines.append(f"  {r['workers']} worker(s): failed: {r['error']}")
+            else:
+                lines.append(f"  {r['workers']} worker(s): {r['pairs']} pairs in {r['seconds']:.1f} s "
+                             f"({r['pairs_per_second']:.2f} pairs/s), same as in-process: {r['same_as_in_process']}")
+    lo, hi = runs[sizes[0]], runs[sizes[-1]]
+    t_lo, t_hi = _stage(lo, TRACKS_STAGE), _stage(hi, TRACKS_STAGE)
+    lines.append("")
+    lines.append(f"acceptance ({sizes[-1]} vs {sizes[0]} images): registered {hi['num_registered'] / hi['num_images']:.1%} "
+                 f"(>= 95%); time per image x{(hi['wall_seconds'] / sizes[-1]) / (lo['wall_seconds'] / sizes[0]):.2f} "
+                 f"(<= 1.3)" + (f"; tracks peak RSS x{t_hi['peak_rss_mb'] / t_lo['peak_rss_mb']:.2f} (<= 2), "
+                                f"its part above the stage's start x{_above(t_hi) / max(_above(t_lo), 1e-9):.2f} "
+                                f"({_above(t_lo):.0f} -> {_above(t_hi):.0f} MB)" if t_lo and t_hi else ""))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="50,100,200", help="numbers of images, comma-separated")
+    ap.add_argument("--quick", action="store_true", help="a check that the benchmark works: sizes 12,24, 6 Ray pairs")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/sem_sfm_bench_scale"), help="scene, runs and results")
+    ap.add_argument("--size", default="384x288", help="rendered image size WxH (SEM matches them at this size)")
+    ap.add_argument("--spacing", type=float, default=0.25, help="metres between consecutive views")
+    ap.add_argument("--num_neighbours", type=int, default=10, help="retrieval pairs per image")
+    ap.add_argument("--mapper", help="passed to reconstruct --mapper when it accepts it (default: reconstruct's own)")
+    ap.add_argument("--reconstruct_args", default="", help="more options for reconstruct, e.g. '--refine off'")
+    ap.add_argument("--num_threads", type=int, default=0, help="CPU threads for SEM (0 = torch's default)")
+    ap.add_argument("--ray_workers", default="1,2", help="Ray workers to match with, comma-separated ('' = skip)")
+    ap.add_argument("--ray_pairs", type=int, default=40, help="pairs of the smallest run matched with Ray")
+    ap.add_argument("--json", type=Path, help="results file (default WORK/bench_scale.json)")
+    ap.add_argument("--_child", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._child:
+        return _child(args._child, [a for a in args.rest if a != "--"])
+    args.size = tuple(int(x) for x in args.size.lower().split("x"))
+    sizes = [12, 24] if args.quick else [int(x) for x in args.sizes.split(",")]
+    if args.quick:
+        args.ray_pairs = min(args.ray_pairs, 6)
+    if args.mapper and not mapper_accepted(args.mapper):
+        print(f"reconstruct does not accept --mapper {args.mapper}: using its default", file=sys.stderr)
+        args.mapper = None
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    views = render_scene(work / "scene", max(sizes), args.size, args.spacing)
+    render_s = time.perf_counter() - t0
+    print(f"scene: {len(views)} views of {args.size[0]}x{args.size[1]} in {work / 'scene'} ({render_s:.0f} s)", flush=True)
+    runs = {}
+    for n in sizes:
+        images, gt = subset(work / "scene", views, n, work / f"n{n}")
+        runs[n] = reconstruct_run(images, gt, work / f"n{n}" / "out", args)
+        r = runs[n]
+        print(f"{n} images: {r['num_registered']}/{r['num_images']} registered, AUC@5 {r['auc5']}, "
+              f"{r['wall_seconds'] / n:.2f} s/image", flush=True)
+    ray = []
+    workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
+    if workers:
+        n0 = sizes[0]
+        ray = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt",
+                           work / f"n{n0}" / "out" / "matches_raw.h5", work, workers, args.ray_pairs, args)
+    text = report(runs, ray)
+    print()
+    print(text)
+    out = args.json or work / "bench_scale.json"
+    out.write_text(json.dumps({"sizes": sizes, "image_size": list(args.size), "spacing": args.spacing,
+                               "num_neighbours": args.num_neighbours, "mapper_option": args.mapper,
+                               "render_seconds": render_s, "runs": {str(k): v for k, v in runs.items()},
+                               "ray": ray, "cpu_count": os.cpu_count()}, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
