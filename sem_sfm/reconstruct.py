@@ -107,6 +107,12 @@ class ReconstructConfig:
     # sem+sift: how SEM's matches are snapped to the SIFT baseline's keypoints (the rest merged with `tracks`;
     # verified with `verify` and mapped with `map`, as SEM's)
     hybrid: HybridConfig = field(default_factory=HybridConfig)
+    # --features sem+sift with --refine all: rounds of the model refinement on the hybrid's model (SEM's model gets
+    # refine.model_rounds). SIFT's keypoints already hold sub-pixel positions, so later rounds gain less there and
+    # each costs as much as the first (the hybrid holds SEM's and SIFT's observations): AUC@1 after 1/2/3 rounds on
+    # the demo 98.5/98.7/98.9 at 9.2/12.7/21.7 s, on the temple 19.6/20.5/20.6 at 7.2/15.0/24.2 s (one run each,
+    # on the hybrid's mapped model). One round keeps the hybrid within SEM's plus SIFT's time
+    hybrid_model_rounds: int = 1
 
 
 PRESETS = Presets(
@@ -604,7 +610,8 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
     result_dir = model_dir
     if conf.refine.enabled and conf.refine.after_mapping:  # --refine all: the model round on the hybrid's model too
         result_dir, map_key = _refine_model_stage(st, "hybrid_refine_model", image_path, conf, model_dir,
-                                                  hybrid_dir / "model_refined", map_key)
+                                                  hybrid_dir / "model_refined", map_key,
+                                                  rounds=conf.hybrid_model_rounds)
 
     def do_evaluate(reuse):
         m = evaluate_model(result_dir, reference_path)
@@ -626,17 +633,22 @@ def _hybrid_stages(st: "_Stages", image_path: Path, output_path: Path, names: li
 
 
 def _refine_model_stage(st: "_Stages", stage: str, image_path: Path, conf: ReconstructConfig, model_dir: Path,
-                        result_dir: Path, map_key: str) -> tuple[Path, str]:
-    """``--refine all``: the model round of :func:`sem_sfm.refine.refine_model` on a mapped model
+                        result_dir: Path, map_key: str, rounds: int | None = None) -> tuple[Path, str]:
+    """``--refine all``: the model rounds of :func:`sem_sfm.refine.refine_model` on a mapped model
     (``model_dir/sparse/0``: SEM's ``sem/``, or the hybrid's ``hybrid/model``) into ``result_dir``, as the
     stage ``stage``, with the distortion kept fixed when the mapper did. Its observations are refined
     against each point's best-fitting one, bundle-adjusted, filtered and completed. For the hybrid
     (``--features sem+sift``) only this round runs: its keypoints and matches (``features.h5``, the
     database) are left as they are, since a refinement before the database would move SIFT's keypoints.
+    ``rounds``: the number of model rounds instead of ``conf.refine.model_rounds`` (the hybrid's).
     Returns ``(result_dir, the key of what is evaluated)``."""
+    import dataclasses
+
     from .refine import algorithm_dict as refine_dict, describe_rounds, refine_model
 
     model_refine = _refine_conf_for_model(conf.refine, conf.map, model_dir)
+    if rounds is not None:  # (the hybrid's: ReconstructConfig.hybrid_model_rounds)
+        model_refine = dataclasses.replace(model_refine, model_rounds=rounds)
     key = config_hash({"map": map_key, "refine_model": refine_dict(model_refine)})
 
     def line(_):

@@ -351,6 +351,9 @@ def test_reconstruct_sem_plus_sift_refine_all_refines_the_hybrids_model(scene, t
     assert "reprojection error" in rows["hybrid_refine_model"] and "observations moved" in rows["hybrid_refine_model"]
     stats = json.loads((refined_dir / "config.json").read_text())["stats"]
     assert stats["moved"] > 0
+    assert len(stats["rounds"]) == ReconstructConfig().hybrid_model_rounds == 1  # the hybrid's own number of rounds
+    sem_rounds = json.loads((out / "sem_refined" / "config.json").read_text())["stats"]["rounds"]
+    assert len(sem_rounds) >= 1 and len(sem_rounds) <= ReconstructConfig().refine.model_rounds
     hm = info["metrics"]["SEM+SIFT"]
     mapped = evaluate_model(out / "hybrid" / "model", ref)
     again_eval = evaluate_model(refined_dir, ref)
