@@ -15,6 +15,11 @@ Example (the demo, from the matches of an earlier run)::
 
     python pipelines/bench_refine.py --image_path sample_scenes/demo/images \\
         --reference_model sample_scenes/demo/gt/colmap_text --source /tmp/demo_run --output /tmp/bench_refine_demo
+
+With ``--scene`` (a rendered scene folder, :mod:`sem_sfm.scenes.gt` layout: depth maps and true poses) the
+refined tracks are also compared with the true correspondences: per match ``(a, b)`` of ``tracks/`` and of
+``refined/``, the distance from the true position of ``a``'s keypoint in ``b`` to ``b``'s keypoint (median,
+share within 1 px), with the share of the refinement's searches refused.
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-VARIANTS = {"off": {}, "tracks": {"enabled": True}, "all": {"enabled": True, "after_mapping": True}}
+# explicit both ways: reconstruct's default is --refine all
+VARIANTS = {"off": {"enabled": False, "after_mapping": False}, "tracks": {"enabled": True, "after_mapping": False},
+            "all": {"enabled": True, "after_mapping": True}}
 
 
 def main(argv=None) -> int:
@@ -42,6 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="off,tracks,all", help="comma list of " + ", ".join(VARIANTS))
     ap.add_argument("--refine", default="{}", help="JSON overrides of RefineConfig for the 'on' variants")
     ap.add_argument("--no_sift", action="store_true", help="skip the SIFT baseline")
+    ap.add_argument("--scene", type=Path, help="rendered scene folder (gt/ depth and poses): errors of the tracks "
+                    "before and after the refinement against the true correspondences")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s", datefmt="%H:%M:%S")
 
@@ -65,7 +74,7 @@ def main(argv=None) -> int:
             out.mkdir(parents=True)  # the SIFT baseline's own cache (it recomputes if its settings changed)
             shutil.copytree(args.source / "sift", out / "sift")
             (out / "reconstruct.json").write_text(json.dumps({"stages": {}}) + "\n")
-        conf = from_dict(ReconstructConfig, {"refine": {**(over if VARIANTS[name] else {}), **VARIANTS[name]}})
+        conf = from_dict(ReconstructConfig, {"refine": {**(over if VARIANTS[name]["enabled"] else {}), **VARIANTS[name]}})
         t0 = time.perf_counter()
         info = reconstruct(args.image_path, out, conf, args.reference_model,
                            with_sift=(name == "off" and not args.no_sift), raw_matches_path=raw)
@@ -73,9 +82,15 @@ def main(argv=None) -> int:
             raw = out / "matches_raw.h5"
         stages = info["stages"]
         refine_s = sum(stages[k]["compute_seconds"] for k in ("refine", "refine_model") if k in stages
-                       and VARIANTS[name])
+                       and VARIANTS[name]["enabled"])
         rows[name] = {"metrics": info["metrics"]["SEM"], "refine_seconds": refine_s,
                       "seconds": time.perf_counter() - t0, "stage_table": info["stage_table"]}
+        if args.scene is not None and VARIANTS[name]["enabled"]:
+            rows[name]["truth"] = {"tracks": truth_errors(args.scene, out / "tracks"),
+                                   "refined": truth_errors(args.scene, out / "refined")}
+            st = json.loads((out / "refined" / "refine.json").read_text())["stats"]
+            rows[name]["truth"]["refused"] = round(st["refused"] / max(st["searches"], 1), 4)
+            print(f"  truth: {rows[name]['truth']}", flush=True)
         if "SIFT" in info["metrics"]:
             rows["SIFT"] = {"metrics": info["metrics"]["SIFT"], "refine_seconds": None}
         print("\n".join(f"  {n:<14} {s:8.2f}s  {d}" for n, s, d in info["stage_table"]), flush=True)
@@ -94,6 +109,28 @@ def main(argv=None) -> int:
               f"{m['mean_reprojection_error'] or float('nan'):7.3f} {m['mean_track_length']:6.2f} "
               f"{m['num_points3D']:>7} {rs:>8}")
     return 0
+
+
+def truth_errors(scene: Path, tracks_dir: Path) -> dict:
+    """Median distance (pixels) of the matches of ``tracks_dir`` (features.h5 / matches.h5) to the true
+    correspondences of a rendered scene, and the share within 1 px (matches whose truth is known)."""
+    import numpy as np
+
+    from sem_sfm.refine import read_tracks_files
+    from sem_sfm.scenes.gt import correspond, read_scene_gt, relative_pose
+
+    gt = read_scene_gt(scene)
+    names, kp, _, matches, _ = read_tracks_files(tracks_dir)
+    errs = []
+    for (a, b), m in matches.items():
+        if len(m) and a in gt and b in gt:
+            A, B = gt[a], gt[b]
+            pb, ok = correspond(np.asarray(kp[a], np.float64)[m[:, 0]], A["depth"], B["depth"], A["K"], B["K"],
+                                relative_pose(A["cam_from_world"], B["cam_from_world"]))
+            errs.append(np.linalg.norm(pb[ok] - kp[b][m[ok, 1]], axis=1))
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    return {"matches": int(len(e)), "median_px": round(float(np.median(e)), 4) if len(e) else None,
+            "within_1px": round(float(np.mean(e < 1.0)), 4) if len(e) else None}
 
 
 if __name__ == "__main__":

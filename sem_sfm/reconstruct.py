@@ -288,6 +288,11 @@ def reconstruct(
     conf = conf or ReconstructConfig()
     if conf.features not in FEATURE_MODES:
         raise SemSfmError(f"reconstruct: unknown features {conf.features!r} ({' | '.join(FEATURE_MODES)})")
+    if conf.refine.match_resize_max != conf.match.resize_max:  # the refinement scales with the size SEM matched at
+        import dataclasses
+
+        conf = dataclasses.replace(conf, refine=dataclasses.replace(conf.refine,
+                                                                    match_resize_max=conf.match.resize_max))
     image_path, output_path = Path(image_path), Path(output_path)
     scan = scan_for(image_path, scan)  # the run's only scan of the folder
     names = usable_names(scan, image_path)

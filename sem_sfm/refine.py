@@ -31,6 +31,19 @@ Detector-Free SfM, here without a forked COLMAP):
    pixels; otherwise the observation stays where it was. Everything is vectorised over
    observations (one ``grid_sample`` per image and chunk): time is proportional to the number of
    observations.
+
+   **Scale-aware, coarse to fine** (``coarse_to_fine``, features ``image``). SEM matched the images
+   at ``match_resize_max`` (640) pixels, so in an image ``f = long side / match_resize_max`` times
+   larger (a 3072-px photo: 4.8) its errors in original pixels are ``f`` times larger, mostly beyond
+   the 4-px window and bound. There the 1-px search is preceded by levels at steps ``f, f/2, ...``
+   (down to ``coarse_min_step``) pixels: patch samples and offsets that many pixels apart on the
+   image blurred and area-downsampled for the step (:func:`_level_map`; the first level sees what
+   SEM saw), radius ``ceil(max_move)`` at the first level and 2 at the next ones, each level
+   continuing from the previous one's peak (a peak on its window's border, or not clearly above the
+   offsets two or more steps away, leaves the position as it was). Moves may then reach ``max_move
+   x f``, and the warp's neighbourhood is ``f`` times wider (:func:`search_scales`); the 1-px and
+   quarter-pixel searches follow unchanged. Images of at most ``match_resize_max`` pixels are refined
+   exactly as without it.
 6. **Accept joins, merge.** Every observation is refined towards its own track's reference, and the
    observations of joined groups also towards the group's reference. A track of a group is joined
    when all its observations moved validly towards the group's reference and, in every image it
@@ -57,6 +70,7 @@ Measured in ``pipelines/bench_refine.py`` (figures in the comments of :class:`Re
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import time
@@ -98,6 +112,32 @@ class RefineConfig:
     max_move: float = 4.0  # a move longer than this (pixels) is refused (the observation stays)
     min_ncc: float = 0.5  # a move needs at least this peak correlation (-1..1)
     subpixel: bool = True  # a second search at quarter-pixel offsets around the best integer one
+    # scale-aware, coarse to fine (features "image" only; module doc): SEM matched the images at match_resize_max
+    # (MatchConfig.resize_max, 640 by default: a setting here, since the model round has no link to the matches; set
+    # it alike when matching at another size: run_refine warns when the tracks' raw matches record another value),
+    # so in an image f = long side / match_resize_max > 1 times larger its errors in original pixels are f times
+    # larger. There the 1-px search is preceded by levels at steps f, f/2, ... (down to coarse_min_step) original
+    # pixels, a move may reach max_move x f and the warp's neighbourhood is f times wider.
+    # Images of at most match_resize_max pixels are refined exactly as without it (demo: identical files). On a
+    # rendered demo at 2560x1920 (10 views, SEM's matches at 640; README): refused 32 -> 22 % of the searches,
+    # median error to the true correspondence 0.18 -> 0.12 px (2.09 before), --refine all AUC@1 93.8 -> 99.0
+    coarse_to_fine: bool = True
+    match_resize_max: int = 640
+    # levels f, f/2, f/4, ... down to this step (pixels). There, one level only (f; coarse_min_step 3): refused
+    # 23.2 % instead of 22.2 %, within 1 px 82.7 % instead of 83.0 %
+    coarse_min_step: float = 1.5
+    # a level's Gaussian blur (times its step) before it is area-downsampled to step / 2. There none gave 82.5 %
+    # of the matches within 1 px of the truth instead of 83.0 % (22.7 % refused instead of 22.2 %)
+    coarse_blur: float = 0.5
+    # a coarse level's move is taken only where its peak correlation beats every offset two or more steps from it
+    # by this much (else, as on its window's border, the position stays for the next level): along a 1-D texture
+    # (the planks) the correlation is a ridge whose top may lie far from the truth. There 0 / 0.02 / 0.05 / 0.1:
+    # 83.2 / 83.0 / 82.5 / 81.4 % of the matches within 1 px; view-0 grid with 0.3 px of noise: 3.5 / 2.3 / 2.0 /
+    # 1.9 % ending over 3 px off (1.9 % without the coarse levels)
+    coarse_margin: float = 0.02
+    # joins (join_radius) in an image f > 1 times larger than SEM's: the radius times f. There mean track length
+    # 2.43 -> 2.53 instead of 2.43, but --refine all AUC@1 97.2 instead of 99.0: off
+    scale_joins: bool = False
     # warp the reference patch by the local affine map between the two images, fitted to the 12 nearest
     # observations sharing tracks (job_affines). On demo views 1-2 apart: median error 0.62-0.65 px
     # unwarped, 0.20-0.22 px warped; 88% instead of 71% of the moves accepted (adjacent views)
@@ -163,6 +203,9 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
     if conf.model_rounds < 1:
         raise ConfigError(f"refine: model_rounds must be >= 1 (got {conf.model_rounds})")
+    if conf.match_resize_max < 0 or conf.coarse_min_step < 1.0 or conf.coarse_blur < 0:
+        raise ConfigError("refine: match_resize_max must be >= 0 (0 = SEM saw the original size), coarse_min_step "
+                          ">= 1 and coarse_blur >= 0")
 
 
 def algorithm_dict(conf: RefineConfig) -> dict:
@@ -187,6 +230,62 @@ class DenseMap:
     ay: float
     by: float
     size: tuple[int, int]  # original (width, height)
+    # coarse levels of this map, made once on demand (_level_map): step (original pixels) -> DenseMap
+    levels: dict = field(default_factory=dict, repr=False, compare=False)
+
+
+def _level_map(fmap: DenseMap, step: float, blur: float) -> DenseMap:
+    """The coarse level of ``fmap`` for searches ``step`` original pixels apart: blurred by a Gaussian of
+    ``blur x step`` feature pixels (against aliasing between samples ``step`` apart), then area-downsampled
+    by ``step / 2`` (two map pixels per step, so that bilinear samples hardly depend on their sub-pixel
+    phase; none below step 2): a map whose sample ``u`` is centred on feature coordinate
+    ``(u + 0.5) W' / w' - 0.5``. Made once per step and kept on ``fmap`` (memory: ``4 / step^2`` of it)."""
+    import cv2
+    import torch
+
+    key = (round(float(step), 6), round(float(blur), 6))
+    lv = fmap.levels.get(key)
+    if lv is not None:
+        return lv
+    c, hf, wf = fmap.data.shape
+    down = max(1.0, step / 2.0)
+    wl, hl = max(1, int(round(wf / down))), max(1, int(round(hf / down)))
+    src = fmap.data.numpy()
+    planes = []
+    for k in range(c):
+        g = np.ascontiguousarray(src[k])
+        if blur > 0:
+            g = cv2.GaussianBlur(g, (0, 0), blur * step)
+        if (wl, hl) != (wf, hf):
+            g = cv2.resize(g, (wl, hl), interpolation=cv2.INTER_AREA)
+        planes.append(g)
+    data = np.stack(planes).reshape(c, hl, wl)
+    sx, sy = wl / wf, hl / hf  # level u = (feature u + 0.5) sx - 0.5, feature u = x ax + bx
+    lv = DenseMap(torch.from_numpy(np.ascontiguousarray(data, np.float32)), fmap.ax * sx, (fmap.bx + 0.5) * sx - 0.5,
+                  fmap.ay * sy, (fmap.by + 0.5) * sy - 0.5, fmap.size)
+    fmap.levels[key] = lv
+    return lv
+
+
+def matcher_factor(size: tuple[int, int], conf: RefineConfig) -> float:
+    """How many times larger an image of ``size = (w, h)`` is than the one SEM matched
+    (``long side / match_resize_max``; 1 where it was not downscaled or ``match_resize_max`` is 0)."""
+    if conf.match_resize_max <= 0:
+        return 1.0
+    return max(1.0, max(size) / conf.match_resize_max)
+
+
+def coarse_steps(factor: float, conf: RefineConfig) -> list[float]:
+    """The coarse search steps (original pixels) before the 1-px search for an image ``factor`` times
+    larger than SEM's: ``factor, factor / 2, ...`` down to ``coarse_min_step`` (none when off, for the
+    backbone features, or at ``factor <= 1``)."""
+    if not conf.coarse_to_fine or conf.features != "image" or factor <= 1.0:
+        return []
+    steps, s = [], float(factor)
+    while s >= conf.coarse_min_step - 1e-9:
+        steps.append(s)
+        s /= 2.0
+    return steps
 
 
 def image_features(path: Path, conf: RefineConfig) -> DenseMap:
@@ -273,22 +372,25 @@ def _parabola(sm, s0, sp):
 
 
 def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, radius: int, conf: RefineConfig,
-                 affine=None):
+                 affine=None, patch_step: float | None = None, second: bool = False):
     """One window search for jobs (reference -> observation): offsets ``k * offsets_px`` for
-    ``k`` in ``[-radius, radius]^2``; returns best offset (sub-sample, pixels), its correlation,
-    and whether the peak lies inside the window (not on its border)."""
+    ``k`` in ``[-radius, radius]^2``, patch samples ``patch_step`` (default ``conf.patch_step``) pixels
+    apart; returns best offset (sub-sample, pixels), its correlation, and whether the peak lies
+    inside the window (not on its border); with ``second`` also the best correlation at least two
+    offsets from the peak."""
     import torch
 
     n = len(ref_img)
     r = conf.patch_radius
-    p = torch.arange(-r, r + 1, dtype=torch.float32) * conf.patch_step
+    patch_step = conf.patch_step if patch_step is None else patch_step
+    p = torch.arange(-r, r + 1, dtype=torch.float32) * patch_step
     py, px = torch.meshgrid(p, p, indexing="ij")
     patch = torch.stack([px.reshape(-1), py.reshape(-1)], -1)  # (P, 2)
     k = torch.arange(-radius, radius + 1, dtype=torch.float32) * offsets_px
     ky, kx = torch.meshgrid(k, k, indexing="ij")
     disp = torch.stack([kx.reshape(-1), ky.reshape(-1)], -1)  # (D, 2)
     D, P = len(disp), len(patch)
-    ratio = conf.patch_step / offsets_px
+    ratio = patch_step / offsets_px
     dil = int(round(ratio)) if abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1 else 0
     ref_xy_t = torch.from_numpy(ref_xy.astype(np.float32))
     if affine is not None:
@@ -348,7 +450,14 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
     ox = torch.where(inside, ox, torch.zeros_like(ox))
     oy = torch.where(inside, oy, torch.zeros_like(oy))
     move = torch.stack([(bx - radius).float() + ox, (by - radius).float() + oy], -1) * offsets_px
-    return move.numpy().astype(np.float64), peak.numpy().astype(np.float64), inside.numpy()
+    out = move.numpy().astype(np.float64), peak.numpy().astype(np.float64), inside.numpy()
+    if not second:
+        return out
+    # the best correlation at least two offsets away from the peak (a ridge or a repeated pattern: ambiguous)
+    gy, gx = torch.meshgrid(torch.arange(w), torch.arange(w), indexing="ij")
+    far = (torch.maximum((gx[None] - bx[:, None, None]).abs(), (gy[None] - by[:, None, None]).abs()) >= 2)
+    runner = torch.where(far, sgrid, torch.full_like(sgrid, -1.0)).reshape(n, -1).max(1).values
+    return (*out, runner.numpy().astype(np.float64))
 
 
 def search(fmaps: Mapping[int, DenseMap], ref_img: np.ndarray, ref_xy: np.ndarray, obs_img: np.ndarray,
@@ -381,11 +490,19 @@ def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
     new = np.array(obs_xy, dtype=np.float64, copy=True).reshape(-1, 2)
     ok = np.zeros(J, bool)
     ncc = np.full(J, -1.0)
+    # scale-aware: per image its coarse steps (none at f <= 1) and the factor of its move bound
+    steps_of = {i: tuple(coarse_steps(matcher_factor(fm.size, conf), conf)) for i, fm in fmaps.items()}
+    scales = search_scales(fmaps, conf)
+    move_scale = np.ones(len(sizes)) if scales is None else scales
     for a in range(0, J, conf.chunk):
         b = min(J, a + conf.chunk)
         ri, rxy, oi, oxy = ref_img[a:b], ref_xy[a:b], obs_img[a:b], obs_xy[a:b]
+        max_move = conf.max_move * move_scale[oi]
         with torch.inference_mode():
             af = None if affine is None else affine[a:b]
+            mc = _coarse_moves(fmaps, ri, rxy, oi, oxy, conf, af, steps_of)
+            if mc is not None:
+                oxy = oxy + mc
             m1, s1, in1 = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af)
             move, peak, good = m1, s1, in1
             if conf.subpixel:
@@ -393,14 +510,61 @@ def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
                 # the quarter-pixel window spans +-0.5 px: its peak on the border falls back to the first estimate
                 move = np.where(in2[:, None], m1 + m2, m1)
                 peak = np.where(in2, s2, s1)
+        if mc is not None:
+            move = move + mc
+            oxy = obs_xy[a:b]
         size = sizes[oi]
         cand = oxy + move
         inside_img = (cand >= -0.5).all(1) & (cand <= size - 0.5).all(1)
-        keep = good & (peak >= conf.min_ncc) & (np.linalg.norm(move, axis=1) <= conf.max_move) & inside_img
+        keep = good & (peak >= conf.min_ncc) & (np.linalg.norm(move, axis=1) <= max_move) & inside_img
         new[a:b][keep] = cand[keep]
         ok[a:b] = keep
         ncc[a:b] = peak
     return new, ok, ncc
+
+
+def search_scales(fmaps: Mapping[int, DenseMap], conf: RefineConfig) -> np.ndarray | None:
+    """Per image index, the factor by which the scale-aware search enlarges what is measured in pixels
+    of the image SEM saw (the move bound, the warp's neighbourhood): :func:`matcher_factor` where the
+    image has coarse levels, else 1. ``None`` when no image has any (everything as without them)."""
+    if not len(fmaps):
+        return None
+    out = np.ones(max(fmaps) + 1)
+    for i, fm in fmaps.items():
+        f = matcher_factor(fm.size, conf)
+        if coarse_steps(f, conf):
+            out[i] = f
+    return out if (out > 1.0).any() else None
+
+
+def _coarse_moves(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf: RefineConfig, affine, steps_of):
+    """The coarse levels of the scale-aware search (:func:`coarse_steps`) for one chunk of jobs: the move
+    ``(n, 2)`` (pixels) they find, zero for jobs in images without coarse levels; ``None`` when no job
+    of the chunk has any (the search is then exactly the single-level one)."""
+    groups: dict[tuple, list[int]] = {}
+    for j, i in enumerate(obs_img.tolist()):
+        st = steps_of.get(i, ())
+        if st:
+            groups.setdefault(st, []).append(j)
+    if not groups:
+        return None
+    move = np.zeros((len(obs_img), 2))
+    for steps, js in groups.items():
+        sel = np.asarray(js, np.int64)
+        ri, oi = ref_img[sel], obs_img[sel]
+        maps = {}
+        for k, step in enumerate(steps):
+            for i in np.unique(np.concatenate([ri, oi])).tolist():
+                maps[i] = _level_map(fmaps[i], step, conf.coarse_blur)
+            radius = int(np.ceil(conf.max_move - 1e-9)) if k == 0 else 2
+            m, peak, inside, runner = _search_once(maps, ri, ref_xy[sel], oi, obs_xy[sel] + move[sel], step, radius,
+                                                   conf, None if affine is None else affine[sel],
+                                                   conf.patch_step * step, second=True)
+            # a peak on the window's border (the optimum may lie outside) or not clearly above every offset two
+            # or more steps from it (a ridge along a 1-D texture, a repeated pattern) leaves the position as it was
+            take = inside & (peak - runner >= conf.coarse_margin)
+            move[sel] += np.where(take[:, None], m, 0.0)
+    return move
 
 
 def local_affines(ref_pts: np.ndarray, tgt_pts: np.ndarray, query: np.ndarray, k: int = 12,
@@ -442,9 +606,11 @@ def local_affines(ref_pts: np.ndarray, tgt_pts: np.ndarray, query: np.ndarray, k
 
 
 def job_affines(obs_img: np.ndarray, obs_xy: np.ndarray, obs_track: np.ndarray, jobs_ref: np.ndarray,
-                jobs_obs: np.ndarray, k: int = 12, max_dist: float = 48.0) -> np.ndarray:
+                jobs_obs: np.ndarray, k: int = 12, max_dist: float = 48.0,
+                dist_scale: np.ndarray | None = None) -> np.ndarray:
     """The reference-patch warp of every job (:func:`local_affines`), fitted per image pair to the
-    observations that share a track (all of them, not only direct matches)."""
+    observations that share a track (all of them, not only direct matches); ``dist_scale (n_images,)``
+    multiplies ``max_dist`` per reference image."""
     J = len(jobs_ref)
     out = np.tile(np.eye(2), (J, 1, 1))
     if J == 0:
@@ -475,7 +641,8 @@ def job_affines(obs_img: np.ndarray, obs_xy: np.ndarray, obs_track: np.ndarray, 
         cor = pk_order[lo:hi]
         if len(cor) < 6:
             continue
-        out[sel] = local_affines(obs_xy[a[cor]], obs_xy[b[cor]], obs_xy[jobs_ref[sel]], k, max_dist)
+        md = max_dist if dist_scale is None else max_dist * float(dist_scale[key // n_img])
+        out[sel] = local_affines(obs_xy[a[cor]], obs_xy[b[cor]], obs_xy[jobs_ref[sel]], k, md)
     return out
 
 
@@ -502,22 +669,25 @@ def _track_labels(names, keypoints, matches):
     return st["labels"], st
 
 
-def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf: RefineConfig) -> np.ndarray:
+def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf: RefineConfig,
+                 radius_scale: np.ndarray | None = None) -> np.ndarray:
     """Greedy joins of tracks (closest keypoint pairs first): group id per track.
 
     Two groups are joined when they have keypoints within ``join_radius`` in an image, and in every
-    image both have keypoints in, their first keypoints there are within ``join_radius``."""
+    image both have keypoints in, their first keypoints there are within ``join_radius`` (times
+    ``radius_scale[image]`` when given, ``(n_images,)``)."""
     from scipy.spatial import cKDTree
 
     group = np.arange(n_tracks)
     if conf.join_radius <= 0 or len(obs_img) == 0:
         return group
+    scale = np.ones(n_images) if radius_scale is None else np.asarray(radius_scale, np.float64)
     cand_d, cand_a, cand_b = [], [], []
     for i in range(n_images):
         sel = np.flatnonzero(obs_img == i)
         if len(sel) < 2:
             continue
-        pr = cKDTree(obs_xy[sel]).query_pairs(conf.join_radius, output_type="ndarray")
+        pr = cKDTree(obs_xy[sel]).query_pairs(conf.join_radius * scale[i], output_type="ndarray")
         if not len(pr):
             continue
         a, b = sel[pr[:, 0]], sel[pr[:, 1]]
@@ -525,7 +695,7 @@ def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf:
         a, b = a[diff], b[diff]
         cand_a.append(a)
         cand_b.append(b)
-        cand_d.append(np.linalg.norm(obs_xy[a] - obs_xy[b], axis=1))
+        cand_d.append(np.linalg.norm(obs_xy[a] - obs_xy[b], axis=1) / scale[i])
     if not cand_a:
         return group
     a, b, d = np.concatenate(cand_a), np.concatenate(cand_b), np.concatenate(cand_d)
@@ -546,7 +716,7 @@ def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf:
             x = parent[x]
         return x
 
-    r2 = conf.join_radius ** 2
+    r2 = (conf.join_radius * scale) ** 2  # per image
     for x, y in zip(ta.tolist(), tb.tolist()):
         gx, gy = find(x), find(y)
         if gx == gy:
@@ -559,7 +729,7 @@ def _join_groups(obs_img, obs_xy, obs_track, n_tracks: int, n_images: int, conf:
         compatible = True
         for img, pos in my.items():
             q = mx.get(img)
-            if q is not None and float(((q - pos) ** 2).sum()) > r2:
+            if q is not None and float(((q - pos) ** 2).sum()) > r2[img]:
                 compatible = False
                 break
         if not compatible:
@@ -628,7 +798,12 @@ def refine_tracks(names: Sequence[str], keypoints: Mapping[str, np.ndarray], sco
     # priority: keypoint score, ties by image order (deterministic)
     prio = obs_score - 1e-9 * obs_img
     ref_of_track = _first_per(obs_track, prio) if len(obs_track) else np.zeros(0, np.int64)
-    group = _join_groups(obs_img, obs_xy, obs_track, n_tracks, len(names), conf)
+    join_scale = None
+    if conf.scale_joins:
+        join_scale = np.ones(len(names))
+        for i, fm in fmaps.items():
+            join_scale[i] = matcher_factor(fm.size, conf)
+    group = _join_groups(obs_img, obs_xy, obs_track, n_tracks, len(names), conf, join_scale)
     obs_group = group[obs_track] if len(obs_track) else obs_track
     ref_of_group = _first_per(obs_group, prio) if len(obs_group) else np.zeros(0, np.int64)
     group_size = np.bincount(group, minlength=n_tracks) if n_tracks else np.zeros(0, np.int64)
@@ -641,7 +816,8 @@ def refine_tracks(names: Sequence[str], keypoints: Mapping[str, np.ndarray], sco
     jobs_obs = np.concatenate([j_own, j_grp])
     jobs_ref = np.concatenate([own_ref[j_own], grp_ref[j_grp]])
     t1 = time.perf_counter()
-    affine = job_affines(obs_img, obs_xy, obs_track, jobs_ref, jobs_obs) if conf.warp else None
+    affine = job_affines(obs_img, obs_xy, obs_track, jobs_ref, jobs_obs, dist_scale=search_scales(fmaps, conf)) \
+        if conf.warp else None
     new_xy, ok, ncc = search(fmaps, obs_img[jobs_ref], obs_xy[jobs_ref], obs_img[jobs_obs], obs_xy[jobs_obs], conf,
                              affine)
     t_search = time.perf_counter() - t1
@@ -783,6 +959,19 @@ def _image_signature(image_path: Path, names: Sequence[str]) -> list:
     return out
 
 
+def _recorded_resize_max(input_path: Path) -> int | None:
+    """The ``resize_max`` SEM's raw matches behind ``input_path`` were made at, as recorded by
+    :mod:`sem_sfm.match` (``tracks.json``'s source file, its ``config`` attribute); ``None`` if unknown."""
+    from . import h5io
+
+    try:
+        source = Path(json.loads((input_path / "tracks.json").read_text())["source"])
+        value = h5io.read_attrs(source)["config"]["match"]["resize_max"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return int(value) if isinstance(value, (int, float)) else None
+
+
 def read_tracks_files(input_path: Path):
     """``(names, keypoints, scores, matches, match_scores)`` of ``features.h5`` / ``matches.h5``."""
     from . import h5io
@@ -819,6 +1008,11 @@ def run_refine(image_path: str | Path, input_path: str | Path, output_path: str 
     if input_path.resolve() == output_path.resolve():
         raise SemSfmError("refine: --output_path must differ from --input_path (the input tracks are kept)")
     names, keypoints, scores, matches, match_scores = read_tracks_files(input_path)
+    recorded = _recorded_resize_max(input_path) if conf.coarse_to_fine else None
+    if recorded is not None and recorded != conf.match_resize_max:
+        logger.warning("refine: the matches behind %s were made at resize_max %d, but match_resize_max is %d: the "
+                       "scale-aware search assumes the latter (set it to %d)", input_path, recorded,
+                       conf.match_resize_max, recorded)
     key = config_hash({"refine": algorithm_dict(conf), "input": _input_signature(input_path),
                        "images": _image_signature(image_path, names)})
     info_path = output_path / "refine.json"
@@ -952,7 +1146,7 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
             affine[sel] = local_affines(projections[r][0][both], projections[k][0][both], xy[jobs_ref[sel]])
     from .config import replace
 
-    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01))
+    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01), coarse_to_fine=False)
     new_xy, ok, ncc = search(fmaps, obs_dense[jobs_ref], xy[jobs_ref], ci, cxy, small, affine)
     ok &= (ncc >= conf.complete_min_ncc) & (np.linalg.norm(new_xy - cxy, axis=1) <= conf.complete_max_distance)
     inv = {k: int(i) for i, k in dense_index.items()}
@@ -1034,7 +1228,8 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         ref = _first_per(track, -err)  # the best-fitting observation of each point
         ref_obs = ref[track]
         jobs = np.flatnonzero(ref_obs != np.arange(len(obs_img)))
-        affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs) if conf.warp else None
+        affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs, dist_scale=search_scales(fmaps, conf)) \
+            if conf.warp else None
         new_xy, ok, _ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs], conf,
                                   affine)
         moved = np.linalg.norm(new_xy - xy[jobs], axis=1)
@@ -1133,6 +1328,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--min_ncc", type=float, help="peak correlation a move needs")
     p.add_argument("--join_radius", type=float, help="join tracks with keypoints this close in a shared image (0 = never)")
     p.add_argument("--merge_radius", type=float, help="merge refined keypoints of one image this close")
+    p.add_argument("--coarse_to_fine", action=argparse.BooleanOptionalAction, default=None,
+                   help="scale-aware search in images larger than the one SEM matched (default on)")
+    p.add_argument("--match_resize_max", type=int,
+                   help="longest side of the images SEM matched (MatchConfig.resize_max, default 640)")
     p.add_argument("--overwrite", action="store_true", help="recompute even if cached")
     p.set_defaults(func=_cli)
 
@@ -1141,7 +1340,8 @@ def _cli(args) -> int:
     from .evaluate import find_model_dir
 
     over = {k: getattr(args, k) for k in ("features", "search_radius", "max_move", "min_ncc", "join_radius",
-                                          "merge_radius") if getattr(args, k) is not None}
+                                          "merge_radius", "coarse_to_fine", "match_resize_max")
+            if getattr(args, k) is not None}
     conf = PRESETS.get_conf(args.preset, over)
     inp = Path(args.input_path)
     if not (inp / "features.h5").is_file():
