@@ -20,6 +20,7 @@ import pytest
 
 from sem_sfm.cli import build_parser, main
 from sem_sfm.pairs import read_pairs
+from synthetic_scene import synthetic_scene_with_images
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sample_scenes" / "demo" / "images"
@@ -105,20 +106,8 @@ def model(tmp_path_factory):
     """A 12-image synthetic model, each 3D point seen by 3 images, and a folder with its (rendered) images."""
     root = tmp_path_factory.mktemp("covis")
     pycolmap.set_random_seed(3)
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig = 1, 1, 12
-    o.num_points3D, o.track_length = 60, 3
-    o.camera_width, o.camera_height = 160, 120
-    o.camera_params = [200.0, 80.0, 60.0, 0.0]
-    db = pycolmap.Database.open(str(root / "database.db"))
-    rec = pycolmap.synthesize_dataset(o, db)
-    db.close()
-    images = root / "images"
-    images.mkdir()
-    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), rec, str(images))
-    (root / "model").mkdir()
-    rec.write_binary(str(root / "model"))
-    return rec, root / "model", images
+    rec, images, _ = synthetic_scene_with_images(root, num_frames=12, num_points3D=60, track_length=3)
+    return rec, root / "gt", images
 
 
 def _shared_points(rec) -> dict[frozenset, int]:

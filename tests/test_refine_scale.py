@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_refine import _truth
 
 REPO = Path(__file__).resolve().parents[1]
 UP = 3
@@ -43,7 +44,6 @@ def large(demo, tmp_path_factory):
     import cv2
 
     from sem_sfm.images import read_image
-    from sem_sfm.scenes.gt import correspond, relative_pose
 
     images, gt = demo
     views = sorted(gt)
@@ -52,17 +52,8 @@ def large(demo, tmp_path_factory):
         g = read_image(images / v, grayscale=True)
         h, w = g.shape
         cv2.imwrite(str(out / v), cv2.resize(g, (w * UP, h * UP), interpolation=cv2.INTER_LINEAR))
-    a = gt[views[0]]
-    w, h = a["size"]
-    ys, xs = np.mgrid[12:h - 12:14, 12:w - 12:14]
-    p0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    truth, ok = {views[0]: p0}, np.ones(len(p0), bool)
-    for v in views[1:]:
-        b = gt[v]
-        truth[v], o = correspond(p0, a["depth"], b["depth"], a["K"], b["K"],
-                                 relative_pose(a["cam_from_world"], b["cam_from_world"]))
-        ok &= o
-    return out, views, {v: UP * (p[ok] + 0.5) - 0.5 for v, p in truth.items()}
+    _, truth = _truth(gt, step=14)
+    return out, views, {v: UP * (p + 0.5) - 0.5 for v, p in truth.items()}
 
 
 def _tracks(views, truth, noise, seed=0):
@@ -123,21 +114,11 @@ def test_coarse_to_fine_recovers_errors_of_a_downscaled_match(large):
 
 def test_images_at_the_matching_size_are_refined_as_before(demo):
     """At 640 px (the size SEM matched) the scale-aware setting changes nothing, bit for bit."""
-    from sem_sfm.scenes.gt import correspond, relative_pose
+
 
     images, gt = demo
     views = sorted(gt)
-    a = gt[views[0]]
-    w, h = a["size"]
-    ys, xs = np.mgrid[10:h - 10:20, 10:w - 10:20]
-    p0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    truth, ok = {views[0]: p0}, np.ones(len(p0), bool)
-    for v in views[1:]:
-        b = gt[v]
-        truth[v], o = correspond(p0, a["depth"], b["depth"], a["K"], b["K"],
-                                 relative_pose(a["cam_from_world"], b["cam_from_world"]))
-        ok &= o
-    truth = {v: p[ok] for v, p in truth.items()}
+    _, truth = _truth(gt, step=20)
     tracks = _tracks(views, truth, 1.5)
     fmaps = {}
     _, off = _refine(images, views, tracks, fmaps, coarse_to_fine=False, join_radius=3.0)
