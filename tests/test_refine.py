@@ -55,10 +55,11 @@ def _truth(gt, step=14):
     return views, {v: p[ok] for v, p in out.items()}
 
 
-def _tracks(views, truth, seed=0):
-    """Keypoints (view 0 exact, others noisy), scores, and matches of every pair (one track per point)."""
+def _tracks(views, truth, seed=0, noise=NOISE):
+    """Keypoints (view 0 exact: the reference, highest score; the others with Gaussian noise of ``noise`` px),
+    scores, and matches of every pair (one track per point)."""
     rng = np.random.default_rng(seed)
-    kp = {v: truth[v] + (0.0 if i == 0 else rng.normal(0.0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
+    kp = {v: truth[v] + (0.0 if i == 0 else rng.normal(0.0, noise, truth[v].shape)) for i, v in enumerate(views)}
     n = len(truth[views[0]])
     sc = {v: np.full(n, 3.0 if i == 0 else 1.0, np.float32) for i, v in enumerate(views)}
     ar = np.arange(n)

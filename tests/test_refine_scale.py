@@ -11,12 +11,11 @@ a pixel. At 640 px (``f = 1``) the setting changes nothing.
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_refine import _truth
+from test_refine import _tracks, _truth
 
 REPO = Path(__file__).resolve().parents[1]
 UP = 3
@@ -56,17 +55,6 @@ def large(demo, tmp_path_factory):
     return out, views, {v: UP * (p + 0.5) - 0.5 for v, p in truth.items()}
 
 
-def _tracks(views, truth, noise, seed=0):
-    """View 0 exact (the reference: highest score), the others with Gaussian noise; one track per point."""
-    rng = np.random.default_rng(seed)
-    kp = {v: truth[v] + (0.0 if i == 0 else rng.normal(0.0, noise, truth[v].shape)) for i, v in enumerate(views)}
-    n = len(truth[views[0]])
-    sc = {v: np.full(n, 3.0 if i == 0 else 1.0, np.float32) for i, v in enumerate(views)}
-    ar = np.arange(n)
-    matches = {(a, b): np.stack([ar, ar], 1) for a, b in itertools.combinations(views, 2)}
-    return kp, sc, matches, {k: np.ones(n, np.float32) for k in matches}
-
-
 def _refine(images, views, tracks, fmaps, **over):
     from sem_sfm.config import from_dict
     from sem_sfm.refine import RefineConfig, feature_extractor, refine_tracks
@@ -84,7 +72,7 @@ def test_coarse_to_fine_recovers_errors_of_a_downscaled_match(large):
     from sem_sfm.refine import matcher_factor
 
     images, views, truth = large
-    tracks = _tracks(views, truth, NOISE)
+    tracks = _tracks(views, truth, noise=NOISE)
     kp = tracks[0]
     before = np.concatenate([np.linalg.norm(kp[v] - truth[v], axis=1) for v in views[1:]])
     assert len(truth[views[0]]) >= 150 and np.median(before) > 4.0
@@ -119,7 +107,7 @@ def test_images_at_the_matching_size_are_refined_as_before(demo):
     images, gt = demo
     views = sorted(gt)
     _, truth = _truth(gt, step=20)
-    tracks = _tracks(views, truth, 1.5)
+    tracks = _tracks(views, truth, noise=1.5)
     fmaps = {}
     _, off = _refine(images, views, tracks, fmaps, coarse_to_fine=False, join_radius=3.0)
     _, on = _refine(images, views, tracks, fmaps, join_radius=3.0, scale_joins=True)
