@@ -20,6 +20,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 # the hybrid's own stages without the refinement (--refine off; its rounds are tested on their own)
 NO_REFINE = {"enabled": False, "after_mapping": False}
+SEEDED = {"random_seed": 0, "num_threads": 1}
+# reconstruct --features sem+sift, seeded and single-threaded, without the refinement (dict for from_dict)
+HYBRID_BASE = {"features": "sem+sift", "verify": SEEDED, "map": SEEDED, "refine": NO_REFINE,
+               "sift": {"num_threads": 1, "device": "cpu", "verify": SEEDED, "map": SEEDED}}
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +59,20 @@ def _sem_like(gt, a, b, rng, noise=0.5, step=8):
     p1, ok = correspond(p0, g0["depth"], g1["depth"], g0["K"], g1["K"],
                         relative_pose(g0["cam_from_world"], g1["cam_from_world"]))
     return p0[ok], p1[ok] + rng.normal(0, noise, (int(ok.sum()), 2)), rng.uniform(0.5, 1.0, int(ok.sum()))
+
+
+def _write_sem_like(raw: Path, gt, seed: int, noise: float, step: int = 8, min_matches: int = 30,
+                    keep: int | None = None) -> Path:
+    """SEM-like oracle matches (:func:`_sem_like`) of every pair with at least ``min_matches`` of them (at most
+    ``keep`` per pair) written to ``raw`` (matches_raw.h5)."""
+    from sem_sfm import h5io
+
+    rng = np.random.default_rng(seed)
+    for a, b in itertools.combinations(sorted(gt), 2):
+        p0, p1, sc = _sem_like(gt, a, b, rng, noise=noise, step=step)
+        if len(p0) >= min_matches:
+            h5io.write_raw_matches(raw, a, b, p0[:keep], p1[:keep], sc[:keep], {"config": {"oracle": noise}})
+    return raw
 
 
 def _transfer_error(gt, a, b, p0, p1):
@@ -181,15 +199,8 @@ def test_reconstruct_sem_plus_sift_maps_and_shows_three_columns(scene, tmp_path)
     from sem_sfm.reconstruct import ReconstructConfig, reconstruct
 
     images, gt, ref = scene
-    rng = np.random.default_rng(2)
-    raw = tmp_path / "raw.h5"
-    for a, b in itertools.combinations(sorted(gt), 2):
-        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.3)
-        if len(p0) >= 30:
-            h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.3}})
-    seeded = {"random_seed": 0, "num_threads": 1}
-    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
-                                         "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}})
+    raw = _write_sem_like(tmp_path / "raw.h5", gt, seed=2, noise=0.3)
+    conf = from_dict(ReconstructConfig, HYBRID_BASE)
     out = tmp_path / "out"
     info = reconstruct(images, out, conf, reference_path=ref, raw_matches_path=raw, with_sift=True)
     assert list(info["metrics"]) == ["SEM", "SEM+SIFT", "SIFT"]
@@ -248,7 +259,6 @@ def test_features_flag_default_is_sem():
 def test_match_into_database_sem_plus_sift_is_mapped(scene, tmp_path):
     """``sem-sfm match --database_path DB --features sem+sift``: SIFT's keypoints first, then SEM's; pycolmap maps
     the database (verified with SEM's inlier threshold)."""
-    from sem_sfm import h5io
     from sem_sfm.config import from_dict
     from sem_sfm.database import create_database, read_keypoints, read_matches
     from sem_sfm.mapping import MapConfig, VerifyConfig, run_mapping, verify
@@ -256,12 +266,7 @@ def test_match_into_database_sem_plus_sift_is_mapped(scene, tmp_path):
     from sem_sfm.workflow import WorkflowConfig, match_into_database
 
     images, gt, _ = scene
-    rng = np.random.default_rng(3)
-    raw = tmp_path / "raw.h5"
-    for a, b in itertools.combinations(sorted(gt), 2):
-        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.3)
-        if len(p0) >= 30:
-            h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.3}})
+    raw = _write_sem_like(tmp_path / "raw.h5", gt, seed=3, noise=0.3)
     db = create_database(images, tmp_path / "user.db")
     conf = from_dict(WorkflowConfig, {"features": "sem+sift", "sift": {"num_threads": 1, "device": "cpu"}})
     match_into_database(db, images, tmp_path / "work", conf=conf, raw_matches_path=raw)
@@ -298,20 +303,13 @@ def test_radius_and_tolerance_grow_with_sems_downscale():
 def test_sem_failing_alone_does_not_stop_sem_plus_sift(scene, tmp_path):
     """SEM's matches too few for SEM's own model (under SEM's 50 verified inliers a pair): ``--features sem+sift``
     still reconstructs from the union, and SEM's column says it failed."""
-    from sem_sfm import h5io
     from sem_sfm.config import from_dict
     from sem_sfm.reconstruct import ReconstructConfig, reconstruct
 
     images, gt, ref = scene
-    rng = np.random.default_rng(4)
-    raw = tmp_path / "raw.h5"
-    for a, b in itertools.combinations(sorted(gt), 2):
-        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.3, step=48)  # a sparse grid: few matches a pair
-        if len(p0) >= 8:
-            h5io.write_raw_matches(raw, a, b, p0[:40], p1[:40], s[:40], {"config": {"oracle": 0.3}})
-    seeded = {"random_seed": 0, "num_threads": 1}
-    conf = from_dict(ReconstructConfig, {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
-                                         "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}})
+    # a sparse grid: few matches a pair
+    raw = _write_sem_like(tmp_path / "raw.h5", gt, seed=4, noise=0.3, step=48, min_matches=8, keep=40)
+    conf = from_dict(ReconstructConfig, HYBRID_BASE)
     info = reconstruct(images, tmp_path / "out", conf, reference_path=ref, raw_matches_path=raw)
     assert list(info["metrics"]) == ["SEM", "SEM+SIFT"]
     assert info["metrics"]["SEM"].get("failed") and info["metrics"]["SEM"]["num_registered"] == 0
@@ -324,22 +322,14 @@ def test_reconstruct_sem_plus_sift_refine_all_refines_the_hybrids_model(scene, t
     (``hybrid/model_refined``, its own stage), the SEM+SIFT column is that refined model (lower reprojection error
     than the mapped one), the hybrid's SIFT keypoints keep their positions in its database, a re-run reuses the
     round, and ``--refine off`` serves the mapped hybrid model again."""
-    from sem_sfm import h5io
     from sem_sfm.config import from_dict
     from sem_sfm.database import read_keypoints
     from sem_sfm.evaluate import evaluate_model
     from sem_sfm.reconstruct import ReconstructConfig, reconstruct
 
     images, gt, ref = scene
-    rng = np.random.default_rng(5)
-    raw = tmp_path / "raw.h5"
-    for a, b in itertools.combinations(sorted(gt), 2):
-        p0, p1, s = _sem_like(gt, a, b, rng, noise=0.5)
-        if len(p0) >= 30:
-            h5io.write_raw_matches(raw, a, b, p0, p1, s, {"config": {"oracle": 0.5}})
-    seeded = {"random_seed": 0, "num_threads": 1}
-    base = {"features": "sem+sift", "verify": seeded, "map": seeded, "refine": NO_REFINE,
-            "sift": {"num_threads": 1, "device": "cpu", "verify": seeded, "map": seeded}}
+    raw = _write_sem_like(tmp_path / "raw.h5", gt, seed=5, noise=0.5)
+    base = HYBRID_BASE
     conf = from_dict(ReconstructConfig, {**base, "refine": {"enabled": True, "after_mapping": True}})
     out = tmp_path / "out"
     info = reconstruct(images, out, conf, reference_path=ref, raw_matches_path=raw, with_sift=True)
