@@ -99,6 +99,19 @@ class MatchConfig:
     executor: str = "local"
     num_workers: int = 0  # ray: actors (0 = one per CPU of the cluster; with a GPU, one per GPU)
     ray_address: str = ""  # ray: "HOST:PORT" of a running cluster (ray start --head); "" = start a local one
+    # full-resolution fine matching (sem_sfm.highres): refine image 1's point of every match again with SEM's fine
+    # stage on windows of the two images at higher resolutions (levels f, f/2, ... times resize_max, f = original /
+    # resize_max, each at least highres_min_factor), so that a photo larger than resize_max is matched to a
+    # fraction of its own pixels. Images of at most resize_max pixels are matched exactly as without it
+    highres: bool = False
+    highres_max: int = 0  # highres: longest side of the largest level (0 = the original image)
+    highres_min_factor: float = 1.25  # highres: no level below this scale of SEM's input
+    # highres: a level's move is kept only where the heatmap's std is at most this (0 = every move kept). On a
+    # rendered demo at 2560x1920 (6 pairs of views 1-2 apart, pipelines/bench_highres.py), median error to the true
+    # correspondence 1.90 px without the stage, 0.70 with 0.8 (67 % of the matches moved), 0.555 with 1.1, 0.553
+    # with none; a third pass at the largest level changed nothing (0.553)
+    highres_max_std: float = 0.0
+    highres_cache_mb: int = 2048  # highres: fine maps kept in memory (fp16 on the CPU; not part of the record)
 
 
 PRESETS = Presets(
@@ -147,14 +160,19 @@ def model_identity(conf: MatchConfig) -> dict:
 def stage_record(conf: MatchConfig) -> dict:
     """The configuration recorded in ``matches_raw.h5`` (what must agree for a cache to be reused).
 
-    ``device``, ``batch_size``, ``num_threads``, ``feature_cache_mb`` and the executor settings do not change the
-    matches and are left out, so a run started on a GPU can be finished on the CPU, or on a Ray cluster; ``rotation_search_size`` only counts when
-    ``rotation_search`` is on.
+    ``device``, ``batch_size``, ``num_threads``, ``feature_cache_mb``, ``highres_cache_mb`` and the executor settings
+    do not change the matches and are left out, so a run started on a GPU can be finished on the CPU, or on a Ray
+    cluster; ``rotation_search_size`` only counts when ``rotation_search`` is on, the ``highres_*`` settings only
+    when ``highres`` is.
     """
     d = to_dict(conf)
-    for k in ("device", "batch_size", "num_threads", "feature_cache_mb", "executor", "num_workers", "ray_address"):
+    for k in ("device", "batch_size", "num_threads", "feature_cache_mb", "executor", "num_workers", "ray_address",
+              "highres_cache_mb"):
         d.pop(k)
     d.pop("checkpoint")
+    if not conf.highres:  # matches made before the setting existed stay valid
+        for k in ("highres", "highres_max", "highres_min_factor", "highres_max_std"):
+            d.pop(k)
     if not conf.rotation_search:
         d.pop("rotation_search_size")
     return {"format": MATCHER_FORMAT, "match": d, "model": model_identity(conf)}
@@ -536,6 +554,11 @@ class PairMatcher:
         self.rot_counts: dict[int, int] = {}  # rotation_search: pairs per chosen rotation of image 1 (degrees)
         self.n_matches = 0
         self.n_dropped_by_masks = 0
+        self.highres = None
+        if conf.highres:
+            from .highres import HighResFine
+
+            self.highres = HighResFine(self.model, Path(image_path), conf, self.device)
 
     def stats(self) -> dict:
         """Counters of every pair matched so far (summed over workers by :func:`merge_stats`)."""
@@ -543,7 +566,8 @@ class PairMatcher:
         return {"fallbacks": dict(self.fallbacks), "rot_counts": dict(self.rot_counts), "n_matches": self.n_matches,
                 "n_dropped_by_masks": self.n_dropped_by_masks, "oom_events": list(self.guard.events),
                 "encodings_computed": None if ec is None else ec.computed,
-                "encodings_reused": None if ec is None else ec.lookups - ec.computed}
+                "encodings_reused": None if ec is None else ec.lookups - ec.computed,
+                "highres": None if self.highres is None else self.highres.stats()}
 
     def batches(self, pairs: Sequence[tuple[str, str]]) -> list[list[tuple[str, str]]]:
         """``pairs`` in batches of equal resized sizes (each image's pairs together: the encoding cache hits)."""
@@ -569,24 +593,28 @@ class PairMatcher:
         use_amp = conf.mixed_precision and self.device.startswith("cuda")
         from .safety import concat_outputs
 
+        # matches below min_confidence are dropped by filter_matches: not refined at all; the high-resolution fine
+        # stage needs the matches' coarse features
+        data = {"min_confidence": conf.min_confidence, "return_coarse_features": self.highres is not None}
+        extra = {"return_coarse_features": True} if self.highres is not None else None
+
         def forward(names0, names1, a, c):
             """SEM on ``a``/``c`` (B, 1, h, w) of images ``names0``/``names1``: each image encoded once per run
             (``enc_cache``); out of memory: the guard's path (smaller batches, then the CPU)."""
             if enc_cache is None:
-                return guard(a, c, use_amp)
+                return guard(a, c, use_amp, extra)
             from .safety import is_out_of_memory
 
             try:
                 e0 = encode_cached(model, enc_cache, names0, a, guard.device, use_amp)
                 e1 = encode_cached(model, enc_cache, names1, c, guard.device, use_amp)
                 with torch.inference_mode(), torch.autocast(guard.device.split(":")[0], enabled=use_amp):
-                    # matches below min_confidence are dropped by filter_matches: not refined at all
-                    return model.match_encoded(e0, e1, {"min_confidence": conf.min_confidence})
+                    return model.match_encoded(e0, e1, data)
             except Exception as e:  # noqa: BLE001 - filtered just below
                 if not is_out_of_memory(e):
                     raise
             enc_cache.clear()
-            return guard(a, c, use_amp)
+            return guard(a, c, use_amp, extra)
 
         # CPU: pairs side by side, one per thread (each single-threaded inside): SEM is many small ops, and a pair
         # per core beats splitting each pair's ops over the cores (sem_sfm.model.epipolar.for_blocks)
@@ -636,7 +664,7 @@ class PairMatcher:
             outs: dict[int, dict] = {}
 
             def match(_, i):
-                outs[i] = model.match_encoded(*pair_in[i], {"min_confidence": conf.min_confidence})
+                outs[i] = model.match_encoded(*pair_in[i], data)
 
             try:
                 with torch.inference_mode():
@@ -650,6 +678,7 @@ class PairMatcher:
 
         for bi, batch in enumerate(batches):
             im0, im1 = images_of(batch)  # (B, 1, h0, w0), (B, 1, h1, w1)
+            turned = [False] * len(batch)  # rotation_search: image 1 matched turned (no high-resolution stage)
             if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
                 outs = []
                 for b in range(len(batch)):
@@ -658,6 +687,7 @@ class PairMatcher:
                                                  im1[b : b + 1],
                                                  search_size=conf.rotation_search_size)
                     self.rot_counts[90 * k] = self.rot_counts.get(90 * k, 0) + 1
+                    turned[b] = k != 0
                     outs.append(o)
                 out = outs[0]
                 for b, o in enumerate(outs[1:], 1):
@@ -672,6 +702,7 @@ class PairMatcher:
             conf_ = out["confidence"].float().cpu().numpy()
             bidx = out["batch_indexes"].cpu().numpy()
             std = out["fine_std"].float().cpu().numpy()
+            cf0, cf1 = out.get("coarse_features0"), out.get("coarse_features1")
             results = []
             for b, (n0, n1) in enumerate(batch):
                 sel = np.flatnonzero(bidx == b)
@@ -679,8 +710,12 @@ class PairMatcher:
                                          std[sel], conf)]
                 _, o0, r0, a0 = cache.get(n0)
                 _, o1, r1, a1 = cache.get(n1)
-                k0 = _apply(a0, to_original(kp0[sel], r0, o0))
-                k1 = _apply(a1, to_original(kp1[sel], r1, o1))
+                k0 = to_original(kp0[sel], r0, o0)
+                k1 = to_original(kp1[sel], r1, o1)
+                if self.highres is not None and cf0 is not None and not turned[b]:
+                    ids = torch.from_numpy(sel)
+                    k1 = self.highres.refine(n0, n1, k0, k1, cf0[ids], cf1[ids], o0, r0, o1, r1)
+                k0, k1 = _apply(a0, k0), _apply(a1, k1)
                 if masks is not None:  # before the cap: max_matches counts kept matches
                     on = mask_filter(masks, n0, n1, k0, k1)
                     self.n_dropped_by_masks += int((~on).sum())
@@ -707,6 +742,10 @@ def merge_stats(parts: Sequence[dict]) -> dict:
         for k in ("encodings_computed", "encodings_reused"):
             if s[k] is not None:
                 out[k] = (out[k] or 0) + s[k]
+        if s.get("highres") is not None:
+            hr = out.setdefault("highres", {})
+            for k, v in s["highres"].items():
+                hr[k] = hr.get(k, 0) + v
     return out
 
 
@@ -814,6 +853,10 @@ def run_match(
         bar.close()
     fallbacks, rot_counts, n_matches = stats["fallbacks"], stats["rot_counts"], stats["n_matches"]
     n_dropped_by_masks = stats["n_dropped_by_masks"]
+    if conf.highres:
+        from .highres import describe as describe_highres
+
+        logger.info("match: %s", describe_highres(stats.get("highres")))
 
     elapsed = time.time() - t0
     summary = {
@@ -834,6 +877,8 @@ def run_match(
         "encodings_computed_this_run": stats["encodings_computed"],
         "encodings_reused_this_run": stats["encodings_reused"],
         "executor": conf.executor,
+        # the full-resolution fine stage (sem_sfm.highres): matches moved, pairs, fine maps computed, seconds
+        "highres_this_run": stats.get("highres"),
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
@@ -873,7 +918,8 @@ def add_cli(subparsers) -> None:
 
 
 #: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
-MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "min_confidence", "max_fine_std")
+MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "min_confidence", "max_fine_std", "highres",
+                     "highres_max")
 
 
 def add_match_filter_args(p) -> None:
@@ -887,6 +933,11 @@ def add_match_filter_args(p) -> None:
                         "(for cameras rolled against each other; about 2x the matching time at 640 px)")
     p.add_argument("--rotation_search_size", type=int, help="rotation search: longest side at which the four "
                    "turns are compared before the chosen one is matched at full size (0 = compare at full size)")
+    p.add_argument("--highres", action=argparse.BooleanOptionalAction, default=None,
+                   help="full-resolution fine matching: refine every match again with SEM's fine stage on windows of "
+                        "the images at higher resolutions, up to the original (images larger than --resize_max only; "
+                        "MatchConfig.highres)")
+    p.add_argument("--highres_max", type=int, help="--highres: longest side of the largest level (0 = original)")
     p.add_argument("--min_confidence", type=float, help="drop matches below this SEM confidence")
     p.add_argument("--max_fine_std", type=float, help="drop matches whose fine heatmap std exceeds this "
                    "(window units; 0 = off)")

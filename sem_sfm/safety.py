@@ -373,11 +373,12 @@ class OomFallback:
         self.device = device
         self.events: list[str] = []
 
-    def __call__(self, image0, image1, use_amp: bool = False) -> dict:
+    def __call__(self, image0, image1, use_amp: bool = False, extra: dict | None = None) -> dict:
+        """``extra``: more inputs of the model's forward (``return_coarse_features``)."""
         import torch
 
         try:
-            return self._forward(image0, image1, use_amp)
+            return self._forward(image0, image1, use_amp, extra)
         except Exception as e:  # noqa: BLE001 - filtered just below
             if not is_out_of_memory(e):
                 raise
@@ -389,26 +390,26 @@ class OomFallback:
             h = b // 2
             self._event(f"out of memory on {self.device} with a batch of {b} pairs "
                         f"({tuple(image0.shape[-2:])} px): splitting it into {h} + {b - h}")
-            first = self(image0[:h], image1[:h], use_amp)
-            second = self(image0[h:], image1[h:], use_amp)
+            first = self(image0[:h], image1[:h], use_amp, extra)
+            second = self(image0[h:], image1[h:], use_amp, extra)
             return concat_outputs(first, second, h)
         if self.device.startswith("cuda"):
             self._event(f"out of memory on {self.device} with a single pair ({tuple(image0.shape[-2:])} px): "
                         "continuing on the CPU (slower)")
             self.model.to("cpu")
             self.device = "cpu"
-            return self(image0, image1, use_amp)
+            return self(image0, image1, use_amp, extra)
         raise SemSfmError(
             f"match: out of memory on the CPU with a single pair of {tuple(image0.shape[-2:])} px images "
             f"({type(err).__name__}); use a smaller --resize_max"
         ) from None
 
-    def _forward(self, image0, image1, use_amp: bool) -> dict:
+    def _forward(self, image0, image1, use_amp: bool, extra: dict | None = None) -> dict:
         import torch
 
         dev = self.device
         with torch.inference_mode(), torch.autocast(dev.split(":")[0], enabled=use_amp and dev.startswith("cuda")):
-            return self.model({"image0": image0.to(dev), "image1": image1.to(dev)})
+            return self.model({"image0": image0.to(dev), "image1": image1.to(dev), **(extra or {})})
 
     def _event(self, msg: str) -> None:
         logger.warning("match: %s", msg)
@@ -426,6 +427,9 @@ def concat_outputs(a: dict, b: dict, offset: int) -> dict:
         "batch_indexes": torch.cat([a["batch_indexes"].cpu(), b["batch_indexes"].cpu() + offset]),
     }
     out["fine_std"] = torch.cat([a["fine_std"].float().cpu(), b["fine_std"].float().cpu()])
+    for k in ("coarse_features0", "coarse_features1"):
+        if k in a and k in b:
+            out[k] = torch.cat([a[k].float().cpu(), b[k].float().cpu()])
     fb: dict = {}
     for d in (a.get("fallbacks") or {}, b.get("fallbacks") or {}):
         for k, v in d.items():

@@ -7,6 +7,10 @@ the match are merged into every window entry, one self+cross linear layer runs o
 and the centre feature of window 0 is correlated with window 1. The softmax heatmap's expectation
 (in normalised window coordinates, [-1, 1]) and standard deviation refine image 1's point:
 ``keypoint1 = 8 * cell_j + offset * (w // 2) * 2`` input pixels. Image 0's point stays at the cell.
+
+:meth:`FineRefinement.refine_points` is the same computation on windows centred on any sub-pixel points of
+any 1/2 maps (bilinear samples, :func:`sample_windows`), given the coarse features of the matches: it runs
+SEM's fine stage again on the images at a higher resolution (``sem_sfm.highres``).
 """
 
 from __future__ import annotations
@@ -41,6 +45,33 @@ def gather_windows(feat: torch.Tensor, window: int, b_ids: torch.Tensor, cells: 
     xs = (cells % wc * stride)[:, None] + off[None]
     win = padded[b_ids[:, None, None], ys[:, :, None], xs[:, None, :]]  # (K, window, window, C)
     return win.reshape(-1, window * window, c)
+
+
+def sample_windows(feat: torch.Tensor, centres: torch.Tensor, window: int) -> torch.Tensor:
+    """``window x window`` windows of one 1/2 map, centred on sub-pixel points, sampled bilinearly.
+
+    ``feat (Hm, Wm, C)`` channels-last map of one image (any float dtype), ``centres (K, 2)`` (x, y) in map
+    pixels, pixel-centre origin (entry ``feat[v, u]`` sits at (u, v)) -> ``(K, window^2, C)`` float32, raster
+    order, samples one map pixel apart, zero outside the map (as :func:`gather_windows`' zero padding: at
+    integer centres the two give the same values).
+    """
+    hm, wm, c = feat.shape
+    r = window // 2
+    off = torch.arange(-r, r + 1, device=feat.device, dtype=torch.float32)
+    gy, gx = torch.meshgrid(off, off, indexing="ij")
+    xs = (centres[:, :1].float() + gx.reshape(1, -1)).reshape(-1)  # (K * w^2,)
+    ys = (centres[:, 1:].float() + gy.reshape(1, -1)).reshape(-1)
+    x0, y0 = torch.floor(xs), torch.floor(ys)
+    ax, ay = (xs - x0)[:, None], (ys - y0)[:, None]
+    x0, y0 = x0.long(), y0.long()
+    flat = feat.reshape(hm * wm, c)
+    out = torch.zeros((xs.shape[0], c), dtype=torch.float32, device=feat.device)
+    for dx, dy, wgt in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
+        xi, yi = x0 + dx, y0 + dy
+        inside = (xi >= 0) & (xi < wm) & (yi >= 0) & (yi < hm)
+        idx = (yi.clamp(0, hm - 1) * wm + xi.clamp(0, wm - 1))
+        out += flat[idx].float() * (wgt * inside[:, None])
+    return out.view(centres.shape[0], window * window, c)
 
 
 def spatial_expectation(heatmap: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -94,8 +125,30 @@ class FineRefinement(nn.Module):
         else:  # inference: the same windows, gathered for the K matches only
             win0 = gather_windows(f2_0, w, b_ids, i_ids)
             win1 = gather_windows(f2_1, w, b_ids, j_ids)
+        return self._heatmap(win0, win1, c0[b_ids, i_ids], c1[b_ids, j_ids])
+
+    def refine_points(self, f2_0: torch.Tensor, f2_1: torch.Tensor, xy0: torch.Tensor, xy1: torch.Tensor,
+                      coarse0: torch.Tensor, coarse1: torch.Tensor):
+        """The fine stage on windows centred on sub-pixel points of one image pair's 1/2 maps.
+
+        Args:
+            f2_0, f2_1: channels-last 1/2 maps ``(Hm, Wm, Cf)`` of image 0 / 1 (any resolution, any float dtype).
+            xy0, xy1: ``(K, 2)`` window centres (x, y) in map pixels, pixel-centre origin.
+            coarse0, coarse1: ``(K, C)`` the matches' coarse features after the coarse stage (``c0[b, i]``).
+        Returns:
+            offsets ``(K, 2)`` in [-1, 1] window units (x, y) from ``xy1`` and std ``(K,)``, as :meth:`forward`.
+        """
+        if xy0.shape[0] == 0:
+            return xy0.new_zeros((0, 2)), xy0.new_zeros((0,))
+        w = self.window
+        return self._heatmap(sample_windows(f2_0, xy0, w), sample_windows(f2_1, xy1, w), coarse0, coarse1)
+
+    def _heatmap(self, win0, win1, coarse0, coarse1):
+        """Windows ``(K, w*w, Cf)`` and coarse features ``(K, C)`` -> expectation and std of the heatmap."""
+        w = self.window
+        k = win0.shape[0]
         if self.concat_coarse:
-            cc = self.down_proj(torch.cat([c0[b_ids, i_ids], c1[b_ids, j_ids]], dim=0))  # (2K, Cf)
+            cc = self.down_proj(torch.cat([coarse0, coarse1], dim=0))  # (2K, Cf)
             cc0, cc1 = cc.split(k, dim=0)
             win0 = self.merge_feat(torch.cat([win0, cc0[:, None].expand_as(win0)], dim=-1))
             win1 = self.merge_feat(torch.cat([win1, cc1[:, None].expand_as(win1)], dim=-1))

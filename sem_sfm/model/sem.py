@@ -446,6 +446,8 @@ class SEM(nn.Module):
                 pixel-centre origin) used at every iteration instead of the estimate (oracle band, for
                 tests, ablations and benchmarks).
             ``return_log_matrices`` (optional bool): also return every ``log M_t`` (memory: (T+1) B L S).
+            ``return_coarse_features`` (optional bool): also return ``coarse_features0/1 (K, C)``, the coarse
+                features of each match after the coarse stage (what :meth:`refine_points` needs).
             ``min_confidence`` (optional float, inference): return (and refine) only the coarse matches with
                 confidence >= it (the others are returned by default, at ``coarse_threshold``); each match is
                 refined on its own, so the matches kept are the same either way.
@@ -551,6 +553,28 @@ class SEM(nn.Module):
                 return self._encode_tokens(tuple(image.shape[-2:]), g, c, f2)
 
         return self._threaded(image.device, run)
+
+    def fine_map(self, image: torch.Tensor) -> torch.Tensor:
+        """The backbone's 1/2 fine map of one image, channels last: ``(1, 1, H, W)`` -> ``(H_pad/2, W_pad/2, Cf)``
+        (entry (v, u) centred on input pixel (2u, 2v), pixel-centre origin; padding as in :meth:`encode`)."""
+        if not torch.is_tensor(image) or image.dim() != 4 or image.shape[:2] != (1, 1):
+            raise ValueError(f"SEM.fine_map: image must be a (1, 1, H, W) tensor, got {getattr(image, 'shape', None)}")
+        with self._stage("sem.backbone"):
+            return self.backbone(self._pad(image))[2][0].permute(1, 2, 0).contiguous()
+
+    def refine_points(self, map0: torch.Tensor, map1: torch.Tensor, kp0: torch.Tensor, kp1: torch.Tensor,
+                      coarse0: torch.Tensor, coarse1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """SEM's fine stage on matches of one pair at any resolution (the matches' coarse features given).
+
+        ``map0``/``map1``: :meth:`fine_map` of the two images at that resolution; ``kp0``/``kp1 (K, 2)`` the
+        matches in those images' input pixels (pixel-centre origin); ``coarse0``/``coarse1 (K, C)``: the
+        ``coarse_features0/1`` of :meth:`forward` (``return_coarse_features``). Returns image 1's refined points
+        ``(K, 2)`` (``kp1`` + the offset of the fine heatmap, at most ``(fine_window // 2) * 2`` pixels per axis)
+        and the heatmap's std ``(K,)`` (window units, as ``fine_std``). Image 0's points stay.
+        """
+        with self._stage("sem.fine"):
+            off, std = self.fine.refine_points(map0, map1, kp0 / 2.0, kp1 / 2.0, coarse0, coarse1)
+        return kp1 + off * float((self.conf.fine_window // 2) * 2), std
 
     def match_encoded(self, enc0: Mapping[str, Any], enc1: Mapping[str, Any],
                       data: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -801,6 +825,9 @@ class SEM(nn.Module):
             "fundamental": Fs,
             "band_share": band_share,
         }
+        if data.get("return_coarse_features"):  # for the fine stage at a higher resolution (refine_points)
+            out["coarse_features0"] = c0[b_ids, i_ids]
+            out["coarse_features1"] = c1[b_ids, j_ids]
         if gt is not None:
             out["gt_log_probs"] = torch.stack(gt_lp, dim=0)
             out["band_recall"] = band_recall
