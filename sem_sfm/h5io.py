@@ -504,9 +504,14 @@ def write_raw_matches(
     keypoints1: np.ndarray,
     scores: np.ndarray,
     attrs: Mapping[str, Any] | None = None,
+    turn: int = 0,
 ) -> None:
     """Write the dense matches of a pair: ``keypoints0 (K, 2)``, ``keypoints1 (K, 2)`` float32
-    (pixel centres, original images), ``scores (K,)`` float32. Replaces the pair in either order."""
+    (pixel centres, original images), ``scores (K,)`` float32. Replaces the pair in either order.
+
+    ``turn``: the quarter turns (counter-clockwise, :func:`sem_sfm.match.rotate_image`) image 1 was given when
+    the pair was matched (the points are still in image 1's own frame), stored as the group's ``turn`` attribute
+    when not 0 (:func:`read_raw_turn`)."""
     if name0 == name1:
         raise ValueError(f"pair of image {name0!r} with itself")
     k0 = _check_points(keypoints0, "keypoints0")
@@ -522,9 +527,19 @@ def write_raw_matches(
             f,
             key,
             {"keypoints0": k0, "keypoints1": k1, "scores": sc},
-            {"name0": name0, "name1": name1},
+            {"name0": name0, "name1": name1, **({"turn": int(turn) % 4} if int(turn) % 4 else {})},
             _pair_keys(name0, name1),
         )
+
+
+@_reader
+def read_raw_turn(path, name0: str, name1: str) -> int:
+    """The quarter turns of ``name1`` relative to ``name0`` the pair was matched with (:func:`write_raw_matches`'
+    ``turn``; 0 when none was stored), whichever order was stored."""
+    with _use(path, "r") as f:
+        g, rev = _read_pair_group(f, name0, name1)
+        turn = int(g.attrs.get("turn", 0)) % 4
+    return (-turn) % 4 if rev else turn
 
 
 @_reader

@@ -38,7 +38,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -103,6 +103,14 @@ class MatchConfig:
     # stage on windows of the two images at higher resolutions (levels f, f/2, ... times resize_max, f = original /
     # resize_max, each at least highres_min_factor), so that a photo larger than resize_max is matched to a
     # fraction of its own pixels. Images of at most resize_max pixels are matched exactly as without it
+    # automatic rotation (sem_sfm.rotation): after every pair is matched at 0 degrees, the strong pairs (below) join
+    # the images into groups; each pair between two groups gets the rotation search's decision (the four turns of
+    # image 1 compared at rotation_search_size; another turn than 0 matched at full size, kept where its matches
+    # are stronger). Costs nothing where the strong pairs join every image (the demo, the fountain)
+    auto_rotation: bool = True
+    # auto_rotation: a pair is strong when its matches of confidence >= 0.5 sum to at least this. Demo scene:
+    # overlapping pairs 445-967 at the right turn, 4-34 turned by 90 or 180 degrees; weakly overlapping pairs 4-34
+    auto_rotation_min_strength: float = 100.0
     highres: bool = False
     highres_max: int = 0  # highres: longest side of the largest level (0 = the original image)
     highres_min_factor: float = 1.25  # highres: no level below this scale of SEM's input
@@ -170,6 +178,9 @@ def stage_record(conf: MatchConfig) -> dict:
               "highres_cache_mb"):
         d.pop(k)
     d.pop("checkpoint")
+    if conf.rotation_search or not conf.auto_rotation:  # the automatic rotation's settings count only when it runs
+        for k in ("auto_rotation_min_strength",):
+            d.pop(k)
     if not conf.highres:  # matches made before the setting existed stay valid
         for k in ("highres", "highres_max", "highres_min_factor", "highres_max_std"):
             d.pop(k)
@@ -262,7 +273,6 @@ class _ImageCache:
         self.items: OrderedDict[str, tuple] = OrderedDict()
 
     def get(self, name: str):
-        import cv2
         import torch
 
         if name in self.items:
@@ -554,11 +564,28 @@ class PairMatcher:
         self.rot_counts: dict[int, int] = {}  # rotation_search: pairs per chosen rotation of image 1 (degrees)
         self.n_matches = 0
         self.n_dropped_by_masks = 0
+        self.chosen_turns: dict[tuple[str, str], int] = {}  # pairs matched turned (match_pairs' turns, rotation search)
         self.highres = None
         if conf.highres:
             from .highres import HighResFine
 
             self.highres = HighResFine(self.model, Path(image_path), conf, self.device)
+
+    def turn_scores(self, pair: tuple[str, str], turns=SEARCH_ROTATIONS) -> dict[int, float]:
+        """SEM's summed confidence of ``pair`` with image 1 turned by each of ``turns``, on copies shrunk to
+        ``rotation_search_size`` (as the rotation search ranks turns): turn -> score."""
+        import torch
+
+        a, c = self.cache.get(pair[0])[0][None], self.cache.get(pair[1])[0][None]
+        small = shrink_pair(a, c, self.conf.rotation_search_size)
+        s0, s1 = small if small is not None else (a, c)
+        use_amp = self.conf.mixed_precision and self.device.startswith("cuda")
+        out = {}
+        for k in turns:
+            o = self.guard(s0, rotate_image(s1, k), use_amp)
+            conf_ = o["confidence"].float()
+            out[k] = float(conf_[conf_ >= self.conf.min_confidence].sum()) if torch.is_tensor(conf_) else 0.0
+        return out
 
     def stats(self) -> dict:
         """Counters of every pair matched so far (summed over workers by :func:`merge_stats`)."""
@@ -584,7 +611,13 @@ class PairMatcher:
         """Every result of ``pairs`` (one list) and :meth:`stats` after them: one Ray task."""
         return [r for rs in self.match_pairs(pairs) for r in rs], self.stats()
 
-    def match_pairs(self, pairs: Sequence[tuple[str, str]]):
+    def match_pairs(self, pairs: Sequence[tuple[str, str]], turns: Mapping[tuple[str, str], tuple[int, ...]] | None = None):
+        """Yield the results of ``pairs``, a batch at a time (see the class doc).
+
+        ``turns``: the pairs are matched one at a time with image 1 turned by each of ``turns[pair]`` quarter
+        turns (several: compared at ``rotation_search_size``, the best matched at full size, as the rotation
+        search); :attr:`chosen_turns` records the turn of every pair matched turned.
+        """
         import torch
 
         conf, model, guard, enc_cache, cache, masks = (self.conf, self.model, self.guard, self.enc_cache, self.cache,
@@ -679,14 +712,16 @@ class PairMatcher:
         for bi, batch in enumerate(batches):
             im0, im1 = images_of(batch)  # (B, 1, h0, w0), (B, 1, h1, w1)
             turned = [False] * len(batch)  # rotation_search: image 1 matched turned (no high-resolution stage)
-            if conf.rotation_search:  # one pair at a time: rotated images may not share a shape
+            if conf.rotation_search or turns is not None:  # one pair at a time: rotated images may not share a shape
                 outs = []
                 for b in range(len(batch)):
                     names = ([batch[b][0]], [batch[b][1]])
+                    tried = SEARCH_ROTATIONS if turns is None else tuple(turns[batch[b]])
                     o, k = forward_best_rotation(lambda a, c, names=names: forward(*names, a, c), im0[b : b + 1],
-                                                 im1[b : b + 1],
-                                                 search_size=conf.rotation_search_size)
+                                                 im1[b : b + 1], rotations=tried,
+                                                 search_size=conf.rotation_search_size if len(tried) > 1 else 0)
                     self.rot_counts[90 * k] = self.rot_counts.get(90 * k, 0) + 1
+                    self.chosen_turns[batch[b]] = k
                     turned[b] = k != 0
                     outs.append(o)
                 out = outs[0]
@@ -799,11 +834,16 @@ def run_match(
             done = {p for p in pairs if h5io.find_pair(f, *p) is not None}
     todo = [p for p in pairs if p not in done]
     info_path = output_path.with_suffix(".json")
+    auto = conf.auto_rotation and not conf.rotation_search
     if not todo:
         logger.info("match: all %d pairs already in %s", len(pairs), output_path)
         if not output_path.exists():  # no pairs at all: still a valid (empty) file
             with h5io.open_h5(output_path, "a") as f:
                 f.attrs["config"] = _record_json(record)
+        elif auto and pairs and h5io.read_attrs(output_path).get("auto_rotation") != "done":  # interrupted there
+            masks = MaskSet(mask_path if masks_ident is not None else None, image_path, scan)
+            auto_rotation(image_path, pairs, output_path, conf, masks if masks.path is not None else None,
+                          {"config": _record_json(record)}, progress=progress)
         return output_path
     if done:
         logger.info("match: resuming, %d of %d pairs already done", len(done), len(pairs))
@@ -828,6 +868,11 @@ def run_match(
         bar.update(len(results))
 
     masks_arg = masks if masks.path is not None else None
+    matcher = None
+    if auto and output_path.exists():  # new pairs: the automatic rotation is to be decided again
+        with h5io.open_h5(output_path, "a") as f:
+            if "auto_rotation" in f.attrs:
+                del f.attrs["auto_rotation"]
     try:
         if conf.executor == "ray":
             from .distributed import run_on_ray
@@ -857,6 +902,7 @@ def run_match(
         from .highres import describe as describe_highres
 
         logger.info("match: %s", describe_highres(stats.get("highres")))
+    auto_info = auto_rotation(image_path, pairs, output_path, conf, masks_arg, attrs, matcher, progress) if auto else None
 
     elapsed = time.time() - t0
     summary = {
@@ -879,6 +925,8 @@ def run_match(
         "executor": conf.executor,
         # the full-resolution fine stage (sem_sfm.highres): matches moved, pairs, fine maps computed, seconds
         "highres_this_run": stats.get("highres"),
+        # the automatic rotation (sem_sfm.rotation): components of the strong pairs, images turned, pairs re-matched
+        "auto_rotation_this_run": auto_info,
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
@@ -886,6 +934,59 @@ def run_match(
         len(todo), elapsed, len(todo) / max(elapsed, 1e-9), n_matches / max(1, len(todo)), device, output_path,
     )
     return output_path
+
+
+def auto_rotation(image_path: Path, pairs: Sequence[tuple[str, str]], output_path: Path, conf: MatchConfig, masks,
+                  attrs: dict, matcher: "PairMatcher | None" = None, progress: bool = True) -> dict:
+    """The automatic rotation of :mod:`sem_sfm.rotation` on the finished ``output_path``: the pairs between the
+    groups of the strong pairs get the rotation search's decision (this process, ``matcher`` or a new
+    :class:`PairMatcher`), and the file is marked done (``attrs["auto_rotation"]``). Returns what it did."""
+    from tqdm import tqdm
+
+    from . import h5io
+    from .rotation import image_turns, pair_strength
+
+    t0 = time.time()
+    strength, stored = {}, {}
+    with h5io.open_h5(output_path, "r") as f:
+        for p in pairs:
+            strength[p] = pair_strength(h5io.read_raw_matches(f, *p)[2])
+            stored[p] = h5io.read_raw_turn(f, *p)
+    names = list(dict.fromkeys(n for p in pairs for n in p))
+    min_s = float(conf.auto_rotation_min_strength)
+    _, comp = image_turns(names, {p: stored[p] for p in pairs if strength[p] >= min_s})
+    sizes = [0] * (max(comp.values()) + 1 if comp else 0)
+    for n in names:
+        sizes[comp[n]] += 1
+    # one group: every image matched (nothing to do, no cost); no group of two: SEM matched nothing at all
+    between = [p for p in pairs if comp[p[0]] != comp[p[1]] and stored[p] == 0] if len(sizes) > 1 and sizes[0] > 1 \
+        else []
+    info: dict = {"groups": sizes, "screened": 0, "turned": {}}
+    if between:
+        matcher = matcher or PairMatcher(image_path, conf, masks)
+        with tqdm(total=len(between), unit="pair", desc="match (turns)", disable=not progress,
+                  dynamic_ncols=True) as bar:
+            for p in between:
+                sc = matcher.turn_scores(p, SEARCH_ROTATIONS)
+                k = max(sc, key=lambda t: (sc[t], -t))
+                info["screened"] += 1
+                if k:
+                    res = [r for rs in matcher.match_pairs([p], turns={p: (k,)}) for r in rs]
+                    if pair_strength(res[0][4]) > strength[p]:
+                        with h5io.open_h5(output_path, "a") as f:
+                            h5io.write_raw_matches(f, *res[0], attrs, turn=k)
+                        info["turned"][90 * k] = info["turned"].get(90 * k, 0) + 1
+                bar.update(1)
+    info["seconds"] = round(time.time() - t0, 3)
+    with h5io.open_h5(output_path, "a") as f:
+        f.attrs["auto_rotation"] = "done"
+    if between:
+        logger.info("match: automatic rotation: the strong pairs join the images in %d groups (%s); %d pairs between "
+                    "them compared turned, %d matched again turned (%s), %.1fs", len(sizes),
+                    ", ".join(map(str, sizes)), info["screened"], sum(info["turned"].values()),
+                    ", ".join(f"{d} degrees: {n}" for d, n in sorted(info["turned"].items())) or "none",
+                    info["seconds"])
+    return info
 
 
 def add_cli(subparsers) -> None:
@@ -918,8 +1019,8 @@ def add_cli(subparsers) -> None:
 
 
 #: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
-MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "min_confidence", "max_fine_std", "highres",
-                     "highres_max")
+MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "auto_rotation", "min_confidence",
+                     "max_fine_std", "highres", "highres_max")
 
 
 def add_match_filter_args(p) -> None:
@@ -933,6 +1034,10 @@ def add_match_filter_args(p) -> None:
                         "(for cameras rolled against each other; about 2x the matching time at 640 px)")
     p.add_argument("--rotation_search_size", type=int, help="rotation search: longest side at which the four "
                    "turns are compared before the chosen one is matched at full size (0 = compare at full size)")
+    p.add_argument("--auto_rotation", action=argparse.BooleanOptionalAction, default=None,
+                   help="after matching, give the pairs between the groups of images SEM matched well the rotation "
+                        "search (image 1 turned by 90/180/270 degrees where that matches better; on by default; "
+                        "costs nothing where the well-matched pairs join every image; MatchConfig.auto_rotation)")
     p.add_argument("--highres", action=argparse.BooleanOptionalAction, default=None,
                    help="full-resolution fine matching: refine every match again with SEM's fine stage on windows of "
                         "the images at higher resolutions, up to the original (images larger than --resize_max only; "

@@ -34,6 +34,17 @@ def _engines() -> list[str]:
 
 @pytest.mark.skipif(not _engines(), reason="neither onnxruntime nor openvino installed")
 def test_engine_parts_give_the_eager_matches():
+    """Run in a child process: with ONNX Runtime's and OpenVINO's native libraries loaded into pytest's own
+    process, a later test (test_interrupt's Ctrl-C of sem_sfm.model.epipolar.for_blocks' threads) crashed the
+    whole run with a segmentation fault."""
+    import subprocess
+
+    code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_engines; test_engines._check()"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, (r.stdout[-4000:], r.stderr[-4000:])
+
+
+def _check():
     from sem_sfm.match import MatchConfig, load_model
 
     torch.set_num_threads(1)
