@@ -29,19 +29,13 @@ def truth_distances(scene: Path, raw_path: Path, pairs):
     import numpy as np
 
     from sem_sfm import h5io
-    from sem_sfm.scenes.gt import correspond, read_depth_png, read_scene_gt, relative_pose
+    from sem_sfm.scenes.gt import SceneTruth
 
-    gt = read_scene_gt(scene, load_depth=False)  # depth read only for the views matched (a partial render)
-    depth = {}
+    truth = SceneTruth(scene)
     out = []
     for a, b in pairs:
-        for n in (a, b):
-            if n not in depth:
-                depth[n] = read_depth_png(scene / "gt" / "depth" / (Path(n).stem + ".png"))
         k0, k1, _ = h5io.read_raw_matches(raw_path, a, b)
-        A, B = gt[a], gt[b]
-        pb, ok = correspond(k0.astype(np.float64), depth[a], depth[b], A["K"], B["K"],
-                            relative_pose(A["cam_from_world"], B["cam_from_world"]))
+        pb, ok = truth.carry(a, b, k0)
         out.append(np.linalg.norm(pb[ok] - k1[ok], axis=1))
     return np.concatenate(out) if out else np.zeros(0)
 

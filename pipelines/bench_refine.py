@@ -117,23 +117,14 @@ def truth_errors(scene: Path, tracks_dir: Path) -> dict:
     import numpy as np
 
     from sem_sfm.refine import read_tracks_files
-    from sem_sfm.scenes.gt import correspond, read_depth_png, read_scene_gt, relative_pose
+    from sem_sfm.scenes.gt import SceneTruth
 
-    gt = read_scene_gt(scene, load_depth=False)  # depth of the views matched only (a render of some views)
-    depth = {}
-
-    def depth_of(n):
-        if n not in depth:
-            depth[n] = read_depth_png(scene / "gt" / "depth" / (Path(n).stem + ".png"))
-        return depth[n]
-
+    truth = SceneTruth(scene)
     names, kp, _, matches, _ = read_tracks_files(tracks_dir)
     errs = []
     for (a, b), m in matches.items():
-        if len(m) and a in gt and b in gt:
-            A, B = gt[a], gt[b]
-            pb, ok = correspond(np.asarray(kp[a], np.float64)[m[:, 0]], depth_of(a), depth_of(b), A["K"], B["K"],
-                                relative_pose(A["cam_from_world"], B["cam_from_world"]))
+        if len(m) and a in truth.views and b in truth.views:
+            pb, ok = truth.carry(a, b, kp[a][m[:, 0]])
             errs.append(np.linalg.norm(pb[ok] - kp[b][m[ok, 1]], axis=1))
     e = np.concatenate(errs) if errs else np.zeros(0)
     return {"matches": int(len(e)), "median_px": round(float(np.median(e)), 4) if len(e) else None,

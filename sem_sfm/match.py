@@ -423,6 +423,16 @@ def shrink_pair(im0, im1, size: int):
     return one(im0), one(im1)
 
 
+def rank_turns(forward, im0, im1, rotations=SEARCH_ROTATIONS, search_size: int = 0):
+    """``forward(im0, rotate_image(im1, k))`` for every ``k`` of ``rotations`` on ONE pair, on copies shrunk to
+    ``search_size`` (:func:`shrink_pair`; 0 or already that small: full size). Returns ``(scores, outs, shrunk)``:
+    turn -> summed confidence of its matches, turn -> output (of the shrunk copies when ``shrunk``)."""
+    small = shrink_pair(im0, im1, search_size)
+    s0, s1 = small if small is not None else (im0, im1)
+    outs = {k: forward(s0, rotate_image(s1, k)) for k in rotations}
+    return {k: float(o["confidence"].float().sum()) for k, o in outs.items()}, outs, small is not None
+
+
 def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS, search_size: int = 0):
     """Run ``forward(im0, rotate_image(im1, k))`` for every ``k`` of ``rotations`` on ONE pair (``im0/im1 (1, 1, h, w)``)
     and keep the output whose matches have the largest summed confidence. Returns ``(out, k)``; ``out``'s
@@ -431,16 +441,9 @@ def forward_best_rotation(forward, im0, im1, rotations=SEARCH_ROTATIONS, search_
     ``search_size > 0``: the turns are compared on copies shrunk to that longest side (:func:`shrink_pair`), and the
     chosen turn is then matched once at full size (the comparison needs only the ranking of the summed confidences,
     not precise points)."""
-    small = shrink_pair(im0, im1, search_size)
-    s0, s1 = small if small is not None else (im0, im1)
-    best, best_k, best_score = None, 0, -1.0
-    for k in rotations:
-        out = forward(s0, rotate_image(s1, k))
-        score = float(out["confidence"].float().sum())
-        if score > best_score:
-            best, best_k, best_score = out, k, score
-    if small is not None:
-        best = forward(im0, rotate_image(im1, best_k))
+    scores, outs, shrunk = rank_turns(forward, im0, im1, rotations, search_size)
+    best_k = max(rotations, key=lambda k: (scores[k], -rotations.index(k)))  # a tie: the first turn tried
+    best = forward(im0, rotate_image(im1, best_k)) if shrunk else outs[best_k]
     if best_k:
         import torch
 
@@ -573,19 +576,12 @@ class PairMatcher:
 
     def turn_scores(self, pair: tuple[str, str], turns=SEARCH_ROTATIONS) -> dict[int, float]:
         """SEM's summed confidence of ``pair`` with image 1 turned by each of ``turns``, on copies shrunk to
-        ``rotation_search_size`` (as the rotation search ranks turns): turn -> score."""
-        import torch
-
-        a, c = self.cache.get(pair[0])[0][None], self.cache.get(pair[1])[0][None]
-        small = shrink_pair(a, c, self.conf.rotation_search_size)
-        s0, s1 = small if small is not None else (a, c)
+        ``rotation_search_size``, as the rotation search ranks turns (:func:`rank_turns`): turn -> score."""
         use_amp = self.conf.mixed_precision and self.device.startswith("cuda")
-        out = {}
-        for k in turns:
-            o = self.guard(s0, rotate_image(s1, k), use_amp)
-            conf_ = o["confidence"].float()
-            out[k] = float(conf_[conf_ >= self.conf.min_confidence].sum()) if torch.is_tensor(conf_) else 0.0
-        return out
+        extra = {"min_confidence": self.conf.min_confidence}
+        a, c = self.cache.get(pair[0])[0][None], self.cache.get(pair[1])[0][None]
+        return rank_turns(lambda x, y: self.guard(x, y, use_amp, extra), a, c, tuple(turns),
+                          self.conf.rotation_search_size)[0]
 
     def stats(self) -> dict:
         """Counters of every pair matched so far (summed over workers by :func:`merge_stats`)."""
@@ -628,8 +624,8 @@ class PairMatcher:
 
         # matches below min_confidence are dropped by filter_matches: not refined at all; the high-resolution fine
         # stage needs the matches' coarse features
-        data = {"min_confidence": conf.min_confidence, "return_coarse_features": self.highres is not None}
-        extra = {"return_coarse_features": True} if self.highres is not None else None
+        extra = {"return_coarse_features": self.highres is not None}
+        data = {"min_confidence": conf.min_confidence, **extra}
 
         def forward(names0, names1, a, c):
             """SEM on ``a``/``c`` (B, 1, h, w) of images ``names0``/``names1``: each image encoded once per run
@@ -944,7 +940,7 @@ def auto_rotation(image_path: Path, pairs: Sequence[tuple[str, str]], output_pat
     from tqdm import tqdm
 
     from . import h5io
-    from .rotation import image_turns, pair_strength
+    from .rotation import pair_strength, strong_groups
 
     t0 = time.time()
     strength, stored = {}, {}
@@ -954,7 +950,7 @@ def auto_rotation(image_path: Path, pairs: Sequence[tuple[str, str]], output_pat
             stored[p] = h5io.read_raw_turn(f, *p)
     names = list(dict.fromkeys(n for p in pairs for n in p))
     min_s = float(conf.auto_rotation_min_strength)
-    _, comp = image_turns(names, {p: stored[p] for p in pairs if strength[p] >= min_s})
+    comp = strong_groups(names, [p for p in pairs if strength[p] >= min_s])
     sizes = [0] * (max(comp.values()) + 1 if comp else 0)
     for n in names:
         sizes[comp[n]] += 1

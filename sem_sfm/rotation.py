@@ -8,7 +8,7 @@ among landscape ones, a turntable ring whose views roll around it) gives pairs S
 1. A pair is *strong* when the summed confidence of its matches of at least :data:`STRONG_CONFIDENCE` is at
    least ``auto_rotation_min_strength`` (:func:`pair_strength`). On the demo scene, overlapping pairs score
    445-967 at the right turn and 4-34 turned by 90 or 180 degrees; weakly overlapping pairs 4-34 at any turn.
-2. The strong pairs join the images into groups (:func:`image_turns`' components).
+2. The strong pairs join the images into groups (:func:`strong_groups`).
 3. One group holding every image (the demo, the fountain), or no strong pair at all: nothing more is done.
    Otherwise every pair between two groups gets the rotation search's decision: the four turns of image 1
    compared on copies shrunk to ``rotation_search_size``; where another turn than 0 wins, the pair is matched
@@ -21,7 +21,7 @@ the step is done, so an interrupted run resumes (the groups are found again from
 from __future__ import annotations
 
 from collections import deque
-from typing import Iterable, Mapping
+from typing import Iterable
 
 import numpy as np
 
@@ -35,36 +35,28 @@ def pair_strength(scores: np.ndarray) -> float:
     return float(s[s >= STRONG_CONFIDENCE].sum())
 
 
-def image_turns(names: Iterable[str], edges: Mapping[tuple[str, str], int]) -> tuple[dict[str, int], dict[str, int]]:
-    """Components of the strong pairs and each image's turn relative to its component's first image.
-
-    ``edges``: strong pair ``(a, b)`` -> the quarter turns image ``b`` was matched with (``t_b = t_a + k``).
-    Returns ``(turn, component)``: name -> turn in 0..3, name -> component index (0 = the largest; ties: the one
-    whose first image comes first in ``names``). Breadth first in the order of ``names``; an edge that
-    contradicts turns already set (a cycle of inconsistent turns) is ignored.
-    """
+def strong_groups(names: Iterable[str], strong: Iterable[tuple[str, str]]) -> dict[str, int]:
+    """The connected components of the strong pairs: name -> group index, 0 the largest (ties: the group whose first
+    image comes first in ``names``); an image in no strong pair is a group of its own."""
     names = list(dict.fromkeys(names))
-    adj: dict[str, list[tuple[str, int]]] = {n: [] for n in names}
-    for (a, b), k in edges.items():
+    adj: dict[str, list[str]] = {n: [] for n in names}
+    for a, b in strong:
         if a in adj and b in adj:
-            adj[a].append((b, k % 4))
-            adj[b].append((a, (-k) % 4))
-    turn: dict[str, int] = {}
+            adj[a].append(b)
+            adj[b].append(a)
+    seen: set = set()
     comps: list[list[str]] = []
     for start in names:
-        if start in turn:
+        if start in seen:
             continue
-        turn[start] = 0
-        comp = [start]
-        queue = deque([start])
+        seen.add(start)
+        comp, queue = [start], deque([start])
         while queue:
-            a = queue.popleft()
-            for b, k in adj[a]:
-                if b not in turn:
-                    turn[b] = (turn[a] + k) % 4
+            for b in adj[queue.popleft()]:
+                if b not in seen:
+                    seen.add(b)
                     comp.append(b)
                     queue.append(b)
         comps.append(comp)
     order = sorted(range(len(comps)), key=lambda i: (-len(comps[i]), i))
-    component = {n: rank for rank, i in enumerate(order) for n in comps[i]}
-    return turn, component
+    return {n: rank for rank, i in enumerate(order) for n in comps[i]}

@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from sem_sfm import h5io  # noqa: E402
-from sem_sfm.rotation import image_turns, pair_strength  # noqa: E402
+from sem_sfm.rotation import pair_strength, strong_groups  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "sample_scenes" / "demo"
@@ -20,14 +20,10 @@ VIEWS = [f"view_{i:03d}.png" for i in (1, 2, 3, 4, 5)]
 TURNED = {"view_004.png", "view_005.png"}  # stored rotated by 180 degrees
 
 
-def test_image_turns_components_and_turns():
-    edges = {("a", "b"): 0, ("b", "c"): 1, ("d", "e"): 2}
-    turn, comp = image_turns(["a", "b", "c", "d", "e", "f"], edges)
-    assert comp == {"a": 0, "b": 0, "c": 0, "d": 1, "e": 1, "f": 2}
-    assert turn == {"a": 0, "b": 0, "c": 1, "d": 0, "e": 2, "f": 0}
-    # a cycle of inconsistent turns: the edge found last (breadth first from "a") is ignored
-    turn, _ = image_turns(["a", "b", "c"], {("a", "b"): 1, ("b", "c"): 1, ("a", "c"): 0})
-    assert turn == {"a": 0, "b": 1, "c": 0}
+def test_strong_groups_and_pair_strength():
+    groups = strong_groups(["f", "a", "b", "c", "d", "e"], [("a", "b"), ("b", "c"), ("d", "e"), ("x", "a")])
+    assert groups == {"a": 0, "b": 0, "c": 0, "d": 1, "e": 1, "f": 2}  # largest first; f alone; x is not an image
+    assert strong_groups(["p", "q"], []) == {"p": 0, "q": 1}  # equal sizes: in the order of the names
     assert pair_strength(np.array([0.2, 0.5, 0.9])) == pytest.approx(1.4)
 
 
@@ -45,19 +41,18 @@ def turned_views(tmp_path_factory):
 
 def _truth_share(raw: Path, pairs) -> dict:
     """Per pair, the share of matches within 3 px of the true correspondence (stored frames)."""
-    from sem_sfm.scenes.gt import correspond, read_scene_gt, relative_pose
+    from sem_sfm.scenes.gt import SceneTruth
 
-    gt = read_scene_gt(DEMO)
+    truth = SceneTruth(DEMO)
     out = {}
     for a, b in pairs:
         k0, k1, _ = h5io.read_raw_matches(raw, a, b)
-        w, h = gt[a]["size"]
+        w, h = truth.views[a]["size"]
 
         def up(p, n):  # stored (turned) frame -> the rendered frame
             return np.stack([w - 1 - p[:, 0], h - 1 - p[:, 1]], 1) if n in TURNED else p
 
-        pb, ok = correspond(up(k0, a).astype(np.float64), gt[a]["depth"], gt[b]["depth"], gt[a]["K"], gt[b]["K"],
-                            relative_pose(gt[a]["cam_from_world"], gt[b]["cam_from_world"]))
+        pb, ok = truth.carry(a, b, up(k0, a))
         err = np.linalg.norm(pb[ok] - up(k1, b)[ok], axis=1)
         out[(a, b)] = float(np.mean(err < 3.0)) if len(err) else 0.0
     return out

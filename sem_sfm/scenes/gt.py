@@ -231,6 +231,28 @@ def read_scene_gt(scene_path: str | Path, load_depth: bool = True) -> dict[str, 
     return dict(sorted(out.items()))
 
 
+class SceneTruth:
+    """Exact correspondences between the views of a written scene (:func:`read_scene_gt`, :func:`correspond`);
+    each depth map is read once, and only for the views asked (a scene rendered for some of its views works)."""
+
+    def __init__(self, scene_path: str | Path):
+        self.root = Path(scene_path)
+        self.views = read_scene_gt(self.root, load_depth=False)
+        self._depth: dict[str, np.ndarray] = {}
+
+    def depth(self, name: str) -> np.ndarray:
+        if name not in self._depth:
+            self._depth[name] = read_depth_png(self.root / "gt" / "depth" / (Path(name).stem + ".png"))
+        return self._depth[name]
+
+    def carry(self, a: str, b: str, points_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where ``points_a (N, 2)`` (pixel-centre coordinates of view ``a``) appear in view ``b``: ``correspond``'s
+        ``(points_b (N, 2), valid (N,))``."""
+        A, B = self.views[a], self.views[b]
+        return correspond(np.asarray(points_a, np.float64), self.depth(a), self.depth(b), A["K"], B["K"],
+                          relative_pose(A["cam_from_world"], B["cam_from_world"]))
+
+
 # What "the same scene" means when a scene is regenerated from its seed. The geometry files
 # (cameras, poses, 3D points, scene.json) are text written by sem-sfm and must agree byte for byte.
 # PNG files are compared as decoded pixels, not as bytes: their compressed bytes depend on the
