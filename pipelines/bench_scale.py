@@ -295,6 +295,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/sem_sfm_bench_scale"), help="scene, runs and results")
     ap.add_argument("--size", default="384x288", help="rendered image size WxH (SEM matches them at this size)")
     ap.add_argument("--spacing", type=float, default=0.25, help="metres between consecutive views")
+    ap.add_argument("--scene_views", type=int, default=0,
+                    help="views to render (default: the largest size); a run of smaller sizes on the street of a "
+                         "larger one reuses its rendering")
     ap.add_argument("--num_neighbours", type=int, default=10, help="retrieval pairs per image")
     ap.add_argument("--mapper", help="passed to reconstruct --mapper when it accepts it (default: reconstruct's own)")
     ap.add_argument("--reconstruct_args", default="", help="more options for reconstruct, e.g. '--refine off'")
@@ -317,7 +320,7 @@ def main(argv=None) -> int:
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    views = render_scene(work / "scene", max(sizes), args.size, args.spacing)
+    views = render_scene(work / "scene", max(max(sizes), args.scene_views), args.size, args.spacing)
     render_s = time.perf_counter() - t0
     print(f"scene: {len(views)} views of {args.size[0]}x{args.size[1]} in {work / 'scene'} ({render_s:.0f} s)", flush=True)
     runs = {}

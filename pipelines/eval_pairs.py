@@ -12,7 +12,13 @@ Sets (each skipped cleanly when its data is absent):
 * ``temple`` / ``fountain``: ``../shared/data/middlebury_templeSparseRing`` and ``strecha_fountain_p11``,
   every pair of ground-truth views whose optical axes are at most ``--max_view_angle`` degrees apart
   ("enough overlap"; the GT models carry no 3-D points to measure co-visibility);
-* ``graffiti``: ``../shared/data/oxford_graffiti``, pairs 1-2 .. 1-6 with their homographies.
+* ``graffiti``: ``../shared/data/oxford_graffiti``, pairs 1-2 .. 1-6 with their homographies;
+* ``sacre``: ``../shared/data/hloc_sacre_coeur``, internet photos without ground truth: all 45 pairs, scored
+  against COLMAP SIFT's 10/10 reconstruction of them (a camera per image) as **pseudo** ground truth
+  (:func:`sacre_pseudo_gt`; it favours SIFT, and the table says so).
+
+On the real sets (all but ``rendered``) each SEM checkpoint is reported without and with the rotation search
+(``NAME+rot``), beside SIFT, unless ``--rotation_search as-given``.
 
 Protocols (``shared/design/evaluation.md``): relative pose by essential-matrix RANSAC, threshold 0.5 px over
 the mean focal length, confidence 0.99999, error max(angle R, angle t), AUC@5/10/20 degrees; homography with
@@ -31,6 +37,7 @@ Prints one table and writes ``results.json`` (per pair errors, match counts, tim
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import itertools
 import json
@@ -44,6 +51,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SACRE_LABEL = "sacre (pseudo-GT: SIFT's model)"
 
 
 # ------------------------------------------------------------------------------------------ matchers
@@ -251,6 +259,73 @@ def gt_pairs(scene: Path, max_view_angle: float):
         yield f"{a}-{b}", load(a), load(b), Ka, Kb, T, None
 
 
+def sacre_pseudo_gt(scene: Path, cache: Path):
+    """The Sacre Coeur set's pseudo ground truth: COLMAP SIFT's reconstruction of its images with a camera per
+    image (:func:`sem_sfm.sift.run_sift`, COLMAP's defaults otherwise), made once into ``cache`` and reused.
+    Internet photos have no ground truth; SIFT's model of them is what is measured against, so SIFT is
+    scored against its own reconstruction here (a bias in its favour, printed with the table). Raises when
+    SIFT does not register every image (the pairs would not be fixed)."""
+    import pycolmap
+
+    from sem_sfm.config import replace
+    from sem_sfm.sift import SiftConfig, run_sift
+
+    conf = replace(SiftConfig(), camera_mode="PER_IMAGE")
+    model = run_sift(scene / "images", cache, conf=conf)
+    rec = pycolmap.Reconstruction(str(model))
+    names = sorted(p.name for p in (scene / "images").iterdir() if p.is_file())
+    got = {im.name for im in rec.images.values()}
+    if set(names) - got:
+        raise SystemExit(f"sacre: SIFT's pseudo ground truth in {model} misses {sorted(set(names) - got)}; "
+                         f"delete {cache} to rebuild it")
+    return rec
+
+
+def pinhole_view(cam):
+    """A COLMAP camera (any model) as a distortion-free pinhole: ``(K (3, 3), undistort)``, ``K`` in the
+    pixel-centre convention (COLMAP's principal point is in corner-origin pixels) and ``undistort(kp (N, 2))``
+    moving pixel-centre keypoints of the camera's image to where the pinhole ``K`` sees the same rays."""
+    K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+
+    def undistort(kp):
+        kp = np.asarray(kp, np.float64).reshape(-1, 2)
+        if len(kp) == 0:
+            return kp
+        xy = np.asarray(cam.cam_from_img(kp + 0.5), np.float64)  # normalised image coordinates
+        return xy @ K[:2, :2].T + K[:2, 2] - 0.5
+
+    Kc = K.copy()
+    Kc[:2, 2] -= 0.5
+    return Kc, undistort
+
+
+def sacre_pairs(scene: Path, cache: Path):
+    """Every pair of the 10 Sacre Coeur photos (a fixed list: 45 pairs), with the relative poses and
+    intrinsics of SIFT's pseudo ground truth (:func:`sacre_pseudo_gt`). The model's cameras have radial
+    distortion: each pair carries functions that move both matchers' keypoints (original pixels, pixel-centre
+    convention) to the distortion-free pinhole image of K, where the pose is estimated."""
+    import cv2
+
+    rec = sacre_pseudo_gt(scene, cache)
+    views = {}
+    for im in rec.images.values():
+        T = im.cam_from_world()
+        views[im.name] = (np.asarray(T.rotation.matrix(), np.float64), np.asarray(T.translation, np.float64).reshape(3),
+                          *pinhole_view(rec.cameras[im.camera_id]))
+    for a, b in itertools.combinations(sorted(views), 2):
+        Ra, ta, Ka, ua = views[a]
+        Rb, tb, Kb, ub = views[b]
+        R = Rb @ Ra.T
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = tb - R @ ta
+        i0 = cv2.imread(str(scene / "images" / a), cv2.IMREAD_GRAYSCALE)
+        i1 = cv2.imread(str(scene / "images" / b), cv2.IMREAD_GRAYSCALE)
+        if i0 is None or i1 is None:
+            raise FileNotFoundError(scene / "images" / (a if i0 is None else b))
+        yield f"{a}-{b}", i0, i1, Ka, Kb, T, None, (ua, ub)
+
+
 def graffiti_pairs(scene: Path):
     import cv2
 
@@ -267,11 +342,13 @@ def eval_pose(matchers, pairs, label, results, sem_kw=None, reps: int = 1):
     from sem_sfm.training.metrics import epipolar_precision, relative_pose_error
 
     rows = {m.name: [] for m in matchers}
-    for pid, i0, i1, K0, K1, T, tex in pairs:
+    for pid, i0, i1, K0, K1, T, tex, *undistort in pairs:
         for m in matchers:
             t0 = time.perf_counter()
             kp0, kp1, conf = m(i0, i1, **(sem_kw or {})) if m.is_sem else m(i0, i1)
             dt = time.perf_counter() - t0
+            if undistort:  # (pseudo) ground truth with lens distortion: keypoints to its pinhole image
+                kp0, kp1 = undistort[0][0](kp0), undistort[0][1](kp1)
             errs = []
             for rep in range(max(1, reps)):
                 order = np.random.default_rng(rep).permutation(len(kp0)) if rep else np.arange(len(kp0))
@@ -325,6 +402,9 @@ def format_table(results: dict) -> str:
             lines.append(f"{sl:40s} {name:9s} {r['pairs']:5d} " + " ".join(f"{r[k]:7.1f}" for k in keys)
                          + f" {r['matches']:8.0f} {prec:6.2f}")
     lines.append("(pose sets: AUC@5/10/20 degrees; graffiti: AUC@3/5/10 px; prec = epipolar precision)")
+    if SACRE_LABEL in results:
+        lines.append(f"({SACRE_LABEL}: the poses are COLMAP SIFT's reconstruction of the 10 photos, a camera per "
+                     "image; SIFT is scored against its own model)")
     return "\n".join(lines)
 
 
@@ -339,7 +419,14 @@ def main(argv=None) -> int:
                     help="rendered pairs: the test split (reporting) or the val split (model selection: "
                          "thresholds, checkpoints); both are seeds never used in training")
     ap.add_argument("--output_path", type=Path, default=None, help="folder for results.json")
-    ap.add_argument("--sets", default="rendered,temple,fountain,graffiti")
+    ap.add_argument("--sets", default="rendered,temple,fountain,graffiti,sacre")
+    ap.add_argument("--rotation_search", choices=("both", "as-given"), default="both",
+                    help="both: on the real sets (temple, fountain, graffiti, sacre) every SEM checkpoint is run "
+                         "as given and again with MatchConfig.rotation_search on (labelled NAME+rot), on the "
+                         "same pairs; as-given: only as given")
+    ap.add_argument("--sacre_cache", type=Path, default=Path("outputs/eval_sacre_sift"),
+                    help="sacre: where SIFT's pseudo ground truth (a COLMAP SIFT reconstruction, a camera per "
+                         "image) is made once and reused")
     ap.add_argument("--resize", type=int, default=640,
                     help="SEM input: longest side (pose sets), MatchConfig.resize_max")
     ap.add_argument("--upsample", action=argparse.BooleanOptionalAction, default=True,
@@ -371,7 +458,16 @@ def main(argv=None) -> int:
         label, path = path.split("=", 1) if "=" in path else (f"SEM{k + 1 if k else ''}", path)
         model_ov, match_ov = parse_overrides(ov)
         matchers.append(SEMMatcher(path, replace(base, **match_ov), args.device, label, model_ov))
-    matchers.append(SIFTMatcher(args.sift_max_size))
+    sift = SIFTMatcher(args.sift_max_size)
+    real = list(matchers)
+    if args.rotation_search == "both":
+        for m in matchers:
+            if not m.match.rotation_search:
+                r = copy.copy(m)
+                r.name, r.match = f"{m.name}+rot", replace(m.match, rotation_search=True)
+                real.append(r)
+    matchers.append(sift)
+    real.append(sift)
     results: dict = {}
     t0 = time.time()
     if "rendered" in sets:
@@ -382,14 +478,20 @@ def main(argv=None) -> int:
     for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):
         if key in sets:
             if (DATA / folder / "gt").is_dir():
-                eval_pose(matchers, gt_pairs(DATA / folder, args.max_view_angle), key, results, reps=args.ransac_reps)
+                eval_pose(real, gt_pairs(DATA / folder, args.max_view_angle), key, results, reps=args.ransac_reps)
             else:
                 print(f"{key}: {DATA / folder} absent, skipped")
     if "graffiti" in sets:
         if (DATA / "oxford_graffiti" / "gt").is_dir():
-            eval_homography(matchers, graffiti_pairs(DATA / "oxford_graffiti"), results)
+            eval_homography(real, graffiti_pairs(DATA / "oxford_graffiti"), results)
         else:
             print("graffiti: data absent, skipped")
+    if "sacre" in sets:
+        if (DATA / "hloc_sacre_coeur" / "images").is_dir():
+            eval_pose(real, sacre_pairs(DATA / "hloc_sacre_coeur", args.sacre_cache), SACRE_LABEL, results,
+                      reps=args.ransac_reps)
+        else:
+            print("sacre: data absent, skipped")
     print(format_table(results))
     print(f"total {time.time() - t0:.0f} s; SEM resize {args.resize} (upsample {args.upsample}); "
           f"RANSAC runs per pair {args.ransac_reps}; checkpoint {args.checkpoint}")

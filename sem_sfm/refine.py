@@ -171,6 +171,12 @@ class RefineConfig:
     complete: bool = True
     complete_min_ncc: float = 0.8
     complete_max_distance: float = 1.0
+    # completion adds a point to at most this many views in all (0 = every view it is found in), those whose camera
+    # centres are nearest the reference view's first. Without a bound, the work after mapping grows with the views
+    # that see each point, not with the scene: on bench_scale's street (a view every 0.25 m, each facade point in
+    # view for ~60 of them) completion took 50 images' tracks from 8.3 to 31.7 views (3.4x the observations, 80 %
+    # of the run in bundle adjustment). Scenes of at most this many images are unaffected
+    complete_max_track_length: int = 16
 
 
 PRESETS = Presets(
@@ -199,6 +205,8 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: max_move must be > 0, merge_radius and join_radius >= 0")
     if conf.max_move > 16 or conf.search_radius > 16:
         raise ConfigError("refine: moves are bounded: max_move and search_radius must be at most 16 pixels")
+    if conf.complete_max_track_length < 0:
+        raise ConfigError("refine: complete_max_track_length must be >= 0 (0 = no bound)")
     if conf.chunk < 1 or conf.max_group_tracks < 1:
         raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
     if conf.model_rounds < 1:
@@ -481,6 +489,24 @@ def search(fmaps: Mapping[int, DenseMap], ref_img: np.ndarray, ref_xy: np.ndarra
 
 
 def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
+    # jobs sorted by (observation image, reference image) before they are cut into chunks: the work of a chunk
+    # is one vectorised pass per image it touches, so a chunk that touches few images does the same arithmetic
+    # in far fewer, larger passes (in job order a chunk touches every image of a large scene, and the passes'
+    # count grew with images x chunks). Each job's result does not depend on the others: the order only
+    # changes which jobs share a pass
+    ref_img, obs_img = np.asarray(ref_img), np.asarray(obs_img)
+    order = np.lexsort((ref_img, obs_img))
+    if len(order) and np.any(order != np.arange(len(order))):
+        new, ok, ncc = _search_sorted(fmaps, ref_img[order], np.asarray(ref_xy)[order], obs_img[order],
+                                      np.asarray(obs_xy)[order], conf,
+                                      None if affine is None else np.asarray(affine)[order])
+        inv = np.empty_like(order)
+        inv[order] = np.arange(len(order))
+        return new[inv], ok[inv], ncc[inv]
+    return _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine)
+
+
+def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
     import torch
 
     J = len(obs_img)
@@ -1092,12 +1118,26 @@ def _model_observations(rec):
             np.concatenate(err))
 
 
+def nearest_candidates(cand_point: np.ndarray, cand_img: np.ndarray, ref_img: np.ndarray, centres: np.ndarray,
+                       room: np.ndarray) -> np.ndarray:
+    """Track completion's bound: of the candidate views ``cand_img (M,)`` of points ``cand_point (M,)``, the
+    indices (ascending) of those kept, at most ``room[p]`` per point ``p``: the views whose camera centres
+    (``centres (images, 3)``) are nearest the point's reference view ``ref_img[p]`` (ties: lower image index)."""
+    dist = np.linalg.norm(centres[cand_img] - centres[ref_img[cand_point]], axis=1)
+    order = np.lexsort((cand_img, dist, cand_point))  # by point, then distance, then image
+    sorted_point = cand_point[order]
+    rank = np.arange(len(order)) - np.searchsorted(sorted_point, sorted_point, side="left")
+    return np.sort(order[rank < room[sorted_point]])
+
+
 def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[int, int], conf: RefineConfig) -> int:
     """Track completion: every 3D point is looked for in the registered images that do not observe it
     and into which it projects (in front of the camera, inside the image): its reference patch (warped)
     is searched for within ``search_radius`` 2 of the projection, and an observation is added where the
     peak correlation is at least ``complete_min_ncc`` and within ``complete_max_distance`` pixels of the
-    projection. Returns the number of observations added (the caller adjusts and filters again)."""
+    projection; a point gets new views only up to ``complete_max_track_length`` in all, the views whose camera
+    centres are nearest its reference view's first. Returns the number of observations added (the caller adjusts
+    and filters again)."""
     import pycolmap
 
     img_ids, p2d, p3d, xy, err = _model_observations(rec)
@@ -1131,6 +1171,13 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
         cand_img.append(np.full(len(t), k, np.int64))
         cand_xy.append(proj[t])
     ct, ci, cxy = np.concatenate(cand_t), np.concatenate(cand_img), np.concatenate(cand_xy)
+    if conf.complete_max_track_length and len(ct):
+        centres = np.zeros((n_img, 3))
+        for iid, k in dense_index.items():
+            centres[k] = rec.image(int(iid)).projection_center()
+        keep = nearest_candidates(ct, ci, obs_dense[ref], centres,
+                                  np.maximum(conf.complete_max_track_length - seen.sum(1), 0))
+        ct, ci, cxy = ct[keep], ci[keep], cxy[keep]
     if not len(ct):
         return 0
     jobs_ref = ref[ct]

@@ -67,3 +67,19 @@ def test_pose_auc_runs_ransac_on_shuffled_matches():
     assert all(np.isfinite(row["errors"])) and max(row["errors"]) < 10 and np.median(row["errors"]) < 4
     assert len(set(row["errors"])) > 1
     assert results["set"]["fixed"]["auc20"] > 60
+
+
+def test_pinhole_view_undistorts_to_the_pinhole_image():
+    """The pseudo-GT cameras have radial distortion: keypoints are moved to where the pinhole K sees their rays."""
+    import pycolmap
+
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 800.0, 1000, 700)
+    cam.params = [800.0, 497.0, 352.0, -0.08]
+    K, undistort = eval_pairs.pinhole_view(cam)
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-0.5, 0.5, (50, 2)), np.ones(50)]  # rays
+    seen = np.asarray(cam.img_from_cam(X), np.float64) - 0.5  # distorted pixel-centre keypoints
+    ideal = X @ K.T
+    np.testing.assert_allclose(undistort(seen), ideal[:, :2] / ideal[:, 2:], atol=1e-6)
+    assert np.abs(seen - ideal[:, :2] / ideal[:, 2:]).max() > 5  # the distortion is not negligible here
+    assert undistort(np.zeros((0, 2))).shape == (0, 2)

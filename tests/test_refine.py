@@ -398,6 +398,40 @@ def test_model_round_completes_tracks(scene, tmp_path):
     assert json.loads((out2 / "config.json").read_text())["stats"]["observations_added"] == 0
 
 
+def test_track_completion_is_bounded(scene, tmp_path):
+    """complete_max_track_length: points seen in views 0 and 2 are found in view 1 without a bound, and gain
+    nothing at a bound of 2 views."""
+    import pycolmap
+
+    from sem_sfm.refine import RefineConfig, refine_model
+
+    images, gt = scene
+    views, truth = _truth(gt, step=20)
+    model, _, _ = _gt_model(tmp_path, gt, views, truth, truth, [views[0], views[2]])
+    n = len(truth[views[0]])
+    lengths = {}
+    for cap in (0, 2, 3):
+        out = refine_model(model, images, tmp_path / f"cap{cap}", RefineConfig(complete_max_track_length=cap,
+                                                                               model_rounds=1))
+        rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+        lengths[cap] = np.array([p.track.length() for p in rec.points3D.values()])
+    assert (lengths[0] >= 3).sum() >= 0.3 * n  # unbounded: completed in view 1 (and a few in view 3)
+    assert lengths[2].max() == 2
+    assert lengths[3].max() == 3 and (lengths[3] == 3).sum() >= 0.3 * n
+
+
+def test_nearest_candidates_keeps_the_views_nearest_the_reference():
+    from sem_sfm.refine import nearest_candidates
+
+    centres = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0]])
+    ref = np.array([0, 4])  # point 0's reference is view 0, point 1's view 4
+    cand_point = np.array([0, 0, 0, 1, 1, 1, 1])
+    cand_img = np.array([3, 1, 2, 0, 1, 2, 3])
+    keep = nearest_candidates(cand_point, cand_img, ref, centres, np.array([2, 1]))
+    assert keep.tolist() == [1, 2, 6]  # point 0: views 1, 2; point 1: view 3
+    assert nearest_candidates(cand_point, cand_img, ref, centres, np.array([0, 9])).tolist() == [3, 4, 5, 6]
+
+
 def test_model_round_keeps_the_distortion_fixed_when_the_mapper_did(tmp_path):
     """When the mapper's distortion fallback kept the distortion-fixed run (or distortion refinement is off),
     the model round's bundle adjustment must not refine the distortion again; otherwise it follows the
@@ -416,3 +450,31 @@ def test_model_round_keeps_the_distortion_fixed_when_the_mapper_did(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({}))
     assert _refine_conf_for_model(conf, MapConfig(), tmp_path).ba_refine_extra is True
     assert _refine_conf_for_model(conf, MapConfig(ba_refine_extra_params=False), tmp_path).ba_refine_extra is False
+
+
+def test_search_results_do_not_depend_on_job_order_or_chunks():
+    """search() sorts the jobs by image before chunking them (fewer, larger passes in large scenes): every job's
+    result is the one it gets alone in its chunk, in any order."""
+    import torch
+
+    from sem_sfm.config import replace
+    from sem_sfm.refine import DenseMap, RefineConfig, _search_sorted, search
+
+    import cv2
+
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.random((96, 128), dtype=np.float32), (0, 0), 1.5)
+    texture = (texture - texture.mean()) / texture.std()
+    # the same texture in every image (plus a little noise of its own): each patch is found near where it is
+    fm = {i: DenseMap(torch.from_numpy(texture + 0.05 * rng.standard_normal((96, 128), dtype=np.float32))[None],
+                      1.0, 0.0, 1.0, 0.0, (128, 96)) for i in range(6)}
+    J = 300
+    obs = rng.integers(0, 6, J)
+    ref = (obs + rng.integers(1, 6, J)) % 6
+    xy = rng.uniform(15, 80, (J, 2))
+    oxy = xy + rng.normal(0, 0.5, (J, 2))
+    got = search(fm, ref, xy, obs, oxy, replace(RefineConfig(), chunk=7))
+    want = _search_sorted(fm, ref, xy, obs, oxy, replace(RefineConfig(), chunk=J))
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
+    assert got[1].mean() > 0.5 and np.median(np.linalg.norm(got[0][got[1]] - xy[got[1]], axis=1)) < 0.3
