@@ -115,7 +115,8 @@ class MapConfig:
     # (|k| > mapper.max_extra_param = 1, after which COLMAP refuses to register more images into
     # that camera), map again with the distortion fixed at the database's value (0 for the
     # cameras sem-sfm writes) and keep the run whose largest model registers more images (a tie:
-    # the run without the bogus camera). Distortion is barely observable when the matched points
+    # the run without the bogus camera; with several cameras, a third run fixes only the diverged ones and competes
+    # too: see _incremental_with_fallback). Distortion is barely observable when the matched points
     # cluster near the image centre (a small object on a plain background), and noisy matches
     # then drive k to -1 or -2 (see _distortion_diverged).
     distortion_fallback: bool = True
@@ -632,17 +633,95 @@ def _incremental_with_fallback(database_path: Path, image_path: Path, models_dir
     fixed_conf = dataclasses.replace(conf, ba_refine_extra_params=False)
     recs2 = _incremental(database_path, image_path, models_dir, fixed_conf, num_images)
     second_best = _largest_size(recs2)
-    keep_fixed = second_best >= first_best
-    if keep_fixed:
-        recs = recs2
-        shutil.rmtree(first_dir)
-    else:
-        shutil.rmtree(models_dir)
-        first_dir.rename(models_dir)
-    logger.warning("largest model: %d images with the distortion refined, %d with it fixed: kept the %s run",
-                   first_best, second_best, "distortion-fixed" if keep_fixed else "distortion-refined")
-    return recs, {"diverged": diverged, "largest_refined": first_best, "largest_fixed": second_best,
-                  "kept": "distortion_fixed" if keep_fixed else "distortion_refined"}
+    # a third run where only the diverged cameras are fixed (distortion 0: mapped as their pinhole model, in a
+    # scratch copy of the database) and every other camera keeps its distortion refined. With a camera per image
+    # (internet photos) fixing every camera can cost more than the diverged ones do: on Sacre Coeur 8 images
+    # with all refined, 3 with all fixed, 9 with the two diverged cameras fixed
+    cams_dir = models_dir.with_name(models_dir.name + "_fixed_cameras")
+    if cams_dir.exists():
+        shutil.rmtree(cams_dir)
+    recs3, third_best, fixed_cameras = None, None, []
+    try:
+        with open_database(database_path) as db:
+            all_cameras = {int(c.camera_id) for c in db.read_all_cameras()}
+        diverged_ids = sorted({int(d["camera_id"]) for d in diverged})
+        if all_cameras - set(diverged_ids):  # (with every camera diverged it is the all-fixed run again)
+            cams_dir.mkdir(parents=True)
+            fixed_cameras = _pinhole_cameras_copy(database_path, cams_dir / "database.db", diverged_ids)
+            if fixed_cameras:
+                (cams_dir / "models").mkdir()
+                recs3 = _incremental(cams_dir / "database.db", image_path, cams_dir / "models", conf, num_images)
+                third_best = _largest_size(recs3)
+        # the most images; a tie: fewer cameras beyond the limit, then the run that fixes more
+        runs = [("distortion_fixed", second_best, 0, 2)]
+        if recs3 is not None:
+            runs.append(("distortion_fixed_cameras", third_best,
+                         len(_distortion_diverged(recs3, _incremental_options(conf, image_path))), 1))
+        runs.append(("distortion_refined", first_best, len(diverged), 0))
+        kept = max(runs, key=lambda r: (r[1], -r[2], r[3]))[0]
+        if kept == "distortion_fixed":
+            recs = recs2
+            shutil.rmtree(first_dir)
+        elif kept == "distortion_refined":
+            shutil.rmtree(models_dir)
+            first_dir.rename(models_dir)
+        else:
+            recs = recs3
+            shutil.rmtree(models_dir)
+            shutil.rmtree(first_dir)
+            (cams_dir / "models").rename(models_dir)
+    finally:
+        shutil.rmtree(cams_dir, ignore_errors=True)
+    logger.warning("largest model: %d images with the distortion refined, %d with it fixed%s: kept the %s run",
+                   first_best, second_best,
+                   f", {third_best} with it fixed in camera(s) {fixed_cameras} only" if recs3 is not None else "",
+                   kept.replace("_", "-"))
+    record = {"diverged": diverged, "largest_refined": first_best, "largest_fixed": second_best, "kept": kept}
+    if recs3 is not None:
+        record.update(largest_fixed_cameras=third_best, fixed_cameras=fixed_cameras)
+    return recs, record
+
+
+# a camera model with distortion -> the model without it (parameter indices kept from the first)
+_PINHOLE_OF = {"SIMPLE_RADIAL": ("SIMPLE_PINHOLE", 3), "RADIAL": ("SIMPLE_PINHOLE", 3),
+               "OPENCV": ("PINHOLE", 4), "FULL_OPENCV": ("PINHOLE", 4)}
+
+
+def _pinhole_cameras_copy(database_path: Path, dst: Path, camera_ids) -> list[int]:
+    """A copy of the database in which each camera of ``camera_ids`` whose distortion is 0 there and whose model
+    has a pinhole form (:data:`_PINHOLE_OF`) becomes that pinhole camera (its distortion fixed at 0 for a
+    mapper that refines everyone else's). The original is only read. Returns the cameras changed."""
+    import pycolmap
+
+    if dst.exists():
+        dst.unlink()
+    src = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
+    changed = []
+    try:
+        out = sqlite3.connect(str(dst))
+        try:
+            src.backup(out)
+            for cid in camera_ids:
+                row = out.execute("SELECT model, params FROM cameras WHERE camera_id = ?", (int(cid),)).fetchone()
+                if row is None:
+                    continue
+                name = pycolmap.CameraModelId(int(row[0])).name
+                params = np.frombuffer(row[1], np.float64)
+                if name not in _PINHOLE_OF:
+                    continue
+                pin, n = _PINHOLE_OF[name]
+                if np.any(params[n:] != 0):
+                    continue
+                out.execute("UPDATE cameras SET model = ?, params = ? WHERE camera_id = ?",
+                            (int(getattr(pycolmap.CameraModelId, pin).value), params[:n].astype(np.float64).tobytes(),
+                             int(cid)))
+                changed.append(int(cid))
+            out.commit()
+        finally:
+            out.close()
+    finally:
+        src.close()
+    return changed
 
 
 def _largest(recs: dict):
@@ -848,7 +927,7 @@ def _distortion_diverged(recs: dict, options) -> list[dict[str, Any]]:
 
 
 # Files a mapping output may hold besides the database: what run_mapping owns and replaces.
-_MAP_OWNED = ("models", "models_distortion_refined", "recheck", "sparse", "config.json", "timings.json", "metrics.json")
+_MAP_OWNED = ("models", "models_distortion_refined", "models_fixed_cameras", "recheck", "sparse", "config.json", "timings.json", "metrics.json")
 
 
 def _read_record(output_path: Path) -> dict | None:

@@ -22,14 +22,17 @@ from sem_sfm.errors import NothingReconstructed, SemSfmError
 NUM_IMAGES = 8
 
 
-def make_synthetic(root: Path, num_images: int = NUM_IMAGES, seed: int = 1) -> dict[str, Path]:
-    """Database (matches with 20 % outliers, NO two-view geometries) + GT model + image folder."""
+def make_synthetic(root: Path, num_images: int = NUM_IMAGES, seed: int = 1, num_cameras: int = 1,
+                   k: float = 0.05) -> dict[str, Path]:
+    """Database (matches with 20 % outliers, NO two-view geometries) + GT model + image folder; ``num_cameras``
+    cameras (SIMPLE_RADIAL, distortion ``k``), each taking an equal share of the images."""
     pycolmap.set_random_seed(seed)
     root.mkdir(parents=True, exist_ok=True)
     opts = pycolmap.SyntheticDatasetOptions()
-    opts.num_rigs = 1
+    opts.num_rigs = num_cameras
     opts.num_cameras_per_rig = 1
-    opts.num_frames_per_rig = num_images
+    opts.num_frames_per_rig = num_images // num_cameras
+    opts.camera_params = [1280.0, 512.0, 384.0, k]
     opts.num_points3D = 300
     opts.inlier_match_ratio = 0.8
     db_path = root / "database.db"
@@ -326,6 +329,97 @@ def test_diverged_run_kept_when_fixing_registers_fewer(synth, tmp_path, monkeypa
     assert pycolmap.Reconstruction(str(sparse)).num_reg_images() == NUM_IMAGES
     assert (out / "models" / "0" / "images.bin").is_file()
     assert not (out / "models_distortion_refined").exists()
+
+
+@pytest.fixture(scope="module")
+def synth2(tmp_path_factory):
+    """The synthetic scene with two cameras (4 images each), both without distortion."""
+    return make_synthetic(tmp_path_factory.mktemp("synth2"), num_cameras=2, k=0.0)
+
+
+def test_pinhole_cameras_copy_fixes_only_the_given_distortion_free_cameras(synth2, tmp_path):
+    import numpy as np
+
+    from sem_sfm.mapping import _pinhole_cameras_copy
+
+    db = _copy_db(synth2, tmp_path)
+    d = pycolmap.Database.open(str(db))
+    cam = d.read_camera(1)
+    cam.params = [1280.0, 512.0, 384.0, 0.05]
+    d.update_camera(cam)
+    d.close()
+    before = db.read_bytes()
+    changed = _pinhole_cameras_copy(db, tmp_path / "copy.db", [1, 2, 99])
+    assert changed == [2]  # camera 1 has k = 0.05 in the database: not fixed at 0; 99 does not exist
+    assert db.read_bytes() == before
+    con = sqlite3.connect(str(tmp_path / "copy.db"))
+    rows = {c: (m, np.frombuffer(p, np.float64)) for c, m, p in con.execute("SELECT camera_id, model, params FROM cameras")}
+    con.close()
+    assert pycolmap.CameraModelId(rows[2][0]).name == "SIMPLE_PINHOLE" and len(rows[2][1]) == 3
+    assert pycolmap.CameraModelId(rows[1][0]).name == "SIMPLE_RADIAL" and rows[1][1][3] == 0.05
+
+
+def test_diverged_cameras_alone_fixed_when_that_registers_most(synth2, tmp_path, monkeypatch):
+    """Two cameras, one diverged: the third run (only that camera fixed) registers all images where fixing both
+    registers fewer: it is kept, with that camera as a pinhole in the model, and the user's database unchanged."""
+    import numpy as np
+
+    import sem_sfm.mapping as M
+
+    synth = synth2
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    good = run_mapping(db, synth["images"], tmp_path / "good")
+    first = pycolmap.Reconstruction(str(good))
+    cam2 = first.cameras[2]
+    p = list(cam2.params)
+    p[3] = -1.6
+    cam2.params = p
+    for frame_id in sorted(first.reg_frame_ids())[:3]:
+        first.deregister_frame(frame_id)
+    def cameras():
+        con = sqlite3.connect(str(db))
+        try:
+            return con.execute("SELECT * FROM cameras ORDER BY camera_id").fetchall()
+        finally:
+            con.close()
+
+    before = cameras()
+    real = M._incremental
+    calls = []
+
+    def fake(database_path, image_path, models_dir, conf, num_images):
+        calls.append((Path(database_path) == db, conf.ba_refine_extra_params))
+        (models_dir / "0").mkdir(parents=True)
+        if len(calls) == 1:
+            first.write_binary(str(models_dir / "0"))
+            return {0: first}
+        if len(calls) == 2:  # both cameras fixed: fewer images
+            worse = pycolmap.Reconstruction(first)
+            for frame_id in sorted(worse.reg_frame_ids())[:2]:
+                worse.deregister_frame(frame_id)
+            worse.write_binary(str(models_dir / "0"))
+            return {0: worse}
+        import shutil
+
+        shutil.rmtree(models_dir / "0")
+        return real(database_path, image_path, models_dir, conf, num_images)
+
+    monkeypatch.setattr(M, "_incremental", fake)
+    out = tmp_path / "out"
+    sparse = run_mapping(db, synth["images"], out, MapConfig(recheck_rounds=0))
+    assert calls == [(True, True), (True, False), (False, True)]  # the third maps a scratch copy
+    fb = json.loads((out / "config.json").read_text())["distortion_fallback"]
+    assert fb["kept"] == "distortion_fixed_cameras" and fb["fixed_cameras"] == [2]
+    assert fb["largest_fixed_cameras"] == NUM_IMAGES
+    rec = pycolmap.Reconstruction(str(sparse))
+    assert rec.num_reg_images() == NUM_IMAGES
+    assert rec.cameras[2].model.name == "SIMPLE_PINHOLE" and rec.cameras[1].model.name == "SIMPLE_RADIAL"
+    assert abs(rec.cameras[1].params[3]) < 0.5  # still refined
+    assert evaluate_model(out, synth["gt"])["auc"]["5"] > 90.0
+    assert cameras() == before  # the user's database keeps its cameras
+    assert sorted(q.name for q in out.iterdir() if "fixed_cameras" in q.name or "distortion_refined" in q.name) == []
+    assert np.isfinite(rec.compute_mean_reprojection_error())
 
 
 def test_no_second_run_without_divergence_or_when_disabled(synth, tmp_path, monkeypatch):
