@@ -46,6 +46,7 @@ from .mapping import MAPPER_CHOICES, MapConfig, VerifyConfig
 from .match import MatchConfig
 from .sift import SiftConfig
 from .refine import RefineConfig
+from .safety import release_memory
 from .tracks import TracksConfig
 
 logger = logging.getLogger(__name__)
@@ -162,6 +163,7 @@ class _Stages:
         t0 = time.perf_counter()
         result = fn(reuse)
         sec = time.perf_counter() - t0
+        release_memory()  # the next stage starts from what is still in use, not from this stage's peak
         cached = bool(watch) and all(b is not None and b == _mtime(p) for b, p in zip(before, watch))
         # compute_seconds: the time of the run that actually computed this stage's output
         # (also under a new key: an output the stage left unchanged was computed by that earlier run)

@@ -436,3 +436,28 @@ def concat_outputs(a: dict, b: dict, offset: int) -> dict:
             fb[k] = fb.get(k, 0) + int(v)
     out["fallbacks"] = fb
     return out
+
+
+def release_memory() -> int | None:
+    """Give the memory a finished stage freed back to the operating system: collect garbage, then, with glibc
+    (Linux), ``malloc_trim(0)``. glibc keeps freed heap pages mapped, so without it a stage starts as large as
+    the largest earlier stage left the process: after matching 315 pairs of 384x288 views the process held 597
+    MB, 310 MB once trimmed. Returns the process's resident MB afterwards (Linux), else None."""
+    import ctypes
+    import gc
+    import sys
+
+    gc.collect()
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        except (OSError, AttributeError):  # not glibc (musl): nothing to trim
+            pass
+        try:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith("VmRSS:"):
+                        return int(line.split()[1]) // 1024
+        except OSError:
+            pass
+    return None

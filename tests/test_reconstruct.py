@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import sys
 import warnings
 from pathlib import Path
 
@@ -325,3 +326,30 @@ def test_map_stage_line_says_what_the_mapper_did(tmp_path):
     assert "kept the distortion-fixed run" in line and "round 2 kept, 2 contradicted pair(s)" in line
     (tmp_path / "config.json").write_text(json.dumps({"recheck": {"kept_round": 0, "pairs_dropped": []}}))
     assert _map_detail(sparse, tmp_path) == str(sparse)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim and /proc: Linux")
+def test_release_memory_gives_freed_heap_back_and_runs_after_every_stage(tmp_path, monkeypatch):
+    """Freed small allocations stay mapped under glibc until trimmed: release_memory returns them (a later
+    stage then starts from what is in use), and the stage runner calls it after each stage."""
+    from sem_sfm import reconstruct as R
+    from sem_sfm.safety import release_memory
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) // 1024 for line in f if line.startswith("VmRSS:"))
+
+    junk = [bytearray(1500) for _ in range(200_000)]  # ~300 MB of small blocks
+    keep = junk[::500]  # a few survivors pin the heap's top, so free() alone gives nothing back
+    del junk
+    before = rss_mb()
+    after = release_memory()
+    assert after is not None and after <= rss_mb() + 1
+    assert before - after > 150, (before, after)
+    del keep
+    calls = []
+    monkeypatch.setattr(R, "release_memory", lambda: calls.append(1))
+    st = R._Stages(tmp_path, R.ReconstructConfig())
+    st.run("a", "k", lambda reuse: 1)
+    st.run("b", "k", lambda reuse: 2)
+    assert len(calls) == 2
