@@ -230,11 +230,7 @@ def gt_pairs(scene: Path, max_view_angle: float):
         T = im.cam_from_world()
         R = np.asarray(T.rotation.matrix(), np.float64)
         t = np.asarray(T.translation, np.float64).reshape(3)
-        cam = rec.cameras[im.camera_id]
-        K = np.asarray(cam.calibration_matrix(), np.float64).copy()
-        K[0, 2] -= 0.5  # COLMAP's principal point is in corner-origin pixels
-        K[1, 2] -= 0.5
-        views[im.name] = (R, t, K)
+        views[im.name] = (R, t, pinhole_view(rec.cameras[im.camera_id])[0])  # (the GT cameras are pinholes)
     names = sorted(views)
     cache = {}
 

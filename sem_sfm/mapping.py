@@ -693,35 +693,22 @@ def _pinhole_cameras_copy(database_path: Path, dst: Path, camera_ids) -> list[in
     mapper that refines everyone else's). The original is only read. Returns the cameras changed."""
     import pycolmap
 
-    if dst.exists():
-        dst.unlink()
-    src = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
-    changed = []
-    try:
-        out = sqlite3.connect(str(dst))
-        try:
-            src.backup(out)
-            for cid in camera_ids:
-                row = out.execute("SELECT model, params FROM cameras WHERE camera_id = ?", (int(cid),)).fetchone()
-                if row is None:
-                    continue
-                name = pycolmap.CameraModelId(int(row[0])).name
-                params = np.frombuffer(row[1], np.float64)
-                if name not in _PINHOLE_OF:
-                    continue
-                pin, n = _PINHOLE_OF[name]
-                if np.any(params[n:] != 0):
-                    continue
-                out.execute("UPDATE cameras SET model = ?, params = ? WHERE camera_id = ?",
-                            (int(getattr(pycolmap.CameraModelId, pin).value), params[:n].astype(np.float64).tobytes(),
-                             int(cid)))
-                changed.append(int(cid))
-            out.commit()
-        finally:
-            out.close()
-    finally:
-        src.close()
-    return changed
+    def edit(out) -> list[int]:
+        changed = []
+        for cid in camera_ids:
+            row = out.execute("SELECT model, params FROM cameras WHERE camera_id = ?", (int(cid),)).fetchone()
+            if row is None or pycolmap.CameraModelId(int(row[0])).name not in _PINHOLE_OF:
+                continue
+            pin, n = _PINHOLE_OF[pycolmap.CameraModelId(int(row[0])).name]
+            params = np.frombuffer(row[1], np.float64)
+            if np.any(params[n:] != 0):
+                continue
+            out.execute("UPDATE cameras SET model = ?, params = ? WHERE camera_id = ?",
+                        (int(getattr(pycolmap.CameraModelId, pin).value), params[:n].tobytes(), int(cid)))
+            changed.append(int(cid))
+        return changed
+
+    return _scratch_copy(database_path, dst, edit)
 
 
 def _largest(recs: dict):
@@ -781,10 +768,9 @@ def _consistent_pairs(rec, pairs, names, keypoints, conf: MapConfig) -> tuple[se
     return keep, n_ok
 
 
-def _pruned_copy(database_path: Path, dst: Path, drop: Iterable[tuple[int, int]]) -> Path:
-    """A copy of the database without the two-view geometries of ``drop`` (the original is only read)."""
-    import pycolmap
-
+def _scratch_copy(database_path: Path, dst: Path, edit) -> Any:
+    """A copy of the database at ``dst`` (the original is only read), changed by ``edit(connection)`` and
+    committed; returns what ``edit`` returns."""
     if dst.exists():
         dst.unlink()
     src = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
@@ -792,13 +778,22 @@ def _pruned_copy(database_path: Path, dst: Path, drop: Iterable[tuple[int, int]]
         out = sqlite3.connect(str(dst))
         try:
             src.backup(out)
-            out.executemany("DELETE FROM two_view_geometries WHERE pair_id = ?",
-                            [(int(pycolmap.image_pair_to_pair_id(i, j)),) for i, j in drop])
+            result = edit(out)
             out.commit()
         finally:
             out.close()
     finally:
         src.close()
+    return result
+
+
+def _pruned_copy(database_path: Path, dst: Path, drop: Iterable[tuple[int, int]]) -> Path:
+    """A copy of the database without the two-view geometries of ``drop`` (the original is only read)."""
+    import pycolmap
+
+    _scratch_copy(database_path, dst, lambda out: out.executemany(
+        "DELETE FROM two_view_geometries WHERE pair_id = ?",
+        [(int(pycolmap.image_pair_to_pair_id(i, j)),) for i, j in drop]))
     return dst
 
 
