@@ -1,7 +1,7 @@
 """Scale benchmark: ``sem-sfm reconstruct`` with retrieval pairs on 50, 100 and 200 images of one long capture.
 
     python pipelines/bench_scale.py [--sizes 50,100,200] [--quick] [--work DIR] [--size 384x288]
-        [--num_neighbours 10] [--mapper MODE] [--ray_workers 1,2] [--ray_pairs 40] [--json PATH]
+        [--num_neighbours 10] [--mapper MODE] [--no-sift] [--ray_workers 1,2] [--ray_pairs 40] [--json PATH]
 
 The scene (rendered at run time into ``WORK/scene``, never committed; reused by a later run with
 the same settings): a street of the project's scene generator (:func:`sem_sfm.scenes.generate.make_street`,
@@ -20,7 +20,10 @@ peak RSS: the child wraps the stage runner of :mod:`sem_sfm.reconstruct` (``_Sta
 edited) so that before each stage it resets the process's peak RSS (``5 > /proc/self/clear_refs``,
 Linux) and after it reads ``VmHWM``: the figure is the whole process's peak *during that stage*
 (what earlier stages left loaded, such as torch and SEM, included; the RSS at the stage's start
-is reported beside it, and the acceptance line gives the tracks stage's ratio both ways). Time per image: the run's wall time / N.
+is reported beside it, and the acceptance line gives the tracks stage's ratio both ways). Time per image: the run's
+wall time / N. With ``--sift`` (the default) each run also reconstructs with COLMAP SIFT on the same pairs
+(``--with-sift``: its own stage after SEM's), reported beside SEM: registered, AUC@5 and its stage's time per
+image; SEM's time per image is the child's wall time less that stage.
 
 Then ``sem-sfm match --executor ray --num_workers W`` (W in ``--ray_workers``) on the first
 ``--ray_pairs`` pairs of the smallest run, each in its own output file, timed (pairs per second);
@@ -178,6 +181,8 @@ def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
            "--reference_model", str(gt), "--resize_max", str(max(args.size)), "--num_threads", str(args.num_threads)]
     if args.mapper:
         cmd += ["--mapper", args.mapper]
+    if args.sift:
+        cmd += ["--with-sift"]
     cmd += args.reconstruct_args.split()
     if out.exists():
         shutil.rmtree(out)
@@ -190,10 +195,20 @@ def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
         raise SystemExit(f"reconstruct failed ({' '.join(cmd)}):\n{res.stderr[-4000:]}")
     summary = json.loads((out / "reconstruct.json").read_text())
     m = summary["metrics"]["SEM"]
-    return {"wall_seconds": wall, "stages": json.loads(record.read_text()), "num_images": m["num_images"],
+    stages = json.loads(record.read_text())
+    sift = None
+    if args.sift:
+        ms = summary["metrics"].get("SIFT") or {}
+        sift_s = sum(s["seconds"] for s in stages if s["stage"] == "sift")
+        sift = {"num_registered": int(ms.get("num_registered", 0)), "num_images": m["num_images"],
+                "auc5": (ms.get("auc") or {}).get("5"), "seconds": sift_s}
+        stages = [s for s in stages if s["stage"] != "sift"]
+    # SEM's wall time: the child's, less the SIFT baseline's stage (it runs after SEM's stages)
+    sem_wall = wall - (sift["seconds"] if sift else 0.0)
+    return {"wall_seconds": sem_wall, "child_wall_seconds": wall, "stages": stages, "num_images": m["num_images"],
             "num_registered": m["num_registered"], "auc5": m.get("auc", {}).get("5"),
             "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
-            "retrieval": neighbour_spread(out / "pairs.txt")}
+            "retrieval": neighbour_spread(out / "pairs.txt"), "sift": sift}
 
 
 def mapper_accepted(mapper: str) -> bool:
@@ -253,12 +268,24 @@ def report(runs: dict[int, dict], ray: list[dict]) -> str:
         for s in runs[n]["stages"]:
             if s["stage"] not in names:
                 names.append(s["stage"])
-    lines = [f"{'images':>6} {'registered':>10} {'AUC@5':>6} {'s/image':>8} {'pairs':>6} {'nb dist':>7}  mapper"]
+    with_sift = any(runs[n].get("sift") for n in sizes)
+    lines = [("" if not with_sift else f"{'':>6} {'SEM':-^24}  {'':>28}  {'SIFT (same pairs)':-^26}"),
+             f"{'images':>6} {'registered':>10} {'AUC@5':>6} {'s/image':>8} {'pairs':>6} {'nb dist':>7}  {'mapper':<12}"
+             + (f"  {'registered':>10} {'AUC@5':>6} {'s/image':>8}" if with_sift else "")]
+    if not with_sift:
+        lines.pop(0)
     for n in sizes:
         r = runs[n]
         auc = f"{r['auc5']:.1f}" if r["auc5"] is not None else "-"
-        lines.append(f"{n:>6} {r['num_registered']:>4}/{r['num_images']:<5} {auc:>6} {r['wall_seconds'] / n:>8.2f} "
-                     f"{r['retrieval']['pairs']:>6} {r['retrieval']['median_index_distance']:>7.1f}  {r['mapper']}")
+        row = (f"{n:>6} {r['num_registered']:>4}/{r['num_images']:<5} {auc:>6} {r['wall_seconds'] / n:>8.2f} "
+               f"{r['retrieval']['pairs']:>6} {r['retrieval']['median_index_distance']:>7.1f}  {r['mapper']:<12}")
+        sf = r.get("sift")
+        if sf:
+            sauc = f"{sf['auc5']:.1f}" if sf["auc5"] is not None else "-"
+            row += f"  {sf['num_registered']:>4}/{sf['num_images']:<5} {sauc:>6} {sf['seconds'] / n:>8.2f}"
+        lines.append(row.rstrip())
+    if with_sift:
+        lines.append("s/image: SEM's stages (the child's wall time less the SIFT stage), SIFT's stage alone")
     lines.append("")
     lines.append("per stage: seconds / peak RSS MB (RSS at the stage's start MB)")
     lines.append(f"{'stage':<12}" + "".join(f"{n:>26}" for n in sizes))
@@ -301,6 +328,9 @@ def main(argv=None) -> int:
     ap.add_argument("--num_neighbours", type=int, default=10, help="retrieval pairs per image")
     ap.add_argument("--mapper", help="passed to reconstruct --mapper when it accepts it (default: reconstruct's own)")
     ap.add_argument("--reconstruct_args", default="", help="more options for reconstruct, e.g. '--refine off'")
+    ap.add_argument("--sift", action=argparse.BooleanOptionalAction, default=True,
+                    help="also reconstruct each run with COLMAP SIFT on the same pairs (reconstruct --with-sift) and "
+                         "report it beside SEM; SEM's time per image excludes it (default: on)")
     ap.add_argument("--num_threads", type=int, default=0, help="CPU threads for SEM (0 = torch's default)")
     ap.add_argument("--ray_workers", default="1,2", help="Ray workers to match with, comma-separated ('' = skip)")
     ap.add_argument("--ray_pairs", type=int, default=40, help="pairs of the smallest run matched with Ray")
