@@ -176,6 +176,35 @@ def _child(record: Path, argv: list[str]) -> int:
     return main(argv)
 
 
+def pose_summary(model: str | Path | None, gt: Path, spacing: float) -> dict | None:
+    """Where a model is wrong: its poses aligned to the exact ones by a similarity
+    (:func:`sem_sfm.evaluate.aligned_pose_errors`). Centre errors in metres and in view spacings (the
+    distance between consecutive views), rotation errors in degrees, and the views whose centre is off by
+    more than 4 spacings (1 m at 0.25 m)."""
+    from sem_sfm.evaluate import aligned_pose_errors
+
+    if not model or not Path(model).exists():
+        return None
+    errs = aligned_pose_errors(model, gt)
+    if not errs:
+        return None
+    c = np.array([v[0] for v in errs.values()])
+    r = np.array([v[1] for v in errs.values()])
+    far = sorted(n for n, v in errs.items() if v[0] > 4 * spacing)
+    return {"median_centre_error_m": float(np.median(c)), "p95_centre_error_m": float(np.percentile(c, 95)),
+            "max_centre_error_m": float(c.max()), "median_rotation_error_deg": float(np.median(r)),
+            "p95_rotation_error_deg": float(np.percentile(r, 95)), "spacing_m": spacing,
+            "views_off_by_4_spacings": far}
+
+
+def add_pose_summaries(run: dict, out: Path, gt: Path, spacing: float) -> None:
+    """``run["poses"]`` (SEM) and ``run["sift"]["poses"]``, from the models ``out/reconstruct.json`` names."""
+    metrics = json.loads((out / "reconstruct.json").read_text()).get("metrics", {})
+    run["poses"] = pose_summary((metrics.get("SEM") or {}).get("model"), gt, spacing)
+    if run.get("sift") is not None:
+        run["sift"]["poses"] = pose_summary((metrics.get("SIFT") or {}).get("model"), gt, spacing)
+
+
 def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
     cmd = ["reconstruct", str(images), str(out), "--pairs", "retrieval", "--num_neighbours", str(args.num_neighbours),
            "--reference_model", str(gt), "--resize_max", str(max(args.size)), "--num_threads", str(args.num_threads)]
@@ -205,10 +234,12 @@ def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
         stages = [s for s in stages if s["stage"] != "sift"]
     # SEM's wall time: the child's, less the SIFT baseline's stage (it runs after SEM's stages)
     sem_wall = wall - (sift["seconds"] if sift else 0.0)
-    return {"wall_seconds": sem_wall, "child_wall_seconds": wall, "stages": stages, "num_images": m["num_images"],
-            "num_registered": m["num_registered"], "auc5": m.get("auc", {}).get("5"),
-            "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
-            "retrieval": neighbour_spread(out / "pairs.txt"), "sift": sift}
+    run = {"wall_seconds": sem_wall, "child_wall_seconds": wall, "stages": stages, "num_images": m["num_images"],
+           "num_registered": m["num_registered"], "auc5": m.get("auc", {}).get("5"),
+           "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
+           "retrieval": neighbour_spread(out / "pairs.txt"), "sift": sift}
+    add_pose_summaries(run, out, gt, args.spacing)
+    return run
 
 
 def mapper_accepted(mapper: str) -> bool:
@@ -286,6 +317,21 @@ def report(runs: dict[int, dict], ray: list[dict]) -> str:
         lines.append(row.rstrip())
     if with_sift:
         lines.append("s/image: SEM's stages (the child's wall time less the SIFT stage), SIFT's stage alone")
+    if any(runs[n].get("poses") for n in sizes):
+        lines.append("")
+        lines.append("poses aligned to the exact ones (sem_sfm.evaluate.aligned_pose_errors): centre error median / "
+                     "p95 / max (m),")
+        lines.append("rotation error median / p95 (deg), views whose centre is off by more than 4 view spacings")
+        for n in sizes:
+            for label, p in (("SEM", runs[n].get("poses")), ("SIFT", (runs[n].get("sift") or {}).get("poses"))):
+                if not p:
+                    continue
+                far = p["views_off_by_4_spacings"]
+                lines.append(f"{n:>6} {label:<5} {p['median_centre_error_m']:6.2f} / {p['p95_centre_error_m']:5.2f} / "
+                             f"{p['max_centre_error_m']:5.2f} m   {p['median_rotation_error_deg']:5.2f} / "
+                             f"{p['p95_rotation_error_deg']:5.2f} deg   {len(far)}"
+                             + (f" ({', '.join(Path(v).stem for v in far[:8])}{', ...' if len(far) > 8 else ''})"
+                                if far else ""))
     lines.append("")
     lines.append("per stage: seconds / peak RSS MB (RSS at the stage's start MB)")
     lines.append(f"{'stage':<12}" + "".join(f"{n:>26}" for n in sizes))
@@ -307,7 +353,8 @@ def report(runs: dict[int, dict], ray: list[dict]) -> str:
     lo, hi = runs[sizes[0]], runs[sizes[-1]]
     t_lo, t_hi = _stage(lo, TRACKS_STAGE), _stage(hi, TRACKS_STAGE)
     lines.append("")
-    lines.append(f"acceptance ({sizes[-1]} vs {sizes[0]} images): registered {hi['num_registered'] / hi['num_images']:.1%} "
+    lines.append(f"acceptance ({sizes[-1]} vs {sizes[0]} images): "
+                 f"registered {hi['num_registered'] / hi['num_images']:.1%} "
                  f"(>= 95%); time per image x{(hi['wall_seconds'] / sizes[-1]) / (lo['wall_seconds'] / sizes[0]):.2f} "
                  f"(<= 1.3)" + (f"; tracks peak RSS x{t_hi['peak_rss_mb'] / t_lo['peak_rss_mb']:.2f} (<= 2), "
                                 f"its part above the stage's start x{_above(t_hi) / max(_above(t_lo), 1e-9):.2f} "
@@ -335,6 +382,9 @@ def main(argv=None) -> int:
     ap.add_argument("--ray_workers", default="1,2", help="Ray workers to match with, comma-separated ('' = skip)")
     ap.add_argument("--ray_pairs", type=int, default=40, help="pairs of the smallest run matched with Ray")
     ap.add_argument("--json", type=Path, help="results file (default WORK/bench_scale.json)")
+    ap.add_argument("--report_only", action="store_true",
+                    help="print the report of the finished run in WORK (its bench_scale.json), the aligned pose errors "
+                         "computed again from the models on disk, without running anything")
     ap.add_argument("--_child", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -348,11 +398,25 @@ def main(argv=None) -> int:
         print(f"reconstruct does not accept --mapper {args.mapper}: using its default", file=sys.stderr)
         args.mapper = None
     work = args.work
+    if args.report_only:
+        path = args.json or work / "bench_scale.json"
+        if not path.is_file():
+            raise SystemExit(f"{path}: no finished run to report (run the benchmark first)")
+        saved = json.loads(path.read_text())
+        runs = {int(k): v for k, v in saved["runs"].items()}
+        for n, r in runs.items():
+            add_pose_summaries(r, work / f"n{n}" / "out", work / f"n{n}" / "gt", saved.get("spacing", args.spacing))
+        print(report(runs, saved.get("ray", [])))
+        saved["runs"] = {str(k): v for k, v in runs.items()}
+        path.write_text(json.dumps(saved, indent=2) + "\n")
+        print(f"wrote {path}")
+        return 0
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     views = render_scene(work / "scene", max(max(sizes), args.scene_views), args.size, args.spacing)
     render_s = time.perf_counter() - t0
-    print(f"scene: {len(views)} views of {args.size[0]}x{args.size[1]} in {work / 'scene'} ({render_s:.0f} s)", flush=True)
+    print(f"scene: {len(views)} views of {args.size[0]}x{args.size[1]} in {work / 'scene'} ({render_s:.0f} s)",
+          flush=True)
     runs = {}
     for n in sizes:
         images, gt = subset(work / "scene", views, n, work / f"n{n}")

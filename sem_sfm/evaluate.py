@@ -201,6 +201,40 @@ def relative_pose_errors(model, reference) -> dict[tuple[str, str], float]:
     return out
 
 
+def aligned_pose_errors(model, reference) -> dict[str, tuple[float, float]] | None:
+    """Absolute pose errors after aligning ``model`` to ``reference`` (models or paths) by a similarity over
+    every image registered in both: ``name -> (camera-centre error in the reference's units, rotation error
+    in degrees)``. ``None`` when fewer than 3 images are shared or the model's centres coincide.
+
+    The similarity's rotation is the mean (chordal, projected onto SO(3)) of the rotations that take each
+    camera's orientation to the reference's; its scale and translation then fit the camera centres (least
+    squares, twice more without the centres off by more than 3x the median error, so that one view placed
+    far away does not shrink or shift the whole model). The orientations fix the rotation even where the
+    centres lie on a line (a walk along a street), where a fit to the centres alone leaves the rotation
+    about that line free. Unlike :func:`relative_pose_errors` it shows *where* a model is wrong: a path that
+    bends or one view placed far from its neighbours, which pairwise errors spread over every pair."""
+    model, reference = _as_model(model), _as_model(reference)
+    est, ref = _registered_poses(model), _registered_poses(reference)
+    names = sorted(set(est) & set(ref))
+    if len(names) < 3:
+        return None
+    # cam_from_ref = cam_from_model @ A^T for the similarity's rotation A (ref_from_model): A ~ R_ref^T R_model
+    U, _, Vt = np.linalg.svd(sum(ref[n][0].T @ est[n][0] for n in names))
+    A = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    x = np.array([-est[n][0].T @ est[n][1] for n in names]) @ A.T  # (N, 3) model centres, rotated
+    y = np.array([-ref[n][0].T @ ref[n][1] for n in names])  # (N, 3) reference centres
+    use = np.ones(len(names), dtype=bool)
+    for _ in range(3):  # least squares, then again without the centres off by more than 3x the median error
+        xm, ym = x[use].mean(0), y[use].mean(0)
+        den = float(np.sum((x[use] - xm) ** 2))
+        if den <= 1e-18:
+            return None
+        scale = float(np.sum((x[use] - xm) * (y[use] - ym)) / den)
+        err = np.linalg.norm(ym + scale * (x - xm) - y, axis=1)
+        use = err <= 3.0 * np.median(err) + 1e-12
+    return {n: (float(err[k]), rotation_angle_deg(est[n][0] @ A.T @ ref[n][0].T)) for k, n in enumerate(names)}
+
+
 def _find_timings(model_dir: Path, given: Path) -> dict | None:
     """``timings.json`` beside the model, or in the sem-sfm output folder above ``sparse/0``."""
     for cand in (model_dir, model_dir.parent, model_dir.parent.parent, given):

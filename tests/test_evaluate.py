@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from sem_sfm.cli import main
 from sem_sfm.errors import SemSfmError
 from sem_sfm.evaluate import (
+    aligned_pose_errors,
     compare_models,
     evaluate_model,
     format_table,
@@ -124,6 +125,36 @@ def test_rotated_camera_gives_its_angle_on_its_pairs(theta):
         else:  # trapezoid from (0, r0) to (theta, r0 + 1/M), then recall 1 up to t
             expected = 100.0 * (theta * (2 * r0 + 1 / M) / 2 + (t - theta)) / t
         assert pose_auc(errs.values(), [t])[0] == pytest.approx(expected)
+
+
+def test_aligned_pose_errors_find_the_one_misplaced_and_the_one_turned_camera():
+    """Also on centres along a line, where only the orientations fix the rotation about it."""
+    n = 12
+    gt_poses = random_poses(n, seed=5)
+    names = [f"v{i:02d}.png" for i in range(n)]
+    Rs = Rotation.from_euler("xyz", [-20, 70, 15], degrees=True).as_matrix()
+    s = 0.5  # the model is half the reference's size, in another frame
+    est_poses = similarity(gt_poses, s, Rs, np.array([1.0, 2.0, -3.0]))
+    exact = aligned_pose_errors(build(est_poses, names), build(gt_poses, names))
+    assert set(exact) == set(names)
+    assert max(max(v) for v in exact.values()) < 1e-6
+    # camera 3 turned 9 degrees about its centre: the mean rotation moves by ~1/12 of that, camera 3 stands out
+    est_poses[3] = rotate_camera(est_poses[3], 9.0, axis=[1.0, 0.2, -0.4])
+    errs = aligned_pose_errors(build(est_poses, names), build(gt_poses, names))
+    others = max(v[1] for k, v in errs.items() if k != "v03.png")
+    assert errs["v03.png"][1] == pytest.approx(9.0 - others, abs=0.05) and 0.5 < others < 1.0
+    # camera 7 (alone) moved 3 model units (6 reference units): the fit leaves it out, the rest stay exact
+    est_poses = similarity(gt_poses, s, Rs, np.array([1.0, 2.0, -3.0]))
+    R7, t7 = est_poses[7]
+    est_poses[7] = (R7, t7 - R7 @ np.array([3.0, 0.0, 0.0]))
+    centre = {k: v[0] for k, v in aligned_pose_errors(build(est_poses, names), build(gt_poses, names)).items()}
+    assert centre["v07.png"] == pytest.approx(6.0, abs=1e-6)
+    assert max(v for k, v in centre.items() if k != "v07.png") < 1e-6
+    assert aligned_pose_errors(build(est_poses[:2], names[:2]), build(gt_poses, names)) is None
+    # a walk along a line (centres on the x axis, any orientation): still exact
+    line = [(R, -R @ np.array([0.25 * k, 0.0, 0.0])) for k, (R, _) in enumerate(random_poses(n, seed=8))]
+    moved = similarity(line, 2.0, Rs, np.array([0.0, 4.0, 1.0]))
+    assert max(max(v) for v in aligned_pose_errors(build(moved, names), build(line, names)).values()) < 1e-6
 
 
 @pytest.mark.parametrize("phi", [2.0, 7.0, 60.0])
