@@ -178,9 +178,9 @@ def _child(record: Path, argv: list[str]) -> int:
 
 def pose_summary(model: str | Path | None, gt: Path, spacing: float) -> dict | None:
     """Where a model is wrong: its poses aligned to the exact ones by a similarity
-    (:func:`sem_sfm.evaluate.aligned_pose_errors`). Centre errors in metres and in view spacings (the
-    distance between consecutive views), rotation errors in degrees, and the views whose centre is off by
-    more than 4 spacings (1 m at 0.25 m)."""
+    (:func:`sem_sfm.evaluate.aligned_pose_errors`): camera-centre errors in metres (median, p95, max),
+    rotation errors in degrees (median, p95), and the views whose centre is off by more than 4 ``spacing``
+    (the distance between consecutive views; 1 m at 0.25 m). ``None`` without a model."""
     from sem_sfm.evaluate import aligned_pose_errors
 
     if not model or not Path(model).exists():
