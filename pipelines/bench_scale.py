@@ -197,9 +197,9 @@ def pose_summary(model: str | Path | None, gt: Path, spacing: float) -> dict | N
             "views_off_by_4_spacings": far}
 
 
-def add_pose_summaries(run: dict, out: Path, gt: Path, spacing: float) -> None:
-    """``run["poses"]`` (SEM) and ``run["sift"]["poses"]``, from the models ``out/reconstruct.json`` names."""
-    metrics = json.loads((out / "reconstruct.json").read_text()).get("metrics", {})
+def add_pose_summaries(run: dict, metrics: dict, gt: Path, spacing: float) -> None:
+    """``run["poses"]`` (SEM) and ``run["sift"]["poses"]``, from the models that ``metrics`` (the ``metrics`` of
+    the run's ``reconstruct.json``) names."""
     run["poses"] = pose_summary((metrics.get("SEM") or {}).get("model"), gt, spacing)
     if run.get("sift") is not None:
         run["sift"]["poses"] = pose_summary((metrics.get("SIFT") or {}).get("model"), gt, spacing)
@@ -238,7 +238,7 @@ def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
            "num_registered": m["num_registered"], "auc5": m.get("auc", {}).get("5"),
            "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
            "retrieval": neighbour_spread(out / "pairs.txt"), "sift": sift}
-    add_pose_summaries(run, out, gt, args.spacing)
+    add_pose_summaries(run, summary["metrics"], gt, args.spacing)
     return run
 
 
@@ -405,7 +405,8 @@ def main(argv=None) -> int:
         saved = json.loads(path.read_text())
         runs = {int(k): v for k, v in saved["runs"].items()}
         for n, r in runs.items():
-            add_pose_summaries(r, work / f"n{n}" / "out", work / f"n{n}" / "gt", saved.get("spacing", args.spacing))
+            metrics = json.loads((work / f"n{n}" / "out" / "reconstruct.json").read_text()).get("metrics", {})
+            add_pose_summaries(r, metrics, work / f"n{n}" / "gt", saved.get("spacing", args.spacing))
         print(report(runs, saved.get("ray", [])))
         saved["runs"] = {str(k): v for k, v in runs.items()}
         path.write_text(json.dumps(saved, indent=2) + "\n")

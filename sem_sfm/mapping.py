@@ -697,9 +697,10 @@ def _pinhole_cameras_copy(database_path: Path, dst: Path, camera_ids) -> list[in
         changed = []
         for cid in camera_ids:
             row = out.execute("SELECT model, params FROM cameras WHERE camera_id = ?", (int(cid),)).fetchone()
-            if row is None or pycolmap.CameraModelId(int(row[0])).name not in _PINHOLE_OF:
+            pinhole = _PINHOLE_OF.get(pycolmap.CameraModelId(int(row[0])).name) if row is not None else None
+            if pinhole is None:
                 continue
-            pin, n = _PINHOLE_OF[pycolmap.CameraModelId(int(row[0])).name]
+            pin, n = pinhole
             params = np.frombuffer(row[1], np.float64)
             if np.any(params[n:] != 0):
                 continue
