@@ -90,6 +90,12 @@ def street_layout(n: int, spacing: float, seed: int = SCENE_SEED):
     raise SystemExit(f"no street of the generator is {(n - 1) * spacing:.0f} m long: lower --spacing")
 
 
+def scene_views(n: int, size: tuple[int, int], spacing: float):
+    """``(seed, layout, views)`` of the benchmark's street of ``n`` views (nothing rendered)."""
+    seed, layout = street_layout(n, spacing)
+    return seed, layout, street_views(layout, n, size, spacing, rng=np.random.default_rng(seed))
+
+
 def render_scene(folder: Path, n: int, size: tuple[int, int], spacing: float) -> list[dict]:
     """Render ``n`` views into ``folder/images`` (reused when ``folder/scene.json`` says the same);
     returns the views (ground truth)."""
@@ -99,22 +105,67 @@ def render_scene(folder: Path, n: int, size: tuple[int, int], spacing: float) ->
     from sem_sfm.scenes.render import CameraEffects, RenderConfig, render
     from sem_sfm.scenes.textures import TextureBank
 
-    seed, layout = street_layout(n, spacing)
-    views = street_views(layout, n, size, spacing, rng=np.random.default_rng(seed))
+    seed, layout, views = scene_views(n, size, spacing)
     meta = {"generator": "street", "seed": seed, "n": n, "size": list(size), "spacing": spacing}
     info = folder / "scene.json"
     if info.is_file() and json.loads(info.read_text()) == meta and all(
-            (folder / "images" / v["name"]).is_file() for v in views):
+            (folder / "images" / v["name"]).is_file() and depth_file(folder, v["name"]).is_file() for v in views):
         return views
     if folder.exists():
         shutil.rmtree(folder)
     (folder / "images").mkdir(parents=True)
+    (folder / "depth").mkdir()
     bank = TextureBank(size=1024, cache=64)
     for v in tqdm(views, desc="render street", unit="view"):
-        img, _ = render(layout.scene, bank, v["K"], v["cam_from_world"], size, CameraEffects.none(), RenderConfig())
+        img, depth = render(layout.scene, bank, v["K"], v["cam_from_world"], size, CameraEffects.none(),
+                            RenderConfig())
         write_image_png(folder / "images" / v["name"], img)
+        np.save(depth_file(folder, v["name"]), depth)
     info.write_text(json.dumps(meta, indent=2) + "\n")
     return views
+
+
+def depth_file(scene: Path, name: str) -> Path:
+    """The rendered z-depth of view ``name`` (``(H, W)`` float32 metres, 0 = sky)."""
+    return scene / "depth" / (Path(name).stem + ".npy")
+
+
+def verified_against_truth(database_path: Path, scene: Path, views: list[dict], max_error: float = 3.0) -> dict | None:
+    """The verified pairs of a COLMAP database of the street against the exact correspondences (rendered depth):
+    a verified inlier is wrong when the point it starts from in the pair's first image is not seen in the second
+    (sky, occluded, out of view) or is seen more than ``max_error`` pixels from where it was matched
+    (:func:`sem_sfm.scenes.gt.correspond`). Returns the verified pairs and inliers, the share of wrong inliers,
+    the pairs with a majority of them wrong and the largest of those (``[name0, name1, inliers, wrong share]``).
+    This is what repeated structure does: identical facades give matches that agree with the epipolar geometry
+    (COLMAP's verification and the re-check) and not with the scene. ``None`` when there is no database."""
+    from sem_sfm.mapping import _verified_pairs
+    from sem_sfm.scenes.gt import correspond, relative_pose
+
+    if not database_path.is_file():
+        return None
+    by_name = {v["name"]: v for v in views}
+    pairs, names, kps = _verified_pairs(database_path, 1)
+    depth: dict[str, np.ndarray] = {}
+    n_in = n_wrong = 0
+    bad = []
+    for (i, j), m in pairs.items():
+        a, b = names[i], names[j]
+        for n in (a, b):
+            if n not in depth:
+                depth[n] = np.load(depth_file(scene, n))
+        x0 = kps[i][m[:, 0]] - 0.5  # COLMAP's pixel corner -> the renderer's pixel centre
+        x1 = kps[j][m[:, 1]] - 0.5
+        va, vb = by_name[a], by_name[b]
+        p1, ok = correspond(x0, depth[a], depth[b], va["K"], vb["K"],
+                            relative_pose(va["cam_from_world"], vb["cam_from_world"]))
+        wrong = ~ok | (np.linalg.norm(np.where(ok[:, None], p1, 0.0) - x1, axis=1) > max_error)
+        n_in += len(m)
+        n_wrong += int(wrong.sum())
+        if wrong.mean() > 0.5:
+            bad.append([a, b, int(len(m)), round(float(wrong.mean()), 3)])
+    bad.sort(key=lambda r: -r[2])
+    return {"pairs": len(pairs), "inliers": n_in, "wrong_inlier_share": round(n_wrong / max(n_in, 1), 4),
+            "wrong_pairs": len(bad), "largest_wrong_pairs": bad[:10], "max_error_px": max_error}
 
 
 def subset(scene: Path, views: list[dict], n: int, folder: Path) -> tuple[Path, Path]:
@@ -239,7 +290,30 @@ def reconstruct_run(images: Path, gt: Path, out: Path, args) -> dict:
            "mapper": (summary.get("config", {}).get("map") or {}).get("mapper"),
            "retrieval": neighbour_spread(out / "pairs.txt"), "sift": sift}
     add_pose_summaries(run, summary["metrics"], gt, args.spacing)
+    add_pair_truth(run, out, args)
     return run
+
+
+def add_pair_truth(run: dict, out: Path, args) -> None:
+    """``run["pairs_truth"]`` (SEM's verified pairs against the exact correspondences), ``run["support"]`` (SEM's
+    model against its verified pairs: ``config.json``'s ``support``) and the same for SIFT."""
+    views = getattr(args, "views", None)
+    if views is None:
+        return
+    scene = args.work / "scene"
+    run["pairs_truth"] = verified_against_truth(out / "database.db", scene, views)
+    run["support"] = _support(out / "sem" / "config.json")
+    if run.get("sift") is not None:
+        run["sift"]["pairs_truth"] = verified_against_truth(out / "sift" / "database.db", scene, views)
+        run["sift"]["support"] = _support(out / "sift" / "config.json")
+
+
+def _support(config_json: Path) -> dict | None:
+    try:
+        sup = json.loads(config_json.read_text()).get("support")
+    except (OSError, ValueError):
+        return None
+    return {k: v for k, v in sup.items() if k != "unexplained"} if sup else None
 
 
 def mapper_accepted(mapper: str) -> bool:
@@ -332,6 +406,22 @@ def report(runs: dict[int, dict], ray: list[dict]) -> str:
                              f"{p['p95_rotation_error_deg']:5.2f} deg   {len(far)}"
                              + (f" ({', '.join(Path(v).stem for v in far[:8])}{', ...' if len(far) > 8 else ''})"
                                 if far else ""))
+    if any(runs[n].get("pairs_truth") for n in sizes):
+        lines.append("")
+        lines.append("verified pairs against the exact correspondences: inliers wrong (> 3 px from the true point or "
+                     "not seen), pairs with most")
+        lines.append("inliers wrong; the model's support: verified inliers it triangulates together, strong pairs it "
+                     "leaves unexplained")
+        for n in sizes:
+            for label, r in (("SEM", runs[n]), ("SIFT", runs[n].get("sift") or {})):
+                t, sup = r.get("pairs_truth"), r.get("support")
+                if not t:
+                    continue
+                row = (f"{n:>6} {label:<5} {t['inliers']:>8} inliers of {t['pairs']:>5} pairs, "
+                       f"{100 * t['wrong_inlier_share']:5.1f} % wrong, {t['wrong_pairs']:>4} wrong pairs")
+                if sup and sup.get("share_in_3d") is not None:
+                    row += f";  {100 * sup['share_in_3d']:5.1f} % in 3D, {sup['unexplained_pairs']:>3} unexplained"
+                lines.append(row)
     lines.append("")
     lines.append("per stage: seconds / peak RSS MB (RSS at the stage's start MB)")
     lines.append(f"{'stage':<12}" + "".join(f"{n:>26}" for n in sizes))
@@ -404,9 +494,13 @@ def main(argv=None) -> int:
             raise SystemExit(f"{path}: no finished run to report (run the benchmark first)")
         saved = json.loads(path.read_text())
         runs = {int(k): v for k, v in saved["runs"].items()}
+        meta = json.loads((work / "scene" / "scene.json").read_text())
+        if all(depth_file(work / "scene", f"view_{i:04d}.png").is_file() for i in range(meta["n"])):
+            args.views = scene_views(meta["n"], tuple(meta["size"]), meta["spacing"])[2]
         for n, r in runs.items():
             metrics = json.loads((work / f"n{n}" / "out" / "reconstruct.json").read_text()).get("metrics", {})
             add_pose_summaries(r, metrics, work / f"n{n}" / "gt", saved.get("spacing", args.spacing))
+            add_pair_truth(r, work / f"n{n}" / "out", args)
         print(report(runs, saved.get("ray", [])))
         saved["runs"] = {str(k): v for k, v in runs.items()}
         path.write_text(json.dumps(saved, indent=2) + "\n")
@@ -415,6 +509,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     views = render_scene(work / "scene", max(max(sizes), args.scene_views), args.size, args.spacing)
+    args.views = views
     render_s = time.perf_counter() - t0
     print(f"scene: {len(views)} views of {args.size[0]}x{args.size[1]} in {work / 'scene'} ({render_s:.0f} s)",
           flush=True)

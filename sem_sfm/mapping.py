@@ -35,7 +35,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -132,6 +132,15 @@ class MapConfig:
     recheck_rounds: int = 3
     recheck_max_error: float = 4.0  # pixels, symmetric epipolar distance: COLMAP's verification threshold
     recheck_min_ratio: float = 0.5  # share of a pair's inliers the model must explain: a majority
+    # after mapping, every verified pair is looked up in the kept model (pair_support): a pair with at least
+    # unexplained_min_inliers inliers of which at most unexplained_max_share are observations of one 3D point
+    # (the model placed its two images where their matches do not meet) is reported in config.json
+    # ("support") and warned about, not acted upon. Repeated structure shows this way: identical facades or
+    # textures give pairs whose matches agree with the epipolar geometry (the re-check cannot see them) but
+    # not with the scene, and an image placed at the copy it matched leaves its true neighbours' pairs
+    # unexplained (README, "Large scenes")
+    unexplained_min_inliers: int = 100
+    unexplained_max_share: float = 0.1
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
     # hierarchical (COLMAP's SceneClusteringOptions, with its names): the scene graph (each image's
     # hierarchical_num_image_matches strongest verified pairs) is cut in two, recursively, until no cluster has more
@@ -511,6 +520,9 @@ def _check_map_config(conf: MapConfig) -> None:
     if conf.recheck_rounds < 0 or not 0 < conf.recheck_min_ratio <= 1 or conf.recheck_max_error <= 0:
         raise SemSfmError(f"recheck_rounds must be >= 0, recheck_min_ratio in (0, 1] and recheck_max_error > 0, "
                           f"got {conf.recheck_rounds}, {conf.recheck_min_ratio}, {conf.recheck_max_error}")
+    if conf.unexplained_min_inliers < 1 or not 0 <= conf.unexplained_max_share < 1:
+        raise SemSfmError(f"unexplained_min_inliers must be at least 1 and unexplained_max_share in [0, 1), got "
+                          f"{conf.unexplained_min_inliers}, {conf.unexplained_max_share}")
     if conf.min_model_size < 1 or conf.global_min_model_size < 1:
         raise SemSfmError(f"min_model_size must be at least 1, got {conf.min_model_size}, "
                           f"{conf.global_min_model_size}")
@@ -603,6 +615,9 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     logger.info("%d model(s); largest: %d/%d images, %d points -> %s", len(models),
                 best["num_reg_images"], num_images, best["num_points3D"], out)
     summary = {"num_images": int(num_images), "mapper": mapper, "models": models, "largest": best["index"]}
+    t2 = time.perf_counter()
+    summary["support"] = model_support(rec, database_path, conf)
+    timings["support"] = time.perf_counter() - t2
     if fallback is not None:
         summary["distortion_fallback"] = fallback
     if recheck is not None:
@@ -716,9 +731,10 @@ def _largest(recs: dict):
     return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D())) if recs else None
 
 
-def _verified_pairs(database_path: Path, min_inliers: int):
+def _verified_pairs(database_path: Path, min_inliers: int, keypoints: bool = True):
     """Verified pairs of the database: ``{(image_id0, image_id1): (M, 2) inlier keypoint indexes}``, image names
-    ``{image_id: name}`` and keypoints ``{image_id: (K, 2)}`` (COLMAP's pixel-corner origin)."""
+    ``{image_id: name}`` and keypoints ``{image_id: (K, 2)}`` (COLMAP's pixel-corner origin; ``{}`` without
+    ``keypoints``)."""
     import pycolmap
 
     with open_database(database_path) as db:
@@ -729,9 +745,64 @@ def _verified_pairs(database_path: Path, min_inliers: int):
             m = np.asarray(g.inlier_matches)
             if len(m) >= max(min_inliers, 1):
                 pairs[tuple(int(v) for v in pycolmap.pair_id_to_image_pair(pid))] = m
-        used = {i for p in pairs for i in p}
-        keypoints = {i: np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in used}
-    return pairs, names, keypoints
+        used = {i for p in pairs for i in p} if keypoints else set()
+        kps = {i: np.asarray(db.read_keypoints(i))[:, :2].astype(np.float64) for i in used}
+    return pairs, names, kps
+
+
+def pair_support(rec, pairs: Mapping[tuple[int, int], np.ndarray]) -> dict[tuple[int, int], tuple[int, int]]:
+    """How much of each verified pair the model ``rec`` takes up in 3D.
+
+    ``pairs``: ``{(image_id0, image_id1): (M, 2) inlier keypoint indexes}`` of the database ``rec`` was mapped from
+    (:func:`_verified_pairs`; COLMAP keeps the database's image ids and keypoint indexes). Returns, for every pair
+    whose two images ``rec`` registered, ``(supported, M)``: ``supported`` counts the inliers whose two keypoints
+    are observations of one and the same 3D point of ``rec``. Unlike the epipolar test of :func:`pair_consistency`,
+    this sees where along the epipolar lines the matches meet: matches slid along them (repeated structure, a copy
+    of a facade) agree with the poses but not with the points."""
+    point_of: dict[int, np.ndarray | None] = {}
+
+    def points(k: int) -> np.ndarray | None:
+        """``(K,)`` 3D point id of each keypoint of image ``k`` (-1: none); None when ``k`` is not registered."""
+        if k not in point_of:
+            point_of[k] = (np.array([p.point3D_id if p.has_point3D() else -1 for p in rec.image(k).points2D],
+                                    dtype=np.int64)
+                           if rec.exists_image(k) and rec.image(k).has_pose else None)
+        return point_of[k]
+
+    out = {}
+    for (i, j), m in pairs.items():
+        pts_i, pts_j = points(i), points(j)
+        if pts_i is None or pts_j is None:
+            continue
+        m = np.asarray(m, dtype=np.int64)
+        pi, pj = pts_i[m[:, 0]], pts_j[m[:, 1]]
+        out[(i, j)] = (int(np.count_nonzero((pi >= 0) & (pi == pj))), int(len(m)))
+    return out
+
+
+def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 20) -> dict[str, Any]:
+    """The ``support`` record of ``config.json``: the share of the verified inliers (pairs with both images
+    registered) that ``rec`` triangulates together (:func:`pair_support`), and the unexplained pairs (at least
+    ``conf.unexplained_min_inliers`` inliers, at most ``conf.unexplained_max_share`` of them together; the
+    ``max_listed`` largest listed as ``[name0, name1, inliers, share]``), with a warning when there are any."""
+    pairs, names, _ = _verified_pairs(database_path, conf.min_num_matches, keypoints=False)
+    sup = pair_support(rec, pairs)
+    total = sum(n for _, n in sup.values())
+    together = sum(s for s, _ in sup.values())
+    bad = sorted(((n, s, i, j) for (i, j), (s, n) in sup.items()
+                  if n >= conf.unexplained_min_inliers and s <= conf.unexplained_max_share * n), reverse=True)
+    listed = [[names[i], names[j], n, round(s / n, 3)] for n, s, i, j in bad[:max_listed]]
+    if bad:
+        logger.warning(
+            "%d verified pair(s) with %d or more inliers are not explained by the model (at most %.0f %% of their "
+            "inliers in one 3D point), e.g. %s: the model places those images where their matches do not meet. "
+            "Where a scene repeats itself (identical facades or textures) an image can be placed at a copy of what "
+            "it sees; check the images named", len(bad), conf.unexplained_min_inliers,
+            100 * conf.unexplained_max_share,
+            ", ".join(f"{a} / {b} ({n} inliers, {100 * f:.0f} %)" for a, b, n, f in listed[:3]))
+    return {"pairs": len(sup), "verified_inliers": int(total), "inliers_in_3d": int(together),
+            "share_in_3d": round(together / total, 4) if total else None, "unexplained_pairs": len(bad),
+            "unexplained": listed}
 
 
 def _registered_ids(rec) -> dict[str, int]:

@@ -714,6 +714,10 @@ def _map_detail(sparse, map_dir: Path) -> str:
     if rc and rc.get("kept_round"):
         notes.append(f"re-check: round {rc['kept_round']} kept, {len(rc['pairs_dropped'])} contradicted pair(s) "
                      f"left out")
+    sup = rec.get("support") or {}
+    if sup.get("unexplained_pairs"):
+        notes.append(f"{sup['unexplained_pairs']} strong verified pair(s) not explained in 3D: repeated structure? "
+                     f"(config.json 'support')")
     return str(sparse) + (f" ({'; '.join(notes)})" if notes else "")
 
 

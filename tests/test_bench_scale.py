@@ -35,3 +35,46 @@ def test_neighbour_spread_counts_index_distances(tmp_path):
     p.write_text("view_0000.png view_0001.png\nview_0003.png view_0001.png\nview_0010.png view_0002.png\n")
     got = bench_scale.neighbour_spread(p)
     assert got["pairs"] == 3 and got["median_index_distance"] == 2.0
+
+
+def test_verified_pairs_against_the_rendered_truth(tmp_path):
+    """True correspondences are counted right; the same points moved 10 px along the street (what a copy of a
+    facade gives) are counted wrong, pair by pair."""
+    import pycolmap
+
+    from sem_sfm.database import create_database
+    from sem_sfm.scenes.gt import correspond, relative_pose
+
+    views = bench_scale.render_scene(tmp_path / "scene", 3, (160, 120), 0.25)
+    depth = {v["name"]: np.load(bench_scale.depth_file(tmp_path / "scene", v["name"])) for v in views}
+    db_path = create_database(tmp_path / "scene" / "images", tmp_path / "database.db")
+    ys, xs = np.mgrid[10:110:10, 10:150:10]
+    grid = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        a, b, c = (v["name"] for v in views)
+        p_ab, ok_ab = correspond(grid, depth[a], depth[b], views[0]["K"], views[1]["K"],
+                                 relative_pose(views[0]["cam_from_world"], views[1]["cam_from_world"]))
+        p_ac, ok_ac = correspond(grid, depth[a], depth[c], views[0]["K"], views[2]["K"],
+                                 relative_pose(views[0]["cam_from_world"], views[2]["cam_from_world"]))
+        ok = ok_ab & ok_ac
+        assert ok.sum() > 50
+        x_a, x_b, x_c = grid[ok], p_ab[ok], p_ac[ok] + [10.0, 0.0]  # a -> c slid along the rows
+        n = len(x_a)
+        db.write_keypoints(ids[a], (x_a + 0.5).astype(np.float32))  # COLMAP's pixel corner
+        db.write_keypoints(ids[b], (x_b + 0.5).astype(np.float32))
+        db.write_keypoints(ids[c], (x_c + 0.5).astype(np.float32))
+        for other in (b, c):
+            tvg = pycolmap.TwoViewGeometry()
+            tvg.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            tvg.inlier_matches = np.stack([np.arange(n), np.arange(n)], 1).astype(np.uint32)
+            db.write_two_view_geometry(ids[a], ids[other], tvg)
+    finally:
+        db.close()
+    got = bench_scale.verified_against_truth(db_path, tmp_path / "scene", views)
+    assert got["pairs"] == 2 and got["inliers"] == 2 * n
+    assert got["wrong_pairs"] == 1 and got["largest_wrong_pairs"][0][:3] == [a, c, n]
+    assert got["largest_wrong_pairs"][0][3] > 0.9
+    assert 0.45 <= got["wrong_inlier_share"] <= 0.55  # the true pair's inliers (nearly) all right
+    assert bench_scale.verified_against_truth(tmp_path / "none.db", tmp_path / "scene", views) is None

@@ -582,3 +582,48 @@ def test_bad_recheck_settings_are_refused(synth, tmp_path):
         with pytest.raises(SemSfmError, match="recheck"):
             run_mapping(db, synth["images"], tmp_path / "o", MapConfig(**bad))
     assert not (tmp_path / "o").exists()
+
+
+def test_support_finds_matches_slid_along_the_epipolar_lines(synth, tmp_path):
+    """Matches moved along their epipolar lines (what repeated structure gives) pass the epipolar re-check but are
+    not explained in 3D: ``model_support`` names that pair and only that pair; ``run_mapping`` records it."""
+    import numpy as np
+
+    from sem_sfm.geometry import epipolar_distances, known_pose_geometry
+    from sem_sfm.mapping import _verified_pairs, model_support, pair_consistency
+
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    out = tmp_path / "out"
+    sparse = run_mapping(db, synth["images"], out, MapConfig(random_seed=0, recheck_rounds=0))
+    rec = pycolmap.Reconstruction(str(sparse))
+    conf = MapConfig(unexplained_min_inliers=30)
+    clean = model_support(rec, db, conf)
+    assert clean["share_in_3d"] > 0.8 and clean["unexplained_pairs"] == 0
+    assert json.loads((out / "config.json").read_text())["support"]["unexplained_pairs"] == 0
+    pairs, names, kps = _verified_pairs(db, 15)
+    (i, j), m = max(pairs.items(), key=lambda kv: len(kv[1]))
+    _, F, _ = known_pose_geometry(rec, i, j)
+    # every match of the pair re-made to the other keypoint of image j nearest to the epipolar line of its point
+    h0 = np.concatenate([kps[i][m[:, 0]], np.ones((len(m), 1))], 1)
+    lines = h0 @ F.T  # (M, 3) in image j
+    hj = np.concatenate([kps[j], np.ones((len(kps[j]), 1))], 1)
+    dist = np.abs(lines @ hj.T) / np.hypot(lines[:, :1], lines[:, 1:2])  # (M, K)
+    dist[np.arange(len(m)), m[:, 1]] = np.inf  # not the true keypoint
+    slid = np.stack([m[:, 0], dist.argmin(1)], 1)
+    far = np.linalg.norm(kps[j][slid[:, 1]] - kps[j][m[:, 1]], axis=1) > 20  # really another point
+    near_line = epipolar_distances(F, kps[i][slid[:, 0]], kps[j][slid[:, 1]]) < 4.0
+    slid = slid[far & near_line]
+    assert len(slid) >= 40
+    assert pair_consistency(rec, names[i], names[j], kps[i][slid[:, 0]], kps[j][slid[:, 1]], 4.0) == 1.0
+    con = sqlite3.connect(str(db))
+    try:
+        con.execute("UPDATE two_view_geometries SET rows = ?, cols = 2, data = ? WHERE pair_id = ?",
+                    (len(slid), slid.astype(np.uint32).tobytes(), int(pycolmap.image_pair_to_pair_id(i, j))))
+        con.commit()
+    finally:
+        con.close()
+    found = model_support(rec, db, conf)
+    assert found["unexplained_pairs"] == 1
+    assert found["unexplained"][0][:3] == [names[i], names[j], len(slid)] and found["unexplained"][0][3] < 0.1
+    assert found["share_in_3d"] < clean["share_in_3d"]
