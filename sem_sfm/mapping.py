@@ -13,7 +13,9 @@ Two stages, each a function over paths with a thin CLI:
   clusters are mapped in parallel by the incremental mapper, then merged where they share images; for large
   scenes, whose incremental mapping grows faster than linearly in time). Every model is kept under
   ``output_path/models/<i>`` (binary); the largest (most registered images, then most points)
-  is copied to ``output_path/sparse/0`` in binary AND text. ``config.json`` (configuration,
+  is copied to ``output_path/sparse/0`` in binary AND text. Around COLMAP's mappers: the distortion fallback, the
+  pair re-check (:func:`_recheck_pairs`), for scenes of ``skeleton_min_images`` or more the skeleton check
+  (:func:`_skeleton_check`, repeated structure) and, on the kept model, the support record (:func:`model_support`). ``config.json`` (configuration,
   inputs, a summary of the models) and ``timings.json`` (seconds per stage) are written in
   ``output_path``. A finished output with the same configuration and unchanged database is
   returned as is; any other non-empty output is refused unless ``overwrite``.
@@ -141,6 +143,18 @@ class MapConfig:
     # unexplained (README, "Large scenes")
     unexplained_min_inliers: int = 100
     unexplained_max_share: float = 0.1
+    # incremental and hierarchical, databases of at least skeleton_min_images images (0 = never): map a skeleton
+    # first, every pair that is among the skeleton_neighbours strongest (most inliers) of both its images, plus a
+    # maximum spanning forest by inliers so that it stays connected; then check every other verified pair against
+    # the skeleton's model (skeleton_check: the model's 3D points seen by one image projected into the other, within
+    # recheck_max_error pixels of the keypoint matched, for at least recheck_min_ratio of the inliers so seen), and
+    # map the database without the pairs it contradicts (the distortion fallback and the re-check as usual). An
+    # image's strongest pairs are its nearest views; a copy of what it sees (repeated structure: identical facades)
+    # is matched as well as they are in two views (COLMAP's verification and the re-check accept it) but lands on
+    # the wrong 3D points in a model built without it. On the scale benchmark's street at 100 images
+    # (README, "Large scenes") it turned a folded model into a right one. Two mappings instead of one
+    skeleton_min_images: int = 41
+    skeleton_neighbours: int = 5
     max_runtime_seconds: int = -1  # incremental: stop after this many seconds; -1 = no limit
     # hierarchical (COLMAP's SceneClusteringOptions, with its names): the scene graph (each image's
     # hierarchical_num_image_matches strongest verified pairs) is cut in two, recursively, until no cluster has more
@@ -164,8 +178,8 @@ MAP_PRESETS = Presets(
         "global": {"mapper": "global"},  # GLOMAP global SfM
         "hierarchical": {"mapper": "hierarchical"},  # COLMAP's hierarchical mapper: clusters mapped, then merged
         "small": {"min_model_size": 3, "init_min_num_inliers": 50},  # scenes of a few images
-        # COLMAP's incremental mapper as it is: without the distortion fallback and the pair re-check
-        "colmap": {"distortion_fallback": False, "recheck_rounds": 0},
+        # COLMAP's incremental mapper as it is: without the distortion fallback, the pair re-check and the skeleton
+        "colmap": {"distortion_fallback": False, "recheck_rounds": 0, "skeleton_min_images": 0},
     },
 )
 
@@ -520,6 +534,9 @@ def _check_map_config(conf: MapConfig) -> None:
     if conf.recheck_rounds < 0 or not 0 < conf.recheck_min_ratio <= 1 or conf.recheck_max_error <= 0:
         raise SemSfmError(f"recheck_rounds must be >= 0, recheck_min_ratio in (0, 1] and recheck_max_error > 0, "
                           f"got {conf.recheck_rounds}, {conf.recheck_min_ratio}, {conf.recheck_max_error}")
+    if conf.skeleton_min_images < 0 or conf.skeleton_neighbours < 1:
+        raise SemSfmError(f"skeleton_min_images must be >= 0 and skeleton_neighbours >= 1, got "
+                          f"{conf.skeleton_min_images}, {conf.skeleton_neighbours}")
     if conf.unexplained_min_inliers < 1 or not 0 <= conf.unexplained_max_share < 1:
         raise SemSfmError(f"unexplained_min_inliers must be at least 1 and unexplained_max_share in [0, 1), got "
                           f"{conf.unexplained_min_inliers}, {conf.unexplained_max_share}")
@@ -580,11 +597,18 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     # incremental and hierarchical (COLMAP's incremental mapper in every cluster) share the distortion fallback
     # (a cluster's camera can diverge past COLMAP's bogus limit as a whole scene's can) and the pair re-check
     # (against the merged model; each round maps the whole scene again, clusters and merge)
+    skeleton: dict[str, Any] | None = None
     if conf.mapper in ("incremental", "hierarchical"):
-        recs, fallback = _incremental_with_fallback(database_path, image_path, models_dir, conf, num_images)
-        if conf.recheck_rounds > 0:
-            recs, fallback, recheck = _recheck_pairs(database_path, image_path, output_path, conf, num_images,
-                                                     recs, fallback)
+        map_db = database_path
+        if conf.skeleton_min_images and num_images >= conf.skeleton_min_images:
+            map_db, skeleton = _skeleton_check(database_path, image_path, output_path, conf, num_images)
+        try:
+            recs, fallback = _incremental_with_fallback(map_db, image_path, models_dir, conf, num_images)
+            if conf.recheck_rounds > 0:
+                recs, fallback, recheck = _recheck_pairs(map_db, image_path, output_path, conf, num_images,
+                                                         recs, fallback)
+        finally:
+            shutil.rmtree(output_path / "skeleton", ignore_errors=True)
     else:
         recs = pycolmap.global_mapping(str(database_path), str(image_path), str(models_dir),
                                        _global_options(conf, image_path))
@@ -620,6 +644,8 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     timings["support"] = time.perf_counter() - t2
     if fallback is not None:
         summary["distortion_fallback"] = fallback
+    if skeleton is not None:
+        summary["skeleton"] = skeleton
     if recheck is not None:
         summary["recheck"] = recheck
     return out, summary, timings
@@ -762,11 +788,9 @@ def pair_support(rec, pairs: Mapping[tuple[int, int], np.ndarray]) -> dict[tuple
     point_of: dict[int, np.ndarray | None] = {}
 
     def points(k: int) -> np.ndarray | None:
-        """``(K,)`` 3D point id of each keypoint of image ``k`` (-1: none); None when ``k`` is not registered."""
+        """:func:`_point_ids` of image ``k``; None when ``k`` is not registered."""
         if k not in point_of:
-            point_of[k] = (np.array([p.point3D_id if p.has_point3D() else -1 for p in rec.image(k).points2D],
-                                    dtype=np.int64)
-                           if rec.exists_image(k) and rec.image(k).has_pose else None)
+            point_of[k] = _point_ids(rec, k) if rec.exists_image(k) and rec.image(k).has_pose else None
         return point_of[k]
 
     out = {}
@@ -803,6 +827,127 @@ def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 2
     return {"pairs": len(sup), "verified_inliers": int(total), "inliers_in_3d": int(together),
             "share_in_3d": round(together / total, 4) if total else None, "unexplained_pairs": len(bad),
             "unexplained": listed}
+
+
+def skeleton_pairs(num_inliers: Mapping[tuple[int, int], int], neighbours: int) -> set[tuple[int, int]]:
+    """The skeleton of a pair graph ``{(image_id0, image_id1): inliers}``: every pair among the ``neighbours``
+    strongest pairs of both its images, plus a maximum spanning forest by inliers (Kruskal), so that each
+    connected part of the graph stays connected. Ties are broken by the pair, so the result is deterministic."""
+    ranked: dict[int, list[tuple[int, tuple[int, int]]]] = {}
+    for pair, n in num_inliers.items():
+        for k in pair:
+            ranked.setdefault(k, []).append((-int(n), pair))
+    top = {k: {pair for _, pair in sorted(v)[:neighbours]} for k, v in ranked.items()}
+    keep = {pair for pair in num_inliers if pair in top[pair[0]] and pair in top[pair[1]]}
+    parent: dict[int, int] = {}
+
+    def find(x: int) -> int:
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for _, pair in sorted((-int(n), pair) for pair, n in num_inliers.items()):
+        a, b = find(pair[0]), find(pair[1])
+        if a != b:
+            parent[a] = b
+            keep.add(pair)
+    return keep
+
+
+def _point_ids(rec, image_id: int, cache: dict | None = None) -> np.ndarray:
+    """``(K,)`` the 3D point id each keypoint of a registered image observes in ``rec`` (-1: none)."""
+    if cache is not None and image_id in cache:
+        return cache[image_id]
+    ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in rec.image(image_id).points2D], dtype=np.int64)
+    if cache is not None:
+        cache[image_id] = ids
+    return ids
+
+
+def transfer_consistency(rec, image_id0: int, image_id1: int, matches: np.ndarray, kp0: np.ndarray,
+                         kp1: np.ndarray, max_error: float, cache: dict | None = None) -> tuple[int, float | None]:
+    """How a pair's matches agree with a model's 3D points: for each match ``(a, b)`` of ``matches (M, 2)``
+    (keypoint indexes into ``kp0 (K0, 2)`` and ``kp1 (K1, 2)``, COLMAP pixels) whose keypoint ``a`` (or ``b``) observes
+    a 3D point of ``rec``, that point is projected into the other image; the match agrees when a projection lands
+    within ``max_error`` pixels of the keypoint it was matched to. Returns ``(matches seen, share agreeing)``,
+    ``(0, None)`` when no match is seen or an image is not registered. Where the epipolar test of
+    :func:`pair_consistency` accepts any point along the line, this one knows where on the line the model's point
+    is: a copy of a facade matched in its place is caught. ``cache``: a dict kept between calls on one ``rec``."""
+    if not (rec.exists_image(image_id0) and rec.exists_image(image_id1)
+            and rec.image(image_id0).has_pose and rec.image(image_id1).has_pose) or len(matches) == 0:
+        return 0, None
+    m = np.asarray(matches, dtype=np.int64)
+    seen = np.zeros(len(m), dtype=bool)
+    agree = np.zeros(len(m), dtype=bool)
+    for src, dst, ks, kd, kp_dst in ((image_id0, image_id1, m[:, 0], m[:, 1], kp1),
+                                     (image_id1, image_id0, m[:, 1], m[:, 0], kp0)):
+        ids = _point_ids(rec, src, cache)[ks]
+        has = ids >= 0
+        if not has.any():
+            continue
+        xyz = np.array([rec.points3D[int(q)].xyz for q in ids[has]], dtype=np.float64)
+        image = rec.image(dst)
+        T = image.cam_from_world()
+        xc = xyz @ np.asarray(T.rotation.matrix()).T + np.asarray(T.translation)
+        front = xc[:, 2] > 1e-9
+        err = np.full(len(xyz), np.inf)
+        if front.any():
+            proj = np.asarray(rec.cameras[image.camera_id].img_from_cam(np.ascontiguousarray(xc[front])))[:, :2]
+            err[front] = np.linalg.norm(proj - kp_dst[kd[has][front]], axis=1)
+        w = np.flatnonzero(has)
+        seen[w] = True
+        agree[w] |= err < max_error
+    n = int(seen.sum())
+    return n, (float(agree[seen].mean()) if n else None)
+
+
+def _skeleton_check(database_path: Path, image_path: Path, output_path: Path, conf: MapConfig,
+                    num_images: int) -> tuple[Path, dict[str, Any]]:
+    """Map the skeleton of the verified pairs (:func:`skeleton_pairs`), check the other pairs against its model
+    (:func:`transfer_consistency`) and return a scratch copy of the database without those it contradicts (in
+    ``output_path/skeleton``, which the caller removes), with the record for ``config.json``. The database itself is
+    only read. Without a skeleton model, or when nothing is contradicted, the database itself is returned."""
+    from tqdm import tqdm
+
+    pairs, names, keypoints = _verified_pairs(database_path, conf.min_num_matches)
+    skel = skeleton_pairs({p: len(m) for p, m in pairs.items()}, conf.skeleton_neighbours)
+    scratch = output_path / "skeleton"
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    scratch.mkdir(parents=True)
+    record: dict[str, Any] = {"pairs": len(pairs), "skeleton_pairs": len(skel), "neighbours": conf.skeleton_neighbours}
+    tqdm.write(f"skeleton: mapping {len(skel)} of the {len(pairs)} verified pairs (each image's "
+               f"{conf.skeleton_neighbours} strongest, where both agree, and a spanning forest), then checking the "
+               f"rest against its model")
+    db_s = _pruned_copy(database_path, scratch / "skeleton.db", set(pairs) - skel)
+    (scratch / "models").mkdir()
+    recs, _ = _incremental_with_fallback(db_s, image_path, scratch / "models", conf, num_images)
+    rec = _largest(recs)
+    if rec is None:
+        record["registered"] = 0
+        return database_path, record
+    record["registered"] = int(rec.num_reg_images())
+    drop, checked, cache = [], 0, {}
+    for (i, j), m in pairs.items():
+        if (i, j) in skel:
+            continue
+        n, share = transfer_consistency(rec, i, j, m, keypoints[i], keypoints[j], conf.recheck_max_error, cache)
+        if share is None or n < conf.min_num_matches:
+            continue
+        checked += 1
+        if share < conf.recheck_min_ratio:
+            drop.append((i, j, len(m), share))
+    record["checked_pairs"] = checked
+    record["pairs_dropped"] = [[names[i], names[j], n, round(f, 3)] for i, j, n, f in sorted(drop, key=lambda d: -d[2])]
+    logger.info("skeleton: %d of %d images registered; %d of the %d other pairs checked, %d contradict it",
+                record["registered"], num_images, checked, len(pairs) - len(skel), len(drop))
+    if not drop:
+        return database_path, record
+    tqdm.write(f"skeleton: mapping without {len(drop)} verified pair(s) whose matches land off the skeleton "
+               f"model's points")
+    return _pruned_copy(database_path, scratch / "database.db", {(i, j) for i, j, _, _ in drop}), record
 
 
 def _registered_ids(rec) -> dict[str, int]:
@@ -994,7 +1139,8 @@ def _distortion_diverged(recs: dict, options) -> list[dict[str, Any]]:
 
 
 # Files a mapping output may hold besides the database: what run_mapping owns and replaces.
-_MAP_OWNED = ("models", "models_distortion_refined", "models_fixed_cameras", "recheck", "sparse", "config.json", "timings.json", "metrics.json")
+_MAP_OWNED = ("models", "models_distortion_refined", "models_fixed_cameras", "recheck", "skeleton", "sparse", "config.json",
+              "timings.json", "metrics.json")
 
 
 def _read_record(output_path: Path) -> dict | None:
@@ -1167,6 +1313,10 @@ def add_cli(subparsers) -> None:
     m.add_argument("--recheck_rounds", type=int, default=None,
                    help="incremental, hierarchical: times to re-check every verified pair against the model and map "
                    "again without the contradicting ones (MapConfig.recheck_rounds, default 3; 0 = off)")
+    m.add_argument("--skeleton_min_images", type=int, default=None,
+                   help="incremental, hierarchical: from this many images on, map each image's strongest pairs "
+                   "first and leave out the other pairs whose matches land off that model's points (repeated "
+                   "structure; MapConfig.skeleton_min_images, default %d; 0 = never)" % MapConfig.skeleton_min_images)
     m.add_argument("--overwrite", action="store_true", help="replace sem-sfm outputs in OUT")
     m.set_defaults(func=_cli_map)
 
@@ -1180,7 +1330,7 @@ def _cli_verify(args) -> int:
 
 def _cli_map(args) -> int:
     keys = ("mapper", "num_threads", "distortion_fallback", "recheck_rounds", "hierarchical_leaf_max_num_images",
-            "hierarchical_image_overlap", "hierarchical_num_workers")
+            "hierarchical_image_overlap", "hierarchical_num_workers", "skeleton_min_images")
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     mapper = args.mapper or MAP_PRESETS[args.preset].get("mapper", "incremental")
     if args.min_model_size is not None:

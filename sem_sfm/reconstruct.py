@@ -710,6 +710,10 @@ def _map_detail(sparse, map_dir: Path) -> str:
     fb = rec.get("distortion_fallback")
     if fb:
         notes.append(f"distortion diverged: kept the {fb['kept'].replace('_', '-')} run")
+    sk = rec.get("skeleton")
+    if sk and sk.get("pairs_dropped"):
+        notes.append(f"skeleton of {sk['skeleton_pairs']} pairs: {len(sk['pairs_dropped'])} pair(s) that land off its "
+                     f"points left out")
     rc = rec.get("recheck")
     if rc and rc.get("kept_round"):
         notes.append(f"re-check: round {rc['kept_round']} kept, {len(rc['pairs_dropped'])} contradicted pair(s) "
@@ -816,6 +820,10 @@ def add_cli(subparsers) -> None:
                    "hierarchical one above (large scenes); the SIFT baseline keeps COLMAP's incremental mapper")
     p.add_argument("--recheck_rounds", type=int, help="mapping: re-check rounds of the verified pairs against the "
                    "model, for SEM and the SIFT baseline (MapConfig.recheck_rounds; 0 = off)")
+    p.add_argument("--skeleton_min_images", type=int, help="mapping, for SEM and the SIFT baseline: from this many "
+                   "images on, map each image's strongest pairs first and leave out the other pairs whose matches land "
+                   f"off that model's points (MapConfig.skeleton_min_images, default {MapConfig.skeleton_min_images}; "
+                   "0 = never)")
     p.add_argument("--reference_model", type=Path, help="ground-truth COLMAP model to evaluate against")
     p.add_argument("--mask_path", type=Path, help="masks, as COLMAP: MASK_PATH/<image name>.png of the image's size, "
                    "zero = ignore (SEM's matches there are dropped, retrieval does not pool them, SIFT gets them "
@@ -856,6 +864,8 @@ def conf_from_args(args) -> ReconstructConfig:
         over["map"]["mapper"] = args.mapper
     if getattr(args, "recheck_rounds", None) is not None:
         over["map"]["recheck_rounds"] = args.recheck_rounds
+    if getattr(args, "skeleton_min_images", None) is not None:
+        over["map"]["skeleton_min_images"] = args.skeleton_min_images
     if getattr(args, "refine", None) is not None:
         over["refine"] = {"enabled": args.refine != "off", "after_mapping": args.refine == "all"}
     if getattr(args, "min_num_inliers", None) is not None:

@@ -89,8 +89,8 @@ SIFT_PRESETS = Presets(
         "default": {},  # the reference setting of design/evaluation.md
         "fast": {"max_image_size": 1024, "max_num_features": 4096},  # quicker, coarser
         "global": {"map": {"mapper": "global"}},  # GLOMAP instead of incremental mapping
-        # COLMAP's incremental mapper as it is: without sem-sfm's distortion fallback and pair re-check
-        "colmap": {"map": {"distortion_fallback": False, "recheck_rounds": 0}},
+        # COLMAP's incremental mapper as it is: without sem-sfm's distortion fallback, pair re-check and skeleton
+        "colmap": {"map": {"distortion_fallback": False, "recheck_rounds": 0, "skeleton_min_images": 0}},
     },
 )
 

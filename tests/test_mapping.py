@@ -11,6 +11,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 import pytest
 
@@ -584,13 +585,39 @@ def test_bad_recheck_settings_are_refused(synth, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def _slide_strongest_pair(db: Path, rec) -> tuple[tuple[int, int], np.ndarray]:
+    """Re-make every match of the database's strongest verified pair to the keypoint of its second image nearest to
+    the epipolar line of its first point under ``rec``'s poses (not the true one, and more than 20 px from it), as a
+    copy of a facade seen along the street gives; keep those within 4 px of the line. Returns the pair and the
+    slid matches ``(M, 2)`` (written into the database's two-view geometry)."""
+    from sem_sfm.geometry import epipolar_distances, known_pose_geometry
+    from sem_sfm.mapping import _verified_pairs
+
+    pairs, _, kps = _verified_pairs(db, 15)
+    (i, j), m = max(pairs.items(), key=lambda kv: len(kv[1]))
+    _, F, _ = known_pose_geometry(rec, i, j)
+    lines = np.concatenate([kps[i][m[:, 0]], np.ones((len(m), 1))], 1) @ F.T  # (M, 3) in image j
+    hj = np.concatenate([kps[j], np.ones((len(kps[j]), 1))], 1)
+    dist = np.abs(lines @ hj.T) / np.hypot(lines[:, :1], lines[:, 1:2])  # (M, K)
+    dist[np.arange(len(m)), m[:, 1]] = np.inf  # not the true keypoint
+    slid = np.stack([m[:, 0], dist.argmin(1)], 1)
+    far = np.linalg.norm(kps[j][slid[:, 1]] - kps[j][m[:, 1]], axis=1) > 20  # really another point
+    near_line = epipolar_distances(F, kps[i][slid[:, 0]], kps[j][slid[:, 1]]) < 4.0
+    slid = slid[far & near_line]
+    con = sqlite3.connect(str(db))
+    try:
+        con.execute("UPDATE two_view_geometries SET rows = ?, cols = 2, data = ? WHERE pair_id = ?",
+                    (len(slid), slid.astype(np.uint32).tobytes(), int(pycolmap.image_pair_to_pair_id(i, j))))
+        con.commit()
+    finally:
+        con.close()
+    return (i, j), slid
+
+
 def test_support_finds_matches_slid_along_the_epipolar_lines(synth, tmp_path):
     """Matches moved along their epipolar lines (what repeated structure gives) pass the epipolar re-check but are
     not explained in 3D: ``model_support`` names that pair and only that pair; ``run_mapping`` records it."""
-    import numpy as np
-
-    from sem_sfm.geometry import epipolar_distances, known_pose_geometry
-    from sem_sfm.mapping import _verified_pairs, model_support, pair_consistency
+    from sem_sfm.mapping import _verified_pairs, model_support, pair_consistency, transfer_consistency
 
     db = _copy_db(synth, tmp_path)
     verify(db)
@@ -601,29 +628,73 @@ def test_support_finds_matches_slid_along_the_epipolar_lines(synth, tmp_path):
     clean = model_support(rec, db, conf)
     assert clean["share_in_3d"] > 0.8 and clean["unexplained_pairs"] == 0
     assert json.loads((out / "config.json").read_text())["support"]["unexplained_pairs"] == 0
-    pairs, names, kps = _verified_pairs(db, 15)
-    (i, j), m = max(pairs.items(), key=lambda kv: len(kv[1]))
-    _, F, _ = known_pose_geometry(rec, i, j)
-    # every match of the pair re-made to the other keypoint of image j nearest to the epipolar line of its point
-    h0 = np.concatenate([kps[i][m[:, 0]], np.ones((len(m), 1))], 1)
-    lines = h0 @ F.T  # (M, 3) in image j
-    hj = np.concatenate([kps[j], np.ones((len(kps[j]), 1))], 1)
-    dist = np.abs(lines @ hj.T) / np.hypot(lines[:, :1], lines[:, 1:2])  # (M, K)
-    dist[np.arange(len(m)), m[:, 1]] = np.inf  # not the true keypoint
-    slid = np.stack([m[:, 0], dist.argmin(1)], 1)
-    far = np.linalg.norm(kps[j][slid[:, 1]] - kps[j][m[:, 1]], axis=1) > 20  # really another point
-    near_line = epipolar_distances(F, kps[i][slid[:, 0]], kps[j][slid[:, 1]]) < 4.0
-    slid = slid[far & near_line]
+    _, names, kps = _verified_pairs(db, 15)
+    (i, j), slid = _slide_strongest_pair(db, rec)
     assert len(slid) >= 40
+    # the epipolar test is fooled, the model's points are not
     assert pair_consistency(rec, names[i], names[j], kps[i][slid[:, 0]], kps[j][slid[:, 1]], 4.0) == 1.0
-    con = sqlite3.connect(str(db))
-    try:
-        con.execute("UPDATE two_view_geometries SET rows = ?, cols = 2, data = ? WHERE pair_id = ?",
-                    (len(slid), slid.astype(np.uint32).tobytes(), int(pycolmap.image_pair_to_pair_id(i, j))))
-        con.commit()
-    finally:
-        con.close()
+    n, share = transfer_consistency(rec, i, j, slid, kps[i], kps[j], 4.0)
+    assert n >= 0.8 * len(slid) and share < 0.1
     found = model_support(rec, db, conf)
     assert found["unexplained_pairs"] == 1
     assert found["unexplained"][0][:3] == [names[i], names[j], len(slid)] and found["unexplained"][0][3] < 0.1
     assert found["share_in_3d"] < clean["share_in_3d"]
+
+
+def test_transfer_consistency_accepts_the_true_matches(synth):
+    rec = pycolmap.Reconstruction(str(synth["gt"]))
+    a, b = sorted(rec.reg_image_ids())[:2]
+    pa = {p.point3D_id: k for k, p in enumerate(rec.image(a).points2D) if p.has_point3D()}
+    pb = {p.point3D_id: k for k, p in enumerate(rec.image(b).points2D) if p.has_point3D()}
+    m = np.array([[pa[q], pb[q]] for q in sorted(set(pa) & set(pb))])
+    kp = {k: np.array([p.xy for p in rec.image(k).points2D]) for k in (a, b)}
+    n, share = transfer_consistency_of(rec, a, b, m, kp)
+    assert n == len(m) > 100 and share == 1.0  # exact poses, exact points
+    shuffled = np.stack([m[:, 0], np.random.default_rng(0).permutation(m[:, 1])], 1)
+    assert transfer_consistency_of(rec, a, b, shuffled, kp)[1] < 0.1
+    assert transfer_consistency_of(rec, a, 10_000, m, kp) == (0, None)  # an image the model does not have
+
+
+def transfer_consistency_of(rec, a, b, m, kp):
+    from sem_sfm.mapping import transfer_consistency
+
+    return transfer_consistency(rec, a, b, m, kp[a], kp.get(b, kp[a]), 4.0)
+
+
+def test_skeleton_keeps_each_images_strongest_pairs_and_stays_connected():
+    from sem_sfm.mapping import skeleton_pairs
+
+    # a walk of 10 views: neighbours 1 apart 500 inliers, 2 apart 400, 3 apart 300; a copy (0, 7) with 450; a
+    # second walk (20, 21, 22) joined to the first only by a weak pair (9, 20)
+    g = {(i, i + d): {1: 500, 2: 400, 3: 300}[d] for d in (1, 2, 3) for i in range(10 - d)}
+    g[(0, 7)] = 450
+    g.update({(20, 21): 500, (21, 22): 500, (20, 22): 400, (9, 20): 40})
+    sk = skeleton_pairs(g, 2)
+    assert (0, 7) not in sk  # among 0's two strongest, not among 7's
+    assert {(i, i + 1) for i in range(9)} <= sk and (9, 20) in sk  # the forest keeps the weak bridge
+    assert all((i, i + 3) not in sk for i in range(7))
+    assert skeleton_pairs(g, 2) == sk
+
+
+def test_skeleton_check_maps_without_a_slid_pair(synth, tmp_path):
+    """With the skeleton on (every database size), the slid pair is not in the skeleton (it has the fewest inliers),
+    the skeleton's model contradicts it, and the database is mapped without it; the database itself is unchanged."""
+    db = _copy_db(synth, tmp_path)
+    verify(db)
+    rec = pycolmap.Reconstruction(str(synth["gt"]))
+    (i, j), slid = _slide_strongest_pair(db, rec)
+    before = _geometries(db)
+    out = tmp_path / "out"
+    run_mapping(db, synth["images"], out, MapConfig(random_seed=0, recheck_rounds=0, skeleton_min_images=1,
+                                                    skeleton_neighbours=3))
+    rc = json.loads((out / "config.json").read_text())
+    sk = rc["skeleton"]
+    names = {im.image_id: im.name for im in rec.images.values()}
+    assert sk["registered"] == NUM_IMAGES and sk["skeleton_pairs"] < sk["pairs"]
+    assert [p[:3] for p in sk["pairs_dropped"]] == [[names[i], names[j], len(slid)]]
+    assert _geometries(db) == before and not (out / "skeleton").exists()
+    m = evaluate_model(out, synth["gt"])
+    assert m["num_registered"] == NUM_IMAGES and m["auc"]["5"] > 95.0
+    off = tmp_path / "off"  # below skeleton_min_images: one mapping, no record
+    run_mapping(db, synth["images"], off, MapConfig(random_seed=0, recheck_rounds=0, skeleton_min_images=0))
+    assert "skeleton" not in json.loads((off / "config.json").read_text())
