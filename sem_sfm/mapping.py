@@ -37,7 +37,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -640,7 +640,8 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
                 best["num_reg_images"], num_images, best["num_points3D"], out)
     summary = {"num_images": int(num_images), "mapper": mapper, "models": models, "largest": best["index"]}
     t2 = time.perf_counter()
-    summary["support"] = model_support(rec, database_path, conf)
+    summary["support"] = model_support(rec, database_path, conf,
+                                       left_out=(skeleton or {}).get("pairs_dropped", ()))
     timings["support"] = time.perf_counter() - t2
     if fallback is not None:
         summary["distortion_fallback"] = fallback
@@ -804,17 +805,22 @@ def pair_support(rec, pairs: Mapping[tuple[int, int], np.ndarray]) -> dict[tuple
     return out
 
 
-def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 20) -> dict[str, Any]:
+def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 20,
+                  left_out: Iterable[Sequence[str]] = ()) -> dict[str, Any]:
     """The ``support`` record of ``config.json``: the share of the verified inliers (pairs with both images
     registered) that ``rec`` triangulates together (:func:`pair_support`), and the unexplained pairs (at least
     ``conf.unexplained_min_inliers`` inliers, at most ``conf.unexplained_max_share`` of them together; the
-    ``max_listed`` largest listed as ``[name0, name1, inliers, share]``), with a warning when there are any."""
+    ``max_listed`` largest listed as ``[name0, name1, inliers, share]``), with a warning when there are any.
+    ``left_out``: ``(name0, name1)`` pairs the mapping left out on purpose (the skeleton check's): counted in the
+    share, not warned about."""
     pairs, names, _ = _verified_pairs(database_path, conf.min_num_matches, keypoints=False)
     sup = pair_support(rec, pairs)
     total = sum(n for _, n in sup.values())
     together = sum(s for s, _ in sup.values())
+    skip = {frozenset(p[:2]) for p in left_out}
     bad = sorted(((n, s, i, j) for (i, j), (s, n) in sup.items()
-                  if n >= conf.unexplained_min_inliers and s <= conf.unexplained_max_share * n), reverse=True)
+                  if n >= conf.unexplained_min_inliers and s <= conf.unexplained_max_share * n
+                  and frozenset((names[i], names[j])) not in skip), reverse=True)
     listed = [[names[i], names[j], n, round(s / n, 3)] for n, s, i, j in bad[:max_listed]]
     if bad:
         logger.warning(
@@ -826,7 +832,7 @@ def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 2
             ", ".join(f"{a} / {b} ({n} inliers, {100 * f:.0f} %)" for a, b, n, f in listed[:3]))
     return {"pairs": len(sup), "verified_inliers": int(total), "inliers_in_3d": int(together),
             "share_in_3d": round(together / total, 4) if total else None, "unexplained_pairs": len(bad),
-            "unexplained": listed}
+            "unexplained": listed, "left_out_pairs": len(skip)}
 
 
 def skeleton_pairs(num_inliers: Mapping[tuple[int, int], int], neighbours: int) -> set[tuple[int, int]]:

@@ -686,13 +686,16 @@ def test_skeleton_check_maps_without_a_slid_pair(synth, tmp_path):
     before = _geometries(db)
     out = tmp_path / "out"
     run_mapping(db, synth["images"], out, MapConfig(random_seed=0, recheck_rounds=0, skeleton_min_images=1,
-                                                    skeleton_neighbours=3))
+                                                    skeleton_neighbours=3, unexplained_min_inliers=30))
     rc = json.loads((out / "config.json").read_text())
     sk = rc["skeleton"]
     names = {im.image_id: im.name for im in rec.images.values()}
     assert sk["registered"] == NUM_IMAGES and sk["skeleton_pairs"] < sk["pairs"]
     assert [p[:3] for p in sk["pairs_dropped"]] == [[names[i], names[j], len(slid)]]
     assert _geometries(db) == before and not (out / "skeleton").exists()
+    # the pair is not explained by the model (it was left out on purpose): counted, not warned about
+    assert rc["support"]["left_out_pairs"] == 1 and rc["support"]["unexplained_pairs"] == 0
+    assert rc["support"]["share_in_3d"] < 1.0
     m = evaluate_model(out, synth["gt"])
     assert m["num_registered"] == NUM_IMAGES and m["auc"]["5"] > 95.0
     off = tmp_path / "off"  # below skeleton_min_images: one mapping, no record
