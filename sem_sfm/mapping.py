@@ -600,9 +600,9 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
     skeleton: dict[str, Any] | None = None
     if conf.mapper in ("incremental", "hierarchical"):
         map_db = database_path
-        if conf.skeleton_min_images and num_images >= conf.skeleton_min_images:
-            map_db, skeleton = _skeleton_check(database_path, image_path, output_path, conf, num_images)
         try:
+            if conf.skeleton_min_images and num_images >= conf.skeleton_min_images:
+                map_db, skeleton = _skeleton_check(database_path, image_path, output_path, conf, num_images)
             recs, fallback = _incremental_with_fallback(map_db, image_path, models_dir, conf, num_images)
             if conf.recheck_rounds > 0:
                 recs, fallback, recheck = _recheck_pairs(map_db, image_path, output_path, conf, num_images,
@@ -924,6 +924,9 @@ def _skeleton_check(database_path: Path, image_path: Path, output_path: Path, co
         shutil.rmtree(scratch)
     scratch.mkdir(parents=True)
     record: dict[str, Any] = {"pairs": len(pairs), "skeleton_pairs": len(skel), "neighbours": conf.skeleton_neighbours}
+    if skel == set(pairs):  # nothing outside the skeleton to check
+        record["checked_pairs"], record["pairs_dropped"] = 0, []
+        return database_path, record
     tqdm.write(f"skeleton: mapping {len(skel)} of the {len(pairs)} verified pairs (each image's "
                f"{conf.skeleton_neighbours} strongest, where both agree, and a spanning forest), then checking the "
                f"rest against its model")

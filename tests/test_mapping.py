@@ -698,6 +698,11 @@ def test_skeleton_check_maps_without_a_slid_pair(synth, tmp_path):
     assert rc["support"]["share_in_3d"] < 1.0
     m = evaluate_model(out, synth["gt"])
     assert m["num_registered"] == NUM_IMAGES and m["auc"]["5"] > 95.0
+    every = tmp_path / "every"  # each image's 20 strongest pairs are all its pairs: nothing left to check
+    run_mapping(db, synth["images"], every, MapConfig(random_seed=0, recheck_rounds=0, skeleton_min_images=1,
+                                                      skeleton_neighbours=20))
+    sk = json.loads((every / "config.json").read_text())["skeleton"]
+    assert sk["skeleton_pairs"] == sk["pairs"] and sk["checked_pairs"] == 0 and sk["pairs_dropped"] == []
     off = tmp_path / "off"  # below skeleton_min_images: one mapping, no record
     run_mapping(db, synth["images"], off, MapConfig(random_seed=0, recheck_rounds=0, skeleton_min_images=0))
     assert "skeleton" not in json.loads((off / "config.json").read_text())
