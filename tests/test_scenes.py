@@ -318,6 +318,18 @@ def test_pixel_comparison_catches_another_render(tmp_path):
     assert "depth differs" in scene_file_difference(tmp_path / "gt/depth/view_000.png", root / "gt/depth/view_000.png")
     (tmp_path / "gt" / "scene.json").write_text((root / "gt" / "scene.json").read_text() + " ")
     assert scene_file_difference(tmp_path / "gt/scene.json", root / "gt/scene.json") == "bytes differ"
+    # poses: a last-digit difference (another CPU) is the same scene, a moved camera or a renamed view is not
+    lines = (root / "gt/colmap_text/images.txt").read_text().split("\n")
+    k = next(i for i, ln in enumerate(lines) if ln.endswith("view_000.png"))
+    (tmp_path / "gt" / "colmap_text").mkdir()
+    moved = tmp_path / "gt/colmap_text/images.txt"
+    for change, same in ((lambda t: t[:-1] + [repr(float(t[-1]) * (1 + 1e-15))], True),
+                         (lambda t: t[:-1] + [repr(float(t[-1]) + 1e-6)], False)):
+        fields = lines[k].split(" ")
+        moved.write_text("\n".join(lines[:k] + [" ".join(change(fields[:8]) + fields[8:])] + lines[k + 1:]))
+        assert (scene_file_difference(moved, root / "gt/colmap_text/images.txt") is None) == same
+    moved.write_text("\n".join(lines[:k] + [lines[k].replace("view_000.png", "view_009.png")] + lines[k + 1:]))
+    assert scene_file_difference(moved, root / "gt/colmap_text/images.txt") == "bytes differ"
 
 
 @pytest.mark.slow

@@ -84,7 +84,7 @@ def test_sift_on_pairs_of_fountain_subset(tmp_path, capsys):
     assert conf["complete"] and conf["config"]["matching"] == "pairs"
     assert conf["config"]["max_image_size"] == 800 and conf["config"]["camera_mode"] == "AUTO"  # one camera: no EXIF, one size
     timings = json.loads((out / "timings.json").read_text())
-    assert set(timings) == {"extraction", "matching", "verification", "mapping", "export", "total"}
+    assert set(timings) == {"extraction", "matching", "verification", "mapping", "export", "support", "total"}
     assert timings["total"] >= timings["extraction"] > 0
 
     # Poses of the 5 images against the LIDAR-registered ground truth of all 11.

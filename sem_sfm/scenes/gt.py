@@ -14,6 +14,7 @@ COLMAP's pixel origin is the pixel corner, so the written principal points are t
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -254,7 +255,9 @@ class SceneTruth:
 
 
 # What "the same scene" means when a scene is regenerated from its seed. The geometry files
-# (cameras, poses, 3D points, scene.json) are text written by sem-sfm and must agree byte for byte.
+# (cameras, poses, 3D points, scene.json) are text written by sem-sfm and must agree token for token, numbers
+# to GEOMETRY_REL_TOL (the last digits of a 17-digit float depend on the CPU: an AMD EPYC machine wrote the
+# hard scene's poses 1e-16 apart from the shipped ones, and a quaternion's zero as -2.5e-16 for -1.4e-16).
 # PNG files are compared as decoded pixels, not as bytes: their compressed bytes depend on the
 # libpng / zlib build that OpenCV bundles (a new OpenCV gave another file hash for the same
 # pixels), and the renderer's blur and texture warps go through OpenCV kernels too.
@@ -263,7 +266,33 @@ IMAGE_MEAN_ABS_DIFF = 0.25  # 8-bit levels, over the whole image and its channel
 IMAGE_MAX_CHANGED_FRACTION = 0.01  # share of the pixel values that may differ at all
 DEPTH_MAX_ABS_DIFF_UNITS = 1  # DEPTH_UNIT_M units (1 mm), where both maps have a surface
 DEPTH_MAX_COVERAGE_CHANGE = 0.001  # share of pixels with a surface in one map only (silhouettes)
+GEOMETRY_REL_TOL = 1e-12  # numbers of geometry files: |a - b| <= tol * max(1, |a|, |b|)
 
+
+def text_difference(a_path: str | Path, b_path: str | Path) -> str | None:
+    """None when two text files agree: the same text between their numbers, and numbers within GEOMETRY_REL_TOL
+    of each other (``|a - b| <= tol * max(1, |a|, |b|)``); else what differs ("bytes differ", or the first line
+    whose numbers are apart)."""
+    a, b = Path(a_path).read_text(), Path(b_path).read_text()
+    if a == b:
+        return None
+    la, lb = a.split("\n"), b.split("\n")
+    if len(la) != len(lb):
+        return "bytes differ"
+    for k, (x_line, y_line) in enumerate(zip(la, lb)):
+        if x_line == y_line:
+            continue
+        xs, ys = _NUMBER.split(x_line), _NUMBER.split(y_line)  # text, number, text, number, ..., text
+        if len(xs) != len(ys) or xs[0::2] != ys[0::2]:
+            return "bytes differ"
+        for x, y in zip(xs[1::2], ys[1::2]):
+            fx, fy = float(x), float(y)
+            if abs(fx - fy) > GEOMETRY_REL_TOL * max(1.0, abs(fx), abs(fy)):
+                return f"line {k + 1}: {x} != {y}"
+    return None
+
+
+_NUMBER = re.compile(r"(?<![\w.])([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?![\w.])")  # not inside a name
 
 def image_difference(a_path: str | Path, b_path: str | Path) -> str | None:
     """``None`` if two rendered 8-bit images agree within the tolerances above, else why not."""
@@ -308,7 +337,8 @@ def depth_difference(a_path: str | Path, b_path: str | Path) -> str | None:
 
 def scene_file_difference(fresh: str | Path, shipped: str | Path) -> str | None:
     """Compare one generated file of a scene with its shipped copy (the rules above): images under
-    ``images/`` and depth maps under ``gt/depth/`` by decoded pixels, every other file byte for byte."""
+    ``images/`` and depth maps under ``gt/depth/`` by decoded pixels, every other file token for token
+    (:func:`text_difference`)."""
     fresh, shipped = Path(fresh), Path(shipped)
     if not fresh.is_file() or not shipped.is_file():
         return f"missing {shipped if fresh.is_file() else fresh}"
@@ -317,4 +347,4 @@ def scene_file_difference(fresh: str | Path, shipped: str | Path) -> str | None:
         return depth_difference(fresh, shipped)
     if shipped.suffix.lower() == ".png" and "images" in parts:
         return image_difference(fresh, shipped)
-    return None if fresh.read_bytes() == shipped.read_bytes() else "bytes differ"
+    return text_difference(fresh, shipped)
