@@ -640,8 +640,8 @@ def _map(database_path: Path, image_path: Path, output_path: Path,
                 best["num_reg_images"], num_images, best["num_points3D"], out)
     summary = {"num_images": int(num_images), "mapper": mapper, "models": models, "largest": best["index"]}
     t2 = time.perf_counter()
-    summary["support"] = model_support(rec, database_path, conf,
-                                       left_out=(skeleton or {}).get("pairs_dropped", ()))
+    left_out = [*(skeleton or {}).get("pairs_dropped", ()), *(recheck or {}).get("pairs_dropped", ())]
+    summary["support"] = model_support(rec, database_path, conf, left_out=left_out)
     timings["support"] = time.perf_counter() - t2
     if fallback is not None:
         summary["distortion_fallback"] = fallback
@@ -811,8 +811,8 @@ def model_support(rec, database_path: Path, conf: MapConfig, max_listed: int = 2
     registered) that ``rec`` triangulates together (:func:`pair_support`), and the unexplained pairs (at least
     ``conf.unexplained_min_inliers`` inliers, at most ``conf.unexplained_max_share`` of them together; the
     ``max_listed`` largest listed as ``[name0, name1, inliers, share]``), with a warning when there are any.
-    ``left_out``: ``(name0, name1)`` pairs the mapping left out on purpose (the skeleton check's): counted in the
-    share, not warned about."""
+    ``left_out``: ``(name0, name1)`` pairs the mapping left out on purpose (the skeleton check's and the re-check's):
+    counted in the share, not warned about."""
     pairs, names, _ = _verified_pairs(database_path, conf.min_num_matches, keypoints=False)
     sup = pair_support(rec, pairs)
     total = sum(n for _, n in sup.values())

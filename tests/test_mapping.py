@@ -533,6 +533,8 @@ def test_recheck_maps_again_without_a_wrong_pair_and_keeps_the_database(synth, t
     run_mapping(db, synth["images"], out, MapConfig(random_seed=0))
     rc = json.loads((out / "config.json").read_text())["recheck"]
     assert rc["pairs_dropped"] == [sorted(wrong)]  # only the injected pair, found by the model of round 0
+    sup = json.loads((out / "config.json").read_text())["support"]  # left out on purpose: not warned about
+    assert sup["left_out_pairs"] == 1 and sup["unexplained_pairs"] == 0
     assert rc["rounds"][0]["contradicted_pairs"] == 1 and rc["kept_round"] == 1
     assert all(r["registered"] == NUM_IMAGES for r in rc["rounds"])
     assert _geometries(db) == before  # the database is read, never changed
