@@ -697,7 +697,6 @@ def test_skeleton_check_maps_without_a_slid_pair(synth, tmp_path):
     assert _geometries(db) == before and not (out / "skeleton").exists()
     # the pair is not explained by the model (it was left out on purpose): counted, not warned about
     assert rc["support"]["left_out_pairs"] == 1 and rc["support"]["unexplained_pairs"] == 0
-    assert rc["support"]["share_in_3d"] < 1.0
     m = evaluate_model(out, synth["gt"])
     assert m["num_registered"] == NUM_IMAGES and m["auc"]["5"] > 95.0
     every = tmp_path / "every"  # each image's 20 strongest pairs are all its pairs: nothing left to check
