@@ -290,7 +290,8 @@ def test_shipped_scene_is_complete(name):
 
 def test_shipped_scene_regenerates(tmp_path):
     """One view of the hard scene (cheap textures) plus the whole GT model, regenerated from the seed:
-    the geometry files byte for byte, the rendered image and depth map within the tolerances above."""
+    the geometry files token for token (numbers within 1e-12), the rendered image and depth map within the
+    tolerances above."""
     from sem_sfm.scenes.library import write_scene
 
     root = SAMPLES / "hard"
@@ -304,7 +305,7 @@ def test_shipped_scene_regenerates(tmp_path):
 
 def test_pixel_comparison_catches_another_render(tmp_path):
     """The tolerant comparison is not blind: view 1 of the scene is not 'the same' as view 0, one
-    changed depth value is caught, and a geometry file is compared byte for byte."""
+    changed depth value is caught, and a geometry file's text and numbers are compared."""
     root = SAMPLES / "hard"
     if not (root / "images" / "view_001.png").is_file():
         pytest.skip(f"{root} not generated")
