@@ -72,6 +72,21 @@ def parse_args(argv: list[str] | None = None, parser: argparse.ArgumentParser | 
     return args
 
 
+def _forget_unhandled_interrupt() -> None:
+    """Clear CPython's record of an *unhandled* KeyboardInterrupt after :func:`main` handled one.
+
+    CPython runs ``exec``/``eval`` of a string through ``run_eval_code_obj``, which records
+    "KeyboardInterrupt left this code" in a flag that the interpreter checks at exit: when it is
+    set, Python kills itself with SIGINT (exit status -2 / 130+signal) whatever ``sys.exit`` was
+    given. The interrupt is often raised inside such an ``exec``: the first SEM forward imports
+    ``torch._subclasses.fake_tensor`` lazily, and its ``@dataclass`` builds ``__init__`` with
+    ``exec(txt)`` (seen 2 of 5 runs of ``tests/test_interrupt.py``). The flag stays set although
+    the interrupt was caught here. ``exec`` of a string resets it when it starts and leaves it
+    reset when it ends normally, so one such exec makes the exit status ours (130).
+    """
+    exec("pass")  # noqa: S102 - a constant string; see the docstring
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parse_args(argv, parser)
@@ -97,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         # interrupt can land inside torch's own logging set-up, leaving its loggers at INFO).
         logging.disable(logging.INFO)
         print("sem-sfm: interrupted", file=sys.stderr)
+        _forget_unhandled_interrupt()
         return 130
     return int(rc or 0)
 

@@ -162,6 +162,29 @@ def test_sigint_deferred_finishes_the_block_then_interrupts():
             raise OSError("disk full")
 
 
+def test_interrupt_inside_exec_of_a_string_still_exits_130(tmp_path):
+    """A KeyboardInterrupt raised inside ``exec`` of a string (as when Ctrl-C lands in a lazily
+    imported module's ``@dataclass``) and handled by ``main`` ends the process with 130, not
+    with CPython's own SIGINT (-2), which it chose when that exec left its "unhandled" flag set.
+    Run with ``-m`` as ``python -m sem_sfm`` is (a script's ``sys.exit`` ends before that check)."""
+    script = tmp_path / "run_interrupted.py"
+    script.write_text(
+        "import sys\n"
+        "from sem_sfm import cli\n"
+        "def boom(args):\n"
+        "    exec('raise KeyboardInterrupt')\n"
+        "parser = cli.build_parser()\n"
+        "parser.set_defaults(func=boom)\n"
+        "cli.build_parser = lambda: parser\n"
+        "sys.exit(cli.main([]))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    r = subprocess.run([sys.executable, "-m", "run_interrupted"], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 130, (r.returncode, r.stderr[-2000:])
+    assert r.stderr.rstrip().endswith("sem-sfm: interrupted"), r.stderr[-2000:]
+
+
 # ----------------------------------------------------------------------------- subprocess: matching
 
 
