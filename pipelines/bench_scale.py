@@ -25,9 +25,10 @@ wall time / N. With ``--sift`` (the default) each run also reconstructs with COL
 (``--with-sift``: its own stage after SEM's), reported beside SEM: registered, AUC@5 and its stage's time per
 image; SEM's time per image is the child's wall time less that stage.
 
-Then ``sem-sfm match --executor ray --num_workers W`` (W in ``--ray_workers``) on the first
-``--ray_pairs`` pairs of the smallest run, each in its own output file, timed (pairs per second);
-its matches are checked to equal the in-process ones of the same pairs.
+Then ``sem-sfm match`` on the first ``--ray_pairs`` pairs of the smallest run, in-process and with
+``--executor ray --num_workers W`` (W in ``--ray_workers``), each in its own output file, timed (pairs
+per second); the Ray runs' matches are checked to equal the in-process run's bit for bit
+(``--ray_only`` runs this part again on a finished run).
 
 Prints one table and writes ``WORK/bench_scale.json``. Acceptance (issue 18): the largest run
 registers >= 95 % of its images; its time per image is <= 1.3x that of the smallest; its tracks
@@ -326,32 +327,58 @@ def mapper_accepted(mapper: str) -> bool:
 # ----------------------------------------------------------------------------- Ray matching
 
 
-def ray_matching(images: Path, pairs_path: Path, reference_raw: Path, work: Path, workers: list[int],
-                 n_pairs: int, args) -> list[dict]:
+def ray_matching(images: Path, pairs_path: Path, work: Path, workers: list[int], n_pairs: int, args) -> list[dict]:
+    """``sem-sfm match`` on the first ``n_pairs`` pairs of ``pairs_path``: in-process first (the reference), then
+    with ``--executor ray --num_workers W`` for each W in ``workers``, each into its own file, timed. A Ray
+    run is "same" when every pair's raw matches equal the in-process run's bit for bit.
+
+    The reference is a standalone run on the same pairs (what the default-suite test checks), not the
+    reconstruction's own match stage: that stage's matches of the whole list differ from a standalone run's in
+    the last bits of some pairs (up to 3e-5 px, session 9; the cause is not found)."""
     from sem_sfm import h5io
 
     lines = pairs_path.read_text().splitlines()[:n_pairs]
     sub = work / "ray_pairs.txt"
     sub.write_text("\n".join(lines) + "\n")
     rows = []
-    for w in workers:
-        out = work / f"ray_{w}.h5"
+    reference = None
+    for w in [0, *workers]:  # 0: in-process
+        out = work / (f"ray_{w}.h5" if w else "ray_in_process.h5")
         out.unlink(missing_ok=True)
         cmd = [sys.executable, "-m", "sem_sfm", "match", "--image_path", str(images), "--pairs_path", str(sub),
-               "--output_path", str(out), "--resize_max", str(max(args.size)), "--executor", "ray",
-               "--num_workers", str(w), "--num_threads", str(args.num_threads)]
+               "--output_path", str(out), "--resize_max", str(max(args.size)), "--num_threads", str(args.num_threads)]
+        if w:
+            cmd += ["--executor", "ray", "--num_workers", str(w)]
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
         sec = time.perf_counter() - t0
         if res.returncode != 0:
             rows.append({"workers": w, "error": res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "?"})
             continue
-        same = all(all(np.array_equal(a, b) for a, b in zip(h5io.read_raw_matches(out, *ln.split()[:2]),
-                                                             h5io.read_raw_matches(reference_raw, *ln.split()[:2])))
-                   for ln in lines)
-        rows.append({"workers": w, "pairs": len(lines), "seconds": sec, "pairs_per_second": len(lines) / sec,
-                     "same_as_in_process": bool(same)})
+        row = {"workers": w, "pairs": len(lines), "seconds": sec, "pairs_per_second": len(lines) / sec}
+        if not w:
+            reference = out
+        elif reference is not None:
+            row["same_as_in_process"] = bool(all(
+                all(np.array_equal(a, b) for a, b in zip(h5io.read_raw_matches(out, *ln.split()[:2]),
+                                                         h5io.read_raw_matches(reference, *ln.split()[:2])))
+                for ln in lines))
+        rows.append(row)
     return rows
+
+
+def ray_lines(ray: list[dict]) -> list[str]:
+    """The report's lines for :func:`ray_matching`'s rows (rows of older runs have no in-process row)."""
+    lines = []
+    for r in ray:
+        who = "in-process" if r["workers"] == 0 else f"Ray, {r['workers']} worker(s)"
+        if "error" in r:
+            lines.append(f"  {who}: failed: {r['error']}")
+            continue
+        same = "" if "same_as_in_process" not in r else f", same as in-process: {r['same_as_in_process']}"
+        lines.append(f"  {who}: {r['pairs']} pairs in {r['seconds']:.1f} s ({r['pairs_per_second']:.2f} pairs/s)"
+                     f"{same}")
+    return lines
 
 
 # ----------------------------------------------------------------------------- report
@@ -433,13 +460,8 @@ def report(runs: dict[int, dict], ray: list[dict]) -> str:
         lines.append(f"{name:<12}" + "".join(f"{c:>26}" for c in cells))
     if ray:
         lines.append("")
-        lines.append("matching with Ray (sem-sfm match --executor ray):")
-        for r in ray:
-            if "error" in r:
-                lines.append(f"  {r['workers']} worker(s): failed: {r['error']}")
-            else:
-                lines.append(f"  {r['workers']} worker(s): {r['pairs']} pairs in {r['seconds']:.1f} s "
-                             f"({r['pairs_per_second']:.2f} pairs/s), same as in-process: {r['same_as_in_process']}")
+        lines.append("matching the first pairs of the smallest run (sem-sfm match; Ray: --executor ray):")
+        lines += ray_lines(ray)
     lo, hi = runs[sizes[0]], runs[sizes[-1]]
     t_lo, t_hi = _stage(lo, TRACKS_STAGE), _stage(hi, TRACKS_STAGE)
     lines.append("")
@@ -475,6 +497,9 @@ def main(argv=None) -> int:
     ap.add_argument("--report_only", action="store_true",
                     help="print the report of the finished run in WORK (its bench_scale.json), the aligned pose errors "
                          "computed again from the models on disk, without running anything")
+    ap.add_argument("--ray_only", action="store_true",
+                    help="only the Ray matching of a finished run in WORK, again (its in-process reference "
+                         "included); its rows replace those in bench_scale.json and the report is printed")
     ap.add_argument("--_child", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -488,6 +513,19 @@ def main(argv=None) -> int:
         print(f"reconstruct does not accept --mapper {args.mapper}: using its default", file=sys.stderr)
         args.mapper = None
     work = args.work
+    if args.ray_only:
+        path = args.json or work / "bench_scale.json"
+        if not path.is_file():
+            raise SystemExit(f"{path}: no finished run (run the benchmark first)")
+        saved = json.loads(path.read_text())
+        n0 = min(int(k) for k in saved["runs"])
+        workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
+        saved["ray"] = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt", work,
+                                    workers, args.ray_pairs, args)
+        path.write_text(json.dumps(saved, indent=2) + "\n")
+        print(report({int(k): v for k, v in saved["runs"].items()}, saved["ray"]))
+        print(f"wrote {path}")
+        return 0
     if args.report_only:
         path = args.json or work / "bench_scale.json"
         if not path.is_file():
@@ -524,8 +562,8 @@ def main(argv=None) -> int:
     workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
     if workers:
         n0 = sizes[0]
-        ray = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt",
-                           work / f"n{n0}" / "out" / "matches_raw.h5", work, workers, args.ray_pairs, args)
+        ray = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt", work, workers,
+                           args.ray_pairs, args)
     text = report(runs, ray)
     print()
     print(text)
