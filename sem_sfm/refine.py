@@ -1247,6 +1247,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     dense_index = {int(i): k for k, i in enumerate(uimg.tolist())}
     extract = feature_extractor(conf)
     fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
+    features_seconds = time.perf_counter() - t0
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
@@ -1269,6 +1270,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
 
     def one_round() -> dict:
         """Refine every observation against its point's best-fitting one, adjust, filter, complete."""
+        t_start = time.perf_counter()
         img_ids, p2d, p3d, xy, err = _model_observations(rec)
         obs_img = np.searchsorted(uimg, img_ids).astype(np.int64)
         _, track = np.unique(p3d, return_inverse=True)
@@ -1283,13 +1285,19 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         for j in np.flatnonzero(ok).tolist():  # write the moves back into the model
             o = jobs[j]
             rec.image(int(img_ids[o])).points2D[int(p2d[o])].xy = new_xy[j] + 0.5
+        t_search = time.perf_counter()
         filtered = adjust()
+        t_adjust = time.perf_counter()
         added = 0
         if conf.complete:
             added = _complete_tracks(rec, fmaps, dense_index, conf)
             if added:
                 filtered += adjust()
-        return {"searches": int(len(jobs)), "moved": int(ok.sum()),
+        # wall seconds of its parts: the search, the first adjustment (with its filter rounds), the completion
+        # with its adjustment
+        seconds = {"search": round(t_search - t_start, 3), "adjust": round(t_adjust - t_search, 3),
+                   "complete": round(time.perf_counter() - t_adjust, 3)}
+        return {"searches": int(len(jobs)), "moved": int(ok.sum()), "seconds": seconds,
                 "median_move": round(float(np.median(moved[ok])), 4) if ok.any() else 0.0,
                 "observations_added": int(added), "observations_filtered": int(filtered),
                 "mean_reprojection_error": float(rec.compute_mean_reprojection_error())}
@@ -1327,6 +1335,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         "searches": rounds[0]["searches"], "moved": rounds[0]["moved"], "median_move": rounds[0]["median_move"],
         "observations_added": sum(r["observations_added"] for r in rounds),
         "observations_filtered": sum(r["observations_filtered"] for r in rounds), "seconds": round(elapsed, 3),
+        "features_seconds": round(features_seconds, 3),  # the dense features of every registered image, once
         "rounds": rounds,
     }
     num_images = None

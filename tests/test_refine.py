@@ -291,6 +291,10 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     assert all(b["mean_reprojection_error"] < a["mean_reprojection_error"] for a, b in zip(kept, kept[1:]))
     assert stats["after"]["mean_reprojection_error"] == pytest.approx(kept[-1]["mean_reprojection_error"])
     assert all(not r["kept"] for r in rounds[len(kept):])
+    # where the time went: the dense features once, then each round's parts, within the stage's own time
+    parts = [r["seconds"] for r in rounds]
+    assert all(set(p) == {"search", "adjust", "complete"} and min(p.values()) >= 0 for p in parts)
+    assert 0 < stats["features_seconds"] + sum(sum(p.values()) for p in parts) <= stats["seconds"]
     # cached
     stamp = (out / "config.json").stat().st_mtime_ns
     refine_model(model, images, tmp_path / "refined")
