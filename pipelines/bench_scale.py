@@ -334,7 +334,8 @@ def ray_matching(images: Path, pairs_path: Path, work: Path, workers: list[int],
 
     The reference is a standalone run on the same pairs (what the default-suite test checks), not the
     reconstruction's own match stage: that stage's matches of the whole list differ from a standalone run's in
-    the last bits of some pairs (up to 3e-5 px, session 9; the cause is not found)."""
+    the last bits of some pairs in one run (up to 3e-5 px, session 9; none in session 11; the cause is not
+    found)."""
     from sem_sfm import h5io
 
     lines = pairs_path.read_text().splitlines()[:n_pairs]
@@ -513,13 +514,13 @@ def main(argv=None) -> int:
         print(f"reconstruct does not accept --mapper {args.mapper}: using its default", file=sys.stderr)
         args.mapper = None
     work = args.work
+    workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
     if args.ray_only:
         path = args.json or work / "bench_scale.json"
         if not path.is_file():
             raise SystemExit(f"{path}: no finished run (run the benchmark first)")
         saved = json.loads(path.read_text())
         n0 = min(int(k) for k in saved["runs"])
-        workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
         saved["ray"] = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt", work,
                                     workers, args.ray_pairs, args)
         path.write_text(json.dumps(saved, indent=2) + "\n")
@@ -559,7 +560,6 @@ def main(argv=None) -> int:
         print(f"{n} images: {r['num_registered']}/{r['num_images']} registered, AUC@5 {r['auc5']}, "
               f"{r['wall_seconds'] / n:.2f} s/image", flush=True)
     ray = []
-    workers = [int(x) for x in args.ray_workers.split(",") if x.strip()]
     if workers:
         n0 = sizes[0]
         ray = ray_matching(work / f"n{n0}" / "images", work / f"n{n0}" / "out" / "pairs.txt", work, workers,

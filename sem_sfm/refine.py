@@ -1335,7 +1335,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         "searches": rounds[0]["searches"], "moved": rounds[0]["moved"], "median_move": rounds[0]["median_move"],
         "observations_added": sum(r["observations_added"] for r in rounds),
         "observations_filtered": sum(r["observations_filtered"] for r in rounds), "seconds": round(elapsed, 3),
-        "features_seconds": round(features_seconds, 3),  # the dense features of every registered image, once
+        "features_seconds": round(features_seconds, 3),  # reading the model and every image's dense features, once
         "rounds": rounds,
     }
     num_images = None
