@@ -216,9 +216,12 @@ def _texture(kind: int, rng: np.random.Generator) -> np.ndarray:
     return t
 
 
-def test_retrieval_prefers_views_of_the_same_scene(tmp_path):
+@pytest.mark.parametrize("aggregation, share", [("gem", 0.75), ("vlad", 0.6)])
+def test_retrieval_prefers_views_of_the_same_scene(tmp_path, aggregation, share):
     """Three scenes x three views (rotated, scaled, shifted crops): the top-2 neighbours by SEM's
-    backbone GeM descriptor should be views of the same scene (chance level: 2 of 8)."""
+    backbone descriptors should be views of the same scene (chance level: 2 of 8). VLAD (the default) gets 7 of 11
+    here, GeM 9 of 9: the stripes turned by +-10 degrees give VLAD residuals of opposite signs (cosines down to
+    -0.4 between views of the stripes). On real photographs VLAD is the better (test_pairs_cli's fountain test)."""
     from sem_sfm.pairs import pairs_modes
     from sem_sfm.retrieval import RetrievalConfig, compute_descriptors, pairs_from_descriptors
 
@@ -232,7 +235,7 @@ def test_retrieval_prefers_views_of_the_same_scene(tmp_path):
             img = cv2.warpAffine(tex, m, (400, 300))[30:222, 40:296]
             names.append(f"s{s}_v{v}.png")
             cv2.imwrite(str(tmp_path / names[-1]), img)
-    conf = RetrievalConfig(device="cpu", resize_max=160)
+    conf = RetrievalConfig(device="cpu", resize_max=160, aggregation=aggregation)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         desc = compute_descriptors(tmp_path, names, conf, cache_path=tmp_path / "desc.h5", progress=False)
@@ -240,7 +243,7 @@ def test_retrieval_prefers_views_of_the_same_scene(tmp_path):
         np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
         pairs = pairs_from_descriptors(names, desc, 2)
         same = sum(a[:2] == b[:2] for a, b in pairs)
-        assert same >= 0.75 * len(pairs), pairs
+        assert same >= share * len(pairs), pairs
         # cached descriptors are reused exactly
         again = compute_descriptors(tmp_path, names, conf, cache_path=tmp_path / "desc.h5", progress=False)
         np.testing.assert_array_equal(desc, again)
