@@ -70,7 +70,7 @@ class PairsStageConfig:
     exhaustive_max_images: int = 40  # auto: exhaustive pairs for at most this many images
     overlap: int = 10  # sequential: each image with its next `overlap` images (name order)
     loop_closure_every: int = 0  # sequential: every N-th image is a keyframe paired with all keyframes (0 = off)
-    num_neighbours: int = 10  # retrieval: pairs per image (top-k by SEM-backbone GeM descriptor)
+    num_neighbours: int = 10  # retrieval: pairs per image (top-k by the VLAD of SEM's backbone features)
     pairs_path: str = ""  # file: the pairs file to use
 
 

@@ -442,6 +442,9 @@ def _add_pairs_arguments(g) -> None:
     g.add_argument("--resize_max", type=int, default=None,
                    help=f"retrieval: longest image side fed to the backbone (default {d.resize_max})")
     g.add_argument("--num_threads", type=int, default=None, help="retrieval: CPU threads for torch (0 = its default)")
+    g.add_argument("--aggregation", choices=["vlad", "gem"], default=None,
+                   help=f"retrieval: global descriptor: vlad (of the 1/8 feature map, on a vocabulary fitted on these "
+                   f"images) or gem (of the 1/32 features) (default {d.aggregation})")
     g.add_argument("--executor", choices=["local", "ray"], default=None,
                    help="retrieval: where the descriptors are computed: local (this process, the default) or ray "
                    "(Ray actors, one SEM backbone each, one GPU each when the cluster has GPUs; needs "
@@ -458,7 +461,8 @@ def _add_pairs_arguments(g) -> None:
 def _options_from_args(args) -> RetrievalConfig:
     from .config import from_dict
 
-    keys = ("device", "checkpoint", "resize_max", "num_threads", "executor", "num_workers", "ray_address")
+    keys = ("device", "checkpoint", "resize_max", "num_threads", "aggregation", "executor", "num_workers",
+            "ray_address")
     return from_dict(RetrievalConfig, {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None})
 
 

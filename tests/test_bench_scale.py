@@ -78,3 +78,20 @@ def test_verified_pairs_against_the_rendered_truth(tmp_path):
     assert got["largest_wrong_pairs"][0][3] > 0.9
     assert 0.45 <= got["wrong_inlier_share"] <= 0.55  # the true pair's inliers (nearly) all right
     assert bench_scale.verified_against_truth(tmp_path / "none.db", tmp_path / "scene", views) is None
+
+
+def test_retrieval_benchmark_scores_a_cut_capture():
+    """pipelines/bench_retrieval.py's street scores: descriptors of 100 views along a line (each most like its
+    neighbours), then the same with views 80-89 given the descriptors of views 0-9 (copies far away)."""
+    import bench_retrieval
+
+    names = [f"view_{i:04d}.png" for i in range(100)]
+    t = np.arange(100) / 100.0
+    desc = np.stack([np.cos(t), np.sin(t)], 1)  # angle grows along the capture: nearest by cosine = nearest in views
+    got = bench_retrieval.street_scores(names, desc, 4)
+    assert got == {"pairs": got["pairs"], "far": 0, "pieces": 1, "worst_next": 1}  # next view: first or second
+    cut = desc.copy()
+    cut[80:90] = desc[0:10] + 1e-4 * np.arange(10)[:, None]  # the copies (not quite equal)
+    cut /= np.linalg.norm(cut, axis=1, keepdims=True)
+    got = bench_retrieval.street_scores(names, cut, 4)
+    assert got["far"] > 0 and got["pieces"] >= 2 and got["worst_next"] > 10, got

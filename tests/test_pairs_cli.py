@@ -67,7 +67,9 @@ def test_retrieval_gives_each_image_its_k_neighbours(retrieval_run):
     # the cache beside the pairs file: one unit descriptor per image, and the pairs are its top-K
     with h5py.File(out.with_name("global_descriptors.h5"), "r") as f:
         desc = np.stack([f[n][()] for n in names])
+        vocabulary = f["__vocabulary__"][()]
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-5)
+    assert vocabulary.shape == (64, 96) and desc.shape == (len(names), 64 * 96)  # VLAD: K centres x C channels
     sim = desc @ desc.T
     np.fill_diagonal(sim, -np.inf)
     for i, n in enumerate(names):
@@ -160,3 +162,55 @@ def test_covisibility_without_a_model_is_one_line_error(model, tmp_path, capsys)
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("sem-sfm")]
     assert len(err) == 1 and str(missing) in err[0]
     assert not (tmp_path / "p.txt").exists()
+
+
+FOUNTAIN = REPO.parent / "shared" / "data" / "strecha_fountain_p11"
+
+
+@pytest.mark.skipif(not (FOUNTAIN / "gt" / "colmap_text").is_dir(), reason="no ../shared/data")
+def test_retrieval_finds_the_nearest_views_of_real_photographs():
+    """The fountain's 11 photographs (3072x2048, ground-truth poses): each image's 2 retrieved neighbours should be its 2
+    nearest views by viewing direction. Measured: VLAD (the default) 100 %, GeM 86 %, so GeM would fail."""
+    from sem_sfm.retrieval import RetrievalConfig, compute_descriptors
+
+    rec = pycolmap.Reconstruction(str(FOUNTAIN / "gt" / "colmap_text"))
+    by_name = {im.name: im for im in rec.images.values()}
+    names = sorted(by_name)
+    z = np.stack([by_name[n].cam_from_world().rotation.matrix()[2] for n in names])  # viewing directions
+    angle = np.degrees(np.arccos(np.clip(z @ z.T, -1, 1)))
+    np.fill_diagonal(angle, np.inf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        desc = compute_descriptors(FOUNTAIN / "images", names, RetrievalConfig(device="cpu"), progress=False)
+    sim = desc @ desc.T
+    np.fill_diagonal(sim, -np.inf)
+    got, truth = np.argsort(-sim, axis=1)[:, :2], np.argsort(angle, axis=1)[:, :2]
+    hits = np.mean([len(set(g) & set(t)) / 2 for g, t in zip(got, truth)])
+    assert hits >= 0.9, (hits, got.tolist(), truth.tolist())
+
+
+def test_retrieval_cache_keeps_its_vocabulary_for_images_added_later(tmp_path):
+    """Half the demo described first, then all of it with the same cache: the vocabulary fitted on the first half is
+    kept, so the cached descriptors stay comparable with the new ones (and are served as they were)."""
+    from sem_sfm.retrieval import RetrievalConfig, compute_descriptors
+
+    names = sorted(p.name for p in DEMO.glob("*.png"))
+    conf = RetrievalConfig(device="cpu", resize_max=160, num_threads=1)
+    cache = tmp_path / "desc.h5"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        first = compute_descriptors(DEMO, names[:8], conf, cache, progress=False)
+        with h5py.File(cache, "r") as f:
+            vocabulary = f["__vocabulary__"][()]
+        both = compute_descriptors(DEMO, names, conf, cache, progress=False)
+        with h5py.File(cache, "r") as f:
+            np.testing.assert_array_equal(f["__vocabulary__"][()], vocabulary)
+        np.testing.assert_array_equal(both[:8], first)
+        # without the cache the vocabulary is fitted on all 16: other descriptors
+        fresh = compute_descriptors(DEMO, names, conf, progress=False)
+        assert np.abs(fresh[:8] - first).max() > 1e-3
+        # gem has no vocabulary: a cache of it holds none
+        compute_descriptors(DEMO, names[:2], RetrievalConfig(device="cpu", resize_max=160, aggregation="gem"),
+                            tmp_path / "gem.h5", progress=False)
+        with h5py.File(tmp_path / "gem.h5", "r") as f:
+            assert "__vocabulary__" not in f and f[names[0]].shape == (128,)
