@@ -92,12 +92,13 @@ class MapConfig:
     mapper: str = "incremental"  # incremental | global | hierarchical | auto (choose_mapper: by the number of images)
     # auto: the incremental mapper up to this many images of the database, the hierarchical mapper above.
     # Incremental mapping's time grows faster than linearly with the images (every registration is followed by
-    # bundle adjustments over a model that keeps growing, and the search for the next image looks at all the
-    # images left), while one model of the whole scene, with no merge, is the most accurate: below ~100 images the
-    # incremental mapper takes a small part of a reconstruction's time (matching, at ~10 pairs per image, takes
-    # most), above it the clusters of the hierarchical mapper keep each incremental run at this size. A judgement
-    # from the scene sizes sem-sfm is used on, not a measured break-even point.
-    auto_incremental_max_images: int = 100
+    # bundle adjustments over a model that keeps growing), while one model of the whole scene, with no merge, is the
+    # most accurate. Measured on the scale benchmark's 200-image street (SEM's verified retrieval pairs, session 12):
+    # the incremental mapper took 328 s and got every view right (centre error max 0.17 m), the hierarchical one took
+    # 331 s and its merge of clusters turned one half of the street by 17 degrees at views 128|129. Up to 200
+    # images the clusters buy nothing; the limit is a judgement above that (COLMAP and hloc map incrementally at
+    # every size), not a measured break-even point.
+    auto_incremental_max_images: int = 1000
     min_num_matches: int = 15  # pairs with fewer verified inliers are ignored by the mapper
     multiple_models: bool = True  # start a new model when registration stops (keeps them all)
     min_model_size: int = 10  # incremental: once one model exists, smaller further models are dropped
@@ -160,8 +161,8 @@ class MapConfig:
     # hierarchical_num_image_matches strongest verified pairs) is cut in two, recursively, until no cluster has more
     # than hierarchical_leaf_max_num_images images; each cluster is then grown by up to hierarchical_image_overlap
     # images of its neighbours, on which the merge aligns the clusters' models. COLMAP's defaults are 500 and 50
-    # (for photo collections of thousands); sem-sfm's are auto_incremental_max_images, so that "auto" really
-    # clusters a scene above that size, and a quarter of it, the images two clusters' models are aligned on
+    # (for photo collections of thousands); sem-sfm's are 100 images, which the incremental mapper maps in about a
+    # minute and a half (the scale benchmark), and a quarter of it, the images two clusters' models are aligned on
     # (COLMAP's share, 10 %, would leave 10).
     hierarchical_leaf_max_num_images: int = 100
     hierarchical_image_overlap: int = 25

@@ -95,7 +95,7 @@ class ReconstructConfig:
     # geometric verification of SEM's matches: COLMAP's options, but a pair needs SEM_MIN_NUM_INLIERS inliers
     verify: VerifyConfig = field(default_factory=lambda: VerifyConfig(random_seed=0, min_num_inliers=SEM_MIN_NUM_INLIERS))
     # COLMAP mapping. mapper "auto" (sem_sfm.mapping.choose_mapper): the incremental mapper up to
-    # MapConfig.auto_incremental_max_images (100) images, the hierarchical mapper above (clusters of at most 100
+    # MapConfig.auto_incremental_max_images (1000) images, the hierarchical mapper above (clusters of at most 100
     # images mapped in parallel, then merged), which keeps each incremental run at that size (the threshold's
     # reasons: MapConfig). --mapper chooses one for any size. The SIFT baseline keeps COLMAP's incremental default.
     map: MapConfig = field(default_factory=lambda: MapConfig(random_seed=0, mapper="auto"))

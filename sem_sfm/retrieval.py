@@ -70,7 +70,7 @@ class RetrievalConfig:
     resize_max: int = 320  # longest side of the image fed to the backbone (rounded to multiples of 32)
     aggregation: str = "vlad"  # vlad (of the 1/8 map, vocabulary fitted on the scene) | gem (of the 1/32 stage)
     vlad_clusters: int = 64  # vlad: vocabulary size K (descriptor: K * C values; fewer when a scene has few cells)
-    vocab_images: int = 100  # vlad: the vocabulary is fitted on the cells of this many images, evenly spaced
+    vocab_images: int = 100  # vlad: the vocabulary is fitted on the cells of this many images, evenly spaced (0 = all)
     vocab_seed: int = 0  # vlad: seed of the k-means (OpenCV's RNG) and of the choice of cells
     gem_p: float = 3.0  # gem: exponent (1 = average pooling, large = max pooling)
     levels: str = "32"  # gem: pooled feature maps: "32" (1/32 stage) | "32+8" (also the 1/8 FPN map)

@@ -74,7 +74,7 @@ def test_auto_maps_a_large_scene_hierarchically(scene, tmp_path):
 def test_choose_mapper_follows_the_size_rule():
     auto = MapConfig(mapper="auto")
     limit = auto.auto_incremental_max_images
-    assert limit == 100
+    assert limit == 1000
     assert choose_mapper(auto, 1) == choose_mapper(auto, limit) == "incremental"
     assert choose_mapper(auto, limit + 1) == choose_mapper(auto, 5000) == "hierarchical"
     for mapper in ("incremental", "global", "hierarchical"):  # a mapper the user chose is kept at any size

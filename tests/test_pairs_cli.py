@@ -169,8 +169,8 @@ FOUNTAIN = REPO.parent / "shared" / "data" / "strecha_fountain_p11"
 
 @pytest.mark.skipif(not (FOUNTAIN / "gt" / "colmap_text").is_dir(), reason="no ../shared/data")
 def test_retrieval_finds_the_nearest_views_of_real_photographs():
-    """The fountain's 11 photographs (3072x2048, ground-truth poses): each image's 2 retrieved neighbours should be its 2
-    nearest views by viewing direction. Measured: VLAD (the default) 100 %, GeM 86 %, so GeM would fail."""
+    """The fountain's 11 photographs (3072x2048, ground-truth poses): each image's 2 retrieved neighbours should be
+    its 2 nearest views by viewing direction. Measured: VLAD (the default) 100 %, GeM 86 %, so GeM would fail."""
     from sem_sfm.retrieval import RetrievalConfig, compute_descriptors
 
     rec = pycolmap.Reconstruction(str(FOUNTAIN / "gt" / "colmap_text"))
