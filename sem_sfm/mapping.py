@@ -161,9 +161,9 @@ class MapConfig:
     # hierarchical_num_image_matches strongest verified pairs) is cut in two, recursively, until no cluster has more
     # than hierarchical_leaf_max_num_images images; each cluster is then grown by up to hierarchical_image_overlap
     # images of its neighbours, on which the merge aligns the clusters' models. COLMAP's defaults are 500 and 50
-    # (for photo collections of thousands); sem-sfm's are 100 images, which the incremental mapper maps in about a
-    # minute and a half (the scale benchmark), and a quarter of it, the images two clusters' models are aligned on
-    # (COLMAP's share, 10 %, would leave 10).
+    # (for photo collections of thousands); sem-sfm's are 100 images, which the incremental mapper maps in a few
+    # minutes on 2 cores (190 s on the scale benchmark's street, session 11), and a quarter of it, the images two
+    # clusters' models are aligned on (COLMAP's share, 10 %, would leave 10).
     hierarchical_leaf_max_num_images: int = 100
     hierarchical_image_overlap: int = 25
     hierarchical_num_image_matches: int = 20
