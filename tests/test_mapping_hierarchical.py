@@ -93,7 +93,7 @@ def test_reconstruct_defaults_to_auto_unless_mapper_is_given():
     add_cli(parser.add_subparsers())
     d = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out"]))
     assert d.map.mapper == "auto" and d.sift.map.mapper == "incremental"  # SIFT: COLMAP's default
-    assert choose_mapper(d.map, 100) == "incremental" and choose_mapper(d.map, 101) == "hierarchical"
+    assert choose_mapper(d.map, 1000) == "incremental" and choose_mapper(d.map, 1001) == "hierarchical"
     for mapper in ("incremental", "hierarchical", "global"):
         c = conf_from_args(parser.parse_args(["reconstruct", "imgs", "out", "--mapper", mapper]))
         assert c.map.mapper == c.sift.map.mapper == mapper
