@@ -109,8 +109,7 @@ def main(argv=None) -> int:
     lines = [f"streets of {args.views} views, k = {args.num_neighbours}: pairs | far (> 60 views apart) | pieces "
              "(graph of pairs <= 8 apart) | worst next | seconds"]
     for seed in [int(s) for s in args.seeds.split(",") if s]:
-        bs.street_layout.__defaults__ = (seed,)  # the street of this seed (bench_scale's first long enough from it)
-        views = bs.render_scene(work / f"street{seed}", args.views, (384, 288), 0.25)
+        views = bs.render_scene(work / f"street{seed}", args.views, (384, 288), 0.25, seed=seed)
         names = [v["name"] for v in views]
         for a, conf in confs.items():
             t0 = time.perf_counter()

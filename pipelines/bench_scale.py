@@ -91,22 +91,23 @@ def street_layout(n: int, spacing: float, seed: int = SCENE_SEED):
     raise SystemExit(f"no street of the generator is {(n - 1) * spacing:.0f} m long: lower --spacing")
 
 
-def scene_views(n: int, size: tuple[int, int], spacing: float):
-    """``(seed, layout, views)`` of the benchmark's street of ``n`` views (nothing rendered)."""
-    seed, layout = street_layout(n, spacing)
+def scene_views(n: int, size: tuple[int, int], spacing: float, seed: int = SCENE_SEED):
+    """``(seed, layout, views)`` of the benchmark's street of ``n`` views (nothing rendered); ``seed``: the first
+    street seed tried (:func:`street_layout`)."""
+    seed, layout = street_layout(n, spacing, seed)
     return seed, layout, street_views(layout, n, size, spacing, rng=np.random.default_rng(seed))
 
 
-def render_scene(folder: Path, n: int, size: tuple[int, int], spacing: float) -> list[dict]:
-    """Render ``n`` views into ``folder/images`` (reused when ``folder/scene.json`` says the same);
-    returns the views (ground truth)."""
+def render_scene(folder: Path, n: int, size: tuple[int, int], spacing: float, seed: int = SCENE_SEED) -> list[dict]:
+    """Render ``n`` views of the street of :func:`scene_views` (``seed``) into ``folder/images`` (reused when
+    ``folder/scene.json`` says the same); returns the views (ground truth)."""
     from tqdm import tqdm
 
     from sem_sfm.scenes.gt import write_image_png
     from sem_sfm.scenes.render import CameraEffects, RenderConfig, render
     from sem_sfm.scenes.textures import TextureBank
 
-    seed, layout, views = scene_views(n, size, spacing)
+    seed, layout, views = scene_views(n, size, spacing, seed)
     meta = {"generator": "street", "seed": seed, "n": n, "size": list(size), "spacing": spacing}
     info = folder / "scene.json"
     if info.is_file() and json.loads(info.read_text()) == meta and all(

@@ -171,22 +171,17 @@ FOUNTAIN = REPO.parent / "shared" / "data" / "strecha_fountain_p11"
 def test_retrieval_finds_the_nearest_views_of_real_photographs():
     """The fountain's 11 photographs (3072x2048, ground-truth poses): each image's 2 retrieved neighbours should be
     its 2 nearest views by viewing direction. Measured: VLAD (the default) 100 %, GeM 86 %, so GeM would fail."""
-    from sem_sfm.retrieval import RetrievalConfig, compute_descriptors
+    import sys
 
-    rec = pycolmap.Reconstruction(str(FOUNTAIN / "gt" / "colmap_text"))
-    by_name = {im.name: im for im in rec.images.values()}
-    names = sorted(by_name)
-    z = np.stack([by_name[n].cam_from_world().rotation.matrix()[2] for n in names])  # viewing directions
-    angle = np.degrees(np.arccos(np.clip(z @ z.T, -1, 1)))
-    np.fill_diagonal(angle, np.inf)
+    sys.path.insert(0, str(REPO / "pipelines"))
+    import bench_retrieval
+
+    from sem_sfm.retrieval import RetrievalConfig
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        desc = compute_descriptors(FOUNTAIN / "images", names, RetrievalConfig(device="cpu"), progress=False)
-    sim = desc @ desc.T
-    np.fill_diagonal(sim, -np.inf)
-    got, truth = np.argsort(-sim, axis=1)[:, :2], np.argsort(angle, axis=1)[:, :2]
-    hits = np.mean([len(set(g) & set(t)) / 2 for g, t in zip(got, truth)])
-    assert hits >= 0.9, (hits, got.tolist(), truth.tolist())
+        got = bench_retrieval.real_scores(FOUNTAIN, RetrievalConfig(device="cpu"))
+    assert got["images"] == 11 and got["hits@2"] >= 0.9, got
 
 
 def test_retrieval_cache_keeps_its_vocabulary_for_images_added_later(tmp_path):
