@@ -193,12 +193,15 @@ def _grey(img):
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
 
 
-def rendered_pairs(n: int, size, cache_dir: Path | None, split: str = "test"):
+def rendered_pairs(n: int, size, cache_dir: Path | None, split: str = "test", roll_deg: float = 0.0):
     """Held-out pairs of ``split`` ("test", or "val" for model selection): (id, img0, img1, K0, K1, T_0to1,
-    texture score)."""
+    texture score). ``roll_deg`` > 0: every view 1 rolled by U(-roll_deg, roll_deg) degrees about its axis
+    (the same seeds, other pairs)."""
+    from sem_sfm.scenes.sampler import SamplerConfig
     from sem_sfm.training.datasets import RenderedPairs
 
-    ds = RenderedPairs(split, n, size, (0.3, 0.8), None, cache_dir=cache_dir)
+    sampler = SamplerConfig(roll_deg=roll_deg, roll_share=1.0) if roll_deg > 0 else None
+    ds = RenderedPairs(split, n, size, (0.3, 0.8), None, cache_dir=cache_dir, sampler=sampler)
     for k in range(n):
         s = ds[k]
         i0 = (s["image0"][0].numpy() * 255).round().astype(np.uint8)
@@ -435,6 +438,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rendered_size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
     ap.add_argument("--rendered_cache", type=Path, default=None,
                     help="cache of the rendered pairs (default: outputs/render_cache_<split>)")
+    ap.add_argument("--rendered_roll", type=float, default=0.0,
+                    help="rendered pairs: roll every second view by U(-r, r) degrees (180: any rotation); 0 = as drawn")
     ap.add_argument("--max_view_angle", type=float, default=45.0)
     ap.add_argument("--sift_max_size", type=int, default=1600)
     ap.add_argument("--threads", type=int, default=1)
@@ -468,8 +473,10 @@ def main(argv=None) -> int:
     t0 = time.time()
     if "rendered" in sets:
         cache = args.rendered_cache or Path(f"outputs/render_cache_{args.split}")
-        eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), cache, args.split),
-                  f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}", results,
+        roll = f" rolled +-{args.rendered_roll:g} deg" if args.rendered_roll > 0 else ""
+        eval_pose(matchers, rendered_pairs(args.rendered_pairs, tuple(args.rendered_size), cache, args.split,
+                                           args.rendered_roll),
+                  f"rendered {args.split} {args.rendered_size[0]}x{args.rendered_size[1]}{roll}", results,
                   reps=args.ransac_reps)
     for key, folder in (("temple", "middlebury_templeSparseRing"), ("fountain", "strecha_fountain_p11")):
         if key in sets:

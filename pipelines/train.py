@@ -3,7 +3,9 @@
 
 Resumes from ``output_path/last.pt`` when it exists (same configuration required; ``--overwrite`` starts
 over). ``--set key=value`` overrides config fields (JSON values: ``--set steps=50 --set image_size=[160,128]``).
-Presets: cpu (track a: faithful, from scratch), cpu-disk (track b: DISK head start), gpu, paper (MegaDepth).
+Presets: cpu (track a: faithful, from scratch), cpu-disk (track b: DISK head start), cpu-photo (real
+photographs: see sem_sfm/training/photos.py), gpu-photo (the same on CUDA: pipelines/train_gpu.sh), gpu,
+paper (MegaDepth).
 At the end, ``--export PATH`` writes ``best.pt`` (or the last weights if no validation ran) as an fp16 SEM
 checkpoint loadable with ``SEM.from_checkpoint``. Outputs: see ``sem_sfm/training/trainer.py``.
 """
@@ -67,7 +69,7 @@ def export(output_path: Path, dest: Path, model_overrides: dict | None = None, w
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="cpu", help="training preset (cpu, cpu-disk, gpu, paper)")
+    ap.add_argument("--preset", default="cpu", help="training preset (cpu, cpu-disk, cpu-photo, gpu-photo, gpu, paper)")
     ap.add_argument("--output_path", required=True, type=Path, help="run folder (checkpoints, metrics, plot)")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field")
     ap.add_argument("--steps", type=int, default=None, help="stop at this step this time (resume later)")
@@ -80,6 +82,15 @@ def main(argv=None) -> int:
     ap.add_argument("--export_which", choices=["best", "last"], default="best",
                     help="export best.pt (lowest validation NLL) or the last state")
     ap.add_argument("--export_only", action="store_true", help="do not train; only export")
+    ap.add_argument("--max_minutes", type=float, default=None,
+                    help="stop after this many minutes (the step under way is finished and the state saved; "
+                         "a later call resumes): one chunk of a run on a lent machine")
+    ap.add_argument("--resume_from", type=Path, default=None,
+                    help="where output_path has no last.pt: resume from this state of the same run (e.g. the "
+                         "compact state an earlier chunk brought back)")
+    ap.add_argument("--save_compact", type=Path, default=None,
+                    help="at the end also write the state here in compact form (fp16 weights, bf16 optimiser "
+                         "moments: half the bytes, ~25 MB for cpu-b), small enough to carry to the next machine")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s", datefmt="%H:%M:%S")
 
@@ -90,7 +101,9 @@ def main(argv=None) -> int:
     try:
         if not args.export_only:
             last = train(args.preset, args.output_path, parse_set(args.set), device=args.device,
-                         overwrite=args.overwrite, steps=args.steps, progress=not args.no_progress)
+                         overwrite=args.overwrite, steps=args.steps, progress=not args.no_progress,
+                         max_seconds=args.max_minutes * 60 if args.max_minutes else None,
+                         resume_from=args.resume_from, save_compact=args.save_compact)
             print(f"state: {last}")
         if args.export:
             dest = export(args.output_path, args.export, parse_set(args.export_set), args.export_which)

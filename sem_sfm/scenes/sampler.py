@@ -63,6 +63,12 @@ class SamplerConfig:
     texture_variants: int = 8  # textures per procedural kind (tint, scale, rotation vary per surface)
     photo_share: float = 0.0  # share of surfaces textured from photos (needs photo_folder)
     photo_folder: str | None = None  # folder of photos for textures (training only)
+    # in-plane roll of view 1 beyond the small natural one: with probability ``roll_share`` view 1 is rolled
+    # about its optical axis by U(-roll_deg, roll_deg) degrees (180 = the full circle: a photo turned sideways
+    # or upside down). 0 = off, and then no extra random number is drawn, so the pairs of every seed stay the
+    # ones drawn before this option existed.
+    roll_deg: float = 0.0
+    roll_share: float = 0.5
     texture_size: int = 512  # texels per texture side
     texture_cache: int = 64  # textures kept in memory per process (about 4 MB each at 512)
 
@@ -144,6 +150,9 @@ def sample_pair(seed_or_rng, size: tuple[int, int] = (640, 480), overlap: tuple[
             if central.sum() > 10:
                 ys, xs = ys[central], xs[central]
             cy, cx = np.unravel_index(np.argmin((xs - w / 2) ** 2 + (ys - h / 2) ** 2), (1, len(xs)))
+            extra_roll = 0.0
+            if conf.roll_deg > 0 and rng.random() < conf.roll_share:
+                extra_roll = float(rng.uniform(-conf.roll_deg, conf.roll_deg))
             for _ in range(conf.max_tries):
                 # look at a surface point seen by view 0: its most central one, or one of its central part
                 j = int(cx) if rng.random() < 0.5 else int(rng.integers(0, len(xs)))
@@ -161,7 +170,7 @@ def sample_pair(seed_or_rng, size: tuple[int, int] = (640, 480), overlap: tuple[
                     eye1 = layout.sample_eye(rng)
                 if np.linalg.norm(eye1 - Xw) < 0.5:
                     continue
-                T1 = look_at(eye1, Xw + rng.normal(0, 0.05, 3) * np.linalg.norm(Xw - eye1), roll=np.radians(rng.normal(0, 3)))
+                T1 = look_at(eye1, Xw + rng.normal(0, 0.05, 3) * np.linalg.norm(Xw - eye1), roll=np.radians(rng.normal(0, 3) + extra_roll))
                 d1 = render_depth(scene, K1, T1, size, step)
                 T01 = relative_pose(T0, T1)
                 ov = min(pair_overlap(d0, d1, K0, K1, T01, step))

@@ -28,6 +28,16 @@ class TrainConfig:
     train_pairs: int = 100_000  # rendered/homographic: number of distinct training items (seeds)
     cache_dir: str = ""  # rendered: cache rendered pairs here as npz ("" = no cache)
     homography_path: str = ""  # homographic: folder of photos (never ../shared/data: measurement only)
+    homography_rotation_deg: float = 25.0  # homographic: in-plane rotation U(-r, r) degrees (180 = full circle)
+    homography_scale: tuple[float, float] = (0.75, 1.3)  # homographic: scale range (log-uniform)
+    homography_perspective: float = 0.25  # homographic: corner jitter, share of the half-frame
+    homography_strong_photometric: bool = False  # homographic: illumination ramps, motion blur, noise, JPEG
+    photo_folder: str = ""  # rendered: photos used as surface textures beside the procedural ones ("" = none)
+    photo_share: float = 0.0  # rendered: share of surfaces textured from photo_folder
+    roll_deg: float = 0.0  # rendered: view 1 rolled by U(-r, r) degrees beyond the natural +-3 (180 = full circle)
+    roll_share: float = 0.5  # rendered: share of pairs that get that roll
+    zoom_ratio: float = 0.2  # rendered: view 1's field of view is view 0's times exp(U(-r, r)) (within 45-80 deg)
+    near_share: float = 0.75  # rendered: share of pairs whose view 1 is near view 0 (the rest: anywhere in the scene)
     megadepth_root: str = ""  # megadepth: root the scene-info paths are relative to
     megadepth_scene_info: tuple[str, ...] = ()  # megadepth: scene-info npz files
     megadepth_resize: int = 832  # megadepth: longer side after resizing, zero-padded to a square (LoFTR)
@@ -80,6 +90,40 @@ _CPU_PRESET = {
     "cache_dir": "outputs/render_cache",
 }
 
+# what the matcher learns from real photographs (issue 15): the shipped weights fine-tuned on rendered pairs
+# whose surfaces are partly photographs and whose second view rolls over the full circle, alternating with
+# homographic pairs of the same photographs over the full range users meet (any rotation, 0.5-2x scale,
+# strong perspective, illumination, blur, noise, JPEG). The photos: ``python pipelines/fetch_photos.py``
+# (Debian packages, see sem_sfm/training/photos.py); never ../shared/data.
+_PHOTO_PRESET = {
+    **_CPU_PRESET,
+    "model_preset": "cpu-b",
+    "init_checkpoint": "sem_sfm/weights/default.pt",
+    "data": "mixed",
+    "image_size": [320, 240],
+    "homography_path": "outputs/photos",
+    "homography_rotation_deg": 180.0,
+    "homography_scale": [0.5, 2.0],
+    "homography_perspective": 0.35,
+    "homography_strong_photometric": True,
+    "photo_folder": "outputs/photos",
+    "photo_share": 0.4,
+    "roll_deg": 180.0,
+    "roll_share": 0.5,
+    # wide baselines and scale changes, as internet photo collections have them: half of the second views
+    # anywhere in the scene, fields of view up to 1.8x apart, overlap down to 0.15
+    "zoom_ratio": 0.6,
+    "near_share": 0.5,
+    "overlap": [0.15, 0.8],
+    "steps": 4000,
+    "lr": 1e-4,
+    "warmup_steps": 50,
+    "decay_milestones": [2500, 3300],
+    "val_every": 100,
+    "ckpt_every": 50,
+    "threads": 2,
+}
+
 TRAIN_PRESETS = Presets(
     TrainConfig,
     {
@@ -87,6 +131,24 @@ TRAIN_PRESETS = Presets(
         # track b: the first 200 steps distil DISK's descriptors into the backbone (same data), then as cpu;
         # the network is SEM preset "cpu-b" (the architecture of the shipped weights: 32-d stem, 2 iterations)
         "cpu-disk": {**_CPU_PRESET, "distill_steps": 200, "model_preset": "cpu-b"},
+        "cpu-photo": _PHOTO_PRESET,
+        # the same data on one CUDA GPU (pipelines/train_gpu.sh, in chunks of a few minutes): the shipped
+        # architecture at batch 8 and 512x384, mixed precision, pairs rendered by 14 worker processes
+        "gpu-photo": {
+            **_PHOTO_PRESET,
+            "image_size": [512, 384],
+            "batch_size": 8,
+            "lr": 2e-4,
+            "steps": 20000,
+            "warmup_steps": 200,
+            "decay_milestones": [12000, 16000],
+            "num_workers": 14,
+            "cache_dir": "",
+            "val_every": 250,
+            "val_pairs": 32,
+            "ckpt_every": 250,
+            "threads": 2,
+        },
         "gpu": {
             "model_preset": "paper",
             "image_size": [640, 480],

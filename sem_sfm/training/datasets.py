@@ -116,10 +116,12 @@ class RenderedPairs(torch.utils.data.Dataset):
         cache_dir: if given, rendered pairs are stored there as npz (keyed by seed, size, overlap, kind) and
             reused; rendering is the slow part on CPU.
         seed_offset: shifts the seeds inside the split's range (e.g. a second epoch of new scenes).
+        sampler: the scene sampler's :class:`~sem_sfm.scenes.sampler.SamplerConfig` (None = its default: procedural
+            textures, upright cameras); photo textures and full-circle roll come from here. Part of the cache key.
     """
 
     def __init__(self, split: str = "train", length: int = 1000, size=(320, 240), overlap=(0.3, 0.8), kind=None,
-                 cache_dir: str | os.PathLike | None = None, seed_offset: int = 0):
+                 cache_dir: str | os.PathLike | None = None, seed_offset: int = 0, sampler=None):
         if split not in ("train", "val", "test"):
             raise ValueError(f"split must be 'train', 'val' or 'test', got {split!r}")
         if split in ("val", "test") and seed_offset + length > VAL_SEED_COUNT:
@@ -127,6 +129,7 @@ class RenderedPairs(torch.utils.data.Dataset):
         self.split, self.length, self.size = split, int(length), (int(size[0]), int(size[1]))
         self.overlap, self.kind = tuple(overlap), kind
         self.cache_dir = Path(cache_dir) if cache_dir else None
+        self.sampler = sampler
         self.base = {"train": TRAIN_SEED_BASE, "val": VAL_SEED_BASE, "test": TEST_SEED_BASE}[split] + int(seed_offset)
 
     def __len__(self) -> int:
@@ -144,6 +147,8 @@ class RenderedPairs(torch.utils.data.Dataset):
         kw = {"size": self.size, "overlap": self.overlap}
         if self.kind is not None:
             kw["kind"] = self.kind
+        if self.sampler is not None:
+            kw["conf"] = self.sampler
         return sample_pair(seed, **kw)
 
     def __getitem__(self, index: int) -> dict:
@@ -151,7 +156,8 @@ class RenderedPairs(torch.utils.data.Dataset):
         keys = ("image0", "image1", "depth0", "depth1", "K0", "K1", "T_0to1")
         p = None
         if self.cache_dir is not None:
-            tag = hashlib.sha1(repr((seed, self.size, self.overlap, self.kind)).encode()).hexdigest()[:12]
+            key = (seed, self.size, self.overlap, self.kind) + ((repr(self.sampler),) if self.sampler is not None else ())
+            tag = hashlib.sha1(repr(key).encode()).hexdigest()[:12]
             f = self.cache_dir / f"{self.split}_{seed}_{tag}.npz"
             if f.exists():
                 try:
@@ -180,14 +186,18 @@ def random_homography(rng: np.random.Generator, w: int, h: int, max_perspective:
                       max_rotation_deg: float = 25.0, scale_range=(0.75, 1.3)) -> np.ndarray:
     """A random homography of the (w, h) frame: rotation, scale and a perspective corner jitter.
 
-    Returns the 3x3 matrix mapping pixel-centre coordinates of the source frame to those of the target frame.
+    The rotation is uniform in ``[-max_rotation_deg, max_rotation_deg]`` (180 = the full circle), the scale
+    log-uniform in ``scale_range`` (e.g. (0.5, 2.0): image 1 shows the content at half to twice the size), and
+    each corner moves by up to ``max_perspective`` of the half-frame. Returns the 3x3 matrix mapping
+    pixel-centre coordinates of the source frame to those of the target frame.
     """
     import cv2
 
     c = np.array([(w - 1) / 2, (h - 1) / 2])
     src = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
     a = math.radians(rng.uniform(-max_rotation_deg, max_rotation_deg))
-    s = rng.uniform(*scale_range)
+    lo, hi = scale_range
+    s = math.exp(rng.uniform(math.log(lo), math.log(hi)))
     R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) * s
     dst = (src - c) @ R.T + c
     dst = dst + rng.uniform(-max_perspective, max_perspective, (4, 2)) * np.array([w, h]) / 2
@@ -195,8 +205,14 @@ def random_homography(rng: np.random.Generator, w: int, h: int, max_perspective:
     return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
 
 
-def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Random brightness, contrast, gamma, blur and noise on a (H,W) float image in [0,1]."""
+def photometric(img: np.ndarray, rng: np.random.Generator, strong: bool = False) -> np.ndarray:
+    """Random brightness, contrast, gamma, blur and noise on a (H,W) float image in [0,1].
+
+    ``strong`` adds what photographs of one place taken apart meet: a smooth illumination change across the
+    image (a linear ramp and an off-centre vignette, up to +-40 %), motion blur or defocus up to 9 px, sensor
+    noise up to 6 % and JPEG compression at quality 20-95. The default (``strong=False``) is the augmentation of
+    earlier weights, draw for draw.
+    """
     import cv2
 
     out = img.astype(np.float32)
@@ -204,11 +220,55 @@ def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     m = out.mean()
     out = (out - m) * rng.uniform(0.7, 1.3) + m
     out = np.clip(out, 0, 1) ** rng.uniform(0.7, 1.4)
-    if rng.random() < 0.3:
-        k = int(rng.choice([3, 5]))
-        out = cv2.GaussianBlur(out, (k, k), 0)
-    out = out + rng.normal(0, rng.uniform(0, 0.03), out.shape).astype(np.float32)
-    return np.clip(out, 0, 1).astype(np.float32)
+    if not strong:
+        if rng.random() < 0.3:
+            k = int(rng.choice([3, 5]))
+            out = cv2.GaussianBlur(out, (k, k), 0)
+        out = out + rng.normal(0, rng.uniform(0, 0.03), out.shape).astype(np.float32)
+        return np.clip(out, 0, 1).astype(np.float32)
+    h, w = out.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    xs, ys = xs / max(w - 1, 1) - 0.5, ys / max(h - 1, 1) - 0.5
+    g = rng.normal(0, 1, 2)
+    ramp = 1 + rng.uniform(0, 0.4) * (g[0] * xs + g[1] * ys) / max(np.hypot(*g), 1e-6)
+    cx, cy = rng.uniform(-0.5, 0.5, 2)
+    vig = 1 - rng.uniform(0, 0.4) * ((xs - cx) ** 2 + (ys - cy) ** 2) / 0.5
+    out = out * (ramp * vig).astype(np.float32)
+    u = rng.random()
+    if u < 0.2:  # motion blur: a line kernel at a random angle
+        k = int(rng.integers(3, 10))
+        ker = np.zeros((k, k), np.float32)
+        ker[k // 2] = 1.0
+        M = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+        ker = cv2.warpAffine(ker, M, (k, k))
+        out = cv2.filter2D(out, -1, ker / max(ker.sum(), 1e-6))
+    elif u < 0.45:  # defocus
+        out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.5, 2.0)))
+    out = out + rng.normal(0, rng.uniform(0, 0.06), out.shape).astype(np.float32)
+    out = np.clip(out, 0, 1)
+    if rng.random() < 0.5:
+        ok, buf = cv2.imencode(".jpg", (out * 255 + 0.5).astype(np.uint8),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(20, 96))])
+        out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+    return out.astype(np.float32)
+
+
+def _warp_antialiased(photo: np.ndarray, A: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``photo`` (H, W) float warped by ``A`` (photo -> output pixels) into an output of ``size`` (W, H), blurred
+    first by what the warp shrinks at the output's centre (sigma 0.6 * sqrt(f^2 - 1) for f photo pixels per
+    output pixel), so that a view shrunk 5x and one shrunk 2x see the same scene, not different aliasing."""
+    import cv2
+
+    W, H = size
+    Ai = np.linalg.inv(A)
+    c = np.array([[(W - 1) / 2, (H - 1) / 2, 1.0], [(W + 1) / 2, (H - 1) / 2, 1.0], [(W - 1) / 2, (H + 1) / 2, 1.0]])
+    q = c @ Ai.T
+    q = q[:, :2] / q[:, 2:]
+    (ax, ay), (bx, by) = q[1] - q[0], q[2] - q[0]
+    f = math.sqrt(abs(ax * by - ay * bx))
+    if f > 1.05:
+        photo = cv2.GaussianBlur(photo, (0, 0), 0.6 * math.sqrt(f * f - 1))
+    return cv2.warpPerspective(photo, A, (W, H), flags=cv2.INTER_LINEAR)
 
 
 class HomographicPairs(torch.utils.data.Dataset):
@@ -221,7 +281,8 @@ class HomographicPairs(torch.utils.data.Dataset):
     """
 
     def __init__(self, image_path: str | os.PathLike, length: int = 1000, size=(320, 240), seed: int = 0,
-                 max_perspective: float = 0.25, max_rotation_deg: float = 25.0):
+                 max_perspective: float = 0.25, max_rotation_deg: float = 25.0, scale_range=(0.75, 1.3),
+                 strong_photometric: bool = False):
         from ..images import list_images
 
         self.root = Path(image_path)
@@ -232,6 +293,7 @@ class HomographicPairs(torch.utils.data.Dataset):
             raise SemSfmError(f"{self.root}: no images found")
         self.length, self.size, self.seed = int(length), (int(size[0]), int(size[1])), int(seed)
         self.max_perspective, self.max_rotation_deg = max_perspective, max_rotation_deg
+        self.scale_range, self.strong = (float(scale_range[0]), float(scale_range[1])), bool(strong_photometric)
         self._cache: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
@@ -261,15 +323,15 @@ class HomographicPairs(torch.utils.data.Dataset):
         s = 1.0 / crop
         # photo -> image 0 (pixel-centre): u = (x - x0 + 0.5) * s - 0.5
         A0 = np.array([[s, 0, (0.5 - x0) * s - 0.5], [0, s, (0.5 - y0) * s - 0.5], [0, 0, 1]])
-        Hm = random_homography(rng, W, H, self.max_perspective, self.max_rotation_deg)
+        Hm = random_homography(rng, W, H, self.max_perspective, self.max_rotation_deg, self.scale_range)
         A1 = Hm @ A0  # photo -> image 1
-        img0 = cv2.warpPerspective(photo, A0, (W, H), flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-        img1 = cv2.warpPerspective(photo, A1, (W, H), flags=cv2.INTER_LINEAR)
+        img0 = _warp_antialiased(photo, A0, (W, H))
+        img1 = _warp_antialiased(photo, A1, (W, H))
         ones = np.ones_like(photo, np.uint8)
         m1 = cv2.warpPerspective(ones, A1, (W, H), flags=cv2.INTER_NEAREST) > 0
         return {
-            "image0": torch.from_numpy(photometric(img0, rng))[None],
-            "image1": torch.from_numpy(photometric(img1, rng))[None],
+            "image0": torch.from_numpy(photometric(img0, rng, self.strong))[None],
+            "image1": torch.from_numpy(photometric(img1, rng, self.strong))[None],
             "H_0to1": torch.from_numpy(Hm),
             "mask0": torch.ones(H, W, dtype=torch.bool),
             "mask1": torch.from_numpy(m1),

@@ -48,25 +48,52 @@ logger = logging.getLogger(__name__)
 RESUME_FORMAT = "sem_sfm.train_state"
 
 
+def _sampler(conf: TrainConfig):
+    """The scene sampler's configuration for ``conf``'s rendered training pairs (None = the default one)."""
+    from ..scenes.sampler import SamplerConfig
+
+    kw = {}
+    if conf.photo_folder and conf.photo_share > 0:
+        kw.update(photo_folder=conf.photo_folder, photo_share=float(conf.photo_share))
+    if conf.roll_deg > 0:
+        kw.update(roll_deg=float(conf.roll_deg), roll_share=float(conf.roll_share))
+    if conf.zoom_ratio != 0.2 or conf.near_share != 0.75:
+        kw.update(hfov_ratio=float(conf.zoom_ratio), near_share=float(conf.near_share))
+    return SamplerConfig(**kw) if kw else None
+
+
+def _homographic(conf: TrainConfig) -> HomographicPairs:
+    return HomographicPairs(conf.homography_path, conf.train_pairs, conf.image_size, conf.seed,
+                            max_perspective=conf.homography_perspective,
+                            max_rotation_deg=conf.homography_rotation_deg, scale_range=tuple(conf.homography_scale),
+                            strong_photometric=conf.homography_strong_photometric)
+
+
 def build_dataset(conf: TrainConfig, split: str = "train"):
-    """The training (or, for split="val", the held-out rendered validation) dataset of ``conf``."""
+    """The training (or, for split="val", the held-out rendered validation) dataset of ``conf``.
+
+    Validation is always the default sampler's upright pairs of the val seeds in the default overlap range
+    (0.3-0.8), whatever the training data, so that every run's validation figures compare.
+    """
     if split == "val":
-        return RenderedPairs("val", conf.val_pairs, conf.image_size, conf.overlap, conf.scene_kind or None,
+        return RenderedPairs("val", conf.val_pairs, conf.image_size, TrainConfig.overlap, conf.scene_kind or None,
                              cache_dir=conf.cache_dir or None)
     kind = conf.scene_kind or None
+    sampler = _sampler(conf)
     if conf.data == "rendered":
         return RenderedPairs("train", conf.train_pairs, conf.image_size, conf.overlap, kind,
-                             cache_dir=conf.cache_dir or None)
+                             cache_dir=conf.cache_dir or None, sampler=sampler)
     if conf.data == "homographic":
         if not conf.homography_path:
             raise SemSfmError("data=homographic needs homography_path (a folder of photos)")
-        return HomographicPairs(conf.homography_path, conf.train_pairs, conf.image_size, conf.seed)
+        return _homographic(conf)
     if conf.data == "mixed":
         if not conf.homography_path:
             raise SemSfmError("data=mixed needs homography_path (a folder of photos)")
         return MixedPairs([
-            RenderedPairs("train", conf.train_pairs, conf.image_size, conf.overlap, kind, cache_dir=conf.cache_dir or None),
-            HomographicPairs(conf.homography_path, conf.train_pairs, conf.image_size, conf.seed),
+            RenderedPairs("train", conf.train_pairs, conf.image_size, conf.overlap, kind,
+                          cache_dir=conf.cache_dir or None, sampler=sampler),
+            _homographic(conf),
         ])
     if conf.data == "megadepth":
         if not conf.megadepth_root or not conf.megadepth_scene_info:
@@ -112,10 +139,36 @@ def read_state(path, map_location="cpu") -> dict:
     return st
 
 
-class Trainer:
-    """One training run. ``Trainer(conf, output_path).run()``; resumes from ``output_path/last.pt``."""
+def compact_state(st: dict) -> dict:
+    """A resume state made small enough to carry between machines: the model's floating tensors in fp16 and the
+    optimisers' moments in bf16 (the range of fp32: Adam's second moments reach 1e-12): half the bytes, for
+    SEM ``cpu-b`` about 25 MB. Loading one casts everything back (``load_state_dict`` casts optimiser state
+    to its parameters' dtype); the run then continues from the same step with the weights rounded once."""
+    def squeeze(v, dtype):
+        if torch.is_tensor(v) and v.is_floating_point() and v.dim() > 0:
+            return v.detach().to("cpu", dtype)
+        if isinstance(v, dict):
+            return {k: squeeze(x, dtype) for k, x in v.items()}
+        return v
 
-    def __init__(self, conf: TrainConfig, output_path, device: str | None = None, overwrite: bool = False):
+    out = dict(st)
+    out["model"] = squeeze(st["model"], torch.float16)
+    for key in ("optimizer", "distill_optimizer"):
+        if st.get(key) is not None:
+            out[key] = {**st[key], "state": squeeze(st[key]["state"], torch.bfloat16)}
+    if st.get("distiller") is not None:
+        out["distiller"] = squeeze(st["distiller"], torch.float16)
+    out["compact"] = True
+    return out
+
+
+class Trainer:
+    """One training run. ``Trainer(conf, output_path).run()``; resumes from ``output_path/last.pt``, or, where
+    that is absent, from ``resume_from`` (a state of this run saved elsewhere, e.g. a compact one carried from
+    another machine)."""
+
+    def __init__(self, conf: TrainConfig, output_path, device: str | None = None, overwrite: bool = False,
+                 resume_from=None):
         from ..model import SEM
 
         self.conf = conf
@@ -142,7 +195,12 @@ class Trainer:
         np.random.seed(conf.seed)
         random.seed(conf.seed)
         last = self.out / "last.pt"
+        elsewhere = not last.exists() and bool(resume_from) and Path(resume_from).exists()
+        if elsewhere:
+            last = Path(resume_from)
         resume = read_state(last, self.dev) if last.exists() else None
+        if elsewhere and from_dict(TrainConfig, resume["train_config"]) != conf:
+            raise SemSfmError(f"{last} was saved by a run of another training configuration than this one")
         if resume is not None:
             # a resumed run keeps the architecture it started with, even if the named preset has
             # changed since (the resume state records the full SEMConfig)
@@ -196,10 +254,13 @@ class Trainer:
             "rng": _rng_state(),
         }
 
-    def save_state(self, path=None) -> Path:
+    def save_state(self, path=None, compact: bool = False) -> Path:
+        """Write the resume state (atomically) to ``path`` (default ``last.pt``); ``compact``: see
+        :func:`compact_state`."""
         path = Path(path or self.out / "last.pt")
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        torch.save(self.state(), tmp)
+        torch.save(compact_state(self.state()) if compact else self.state(), tmp)
         os.replace(tmp, path)
         return path
 
@@ -218,10 +279,24 @@ class Trainer:
                        if "cuda" not in st["rng"] else st["rng"])
 
     # ------------------------------------------------------------------ steps
+    def batch_indices(self, step: int) -> list[int]:
+        B, n = self.conf.batch_size, len(self.dataset)
+        return [(step * B + k) % n for k in range(B)]
+
     def batch_at(self, step: int) -> dict:
-        B = self.conf.batch_size
-        n = len(self.dataset)
-        return collate([self.dataset[(step * B + k) % n] for k in range(B)])
+        return collate([self.dataset[i] for i in self.batch_indices(step)])
+
+    def batches(self, start: int, end: int):
+        """The batches of steps ``start .. end - 1``: the same items as :meth:`batch_at`, loaded by
+        ``conf.num_workers`` DataLoader worker processes (rendering is the slow part) or, with 0, here."""
+        if self.conf.num_workers <= 0:
+            for step in range(start, end):
+                yield self.batch_at(step)
+            return
+        loader = torch.utils.data.DataLoader(
+            self.dataset, batch_sampler=[self.batch_indices(st) for st in range(start, end)],
+            num_workers=self.conf.num_workers, collate_fn=collate, prefetch_factor=4)
+        yield from loader
 
     def _distill_loss(self, batch: dict) -> torch.Tensor:
         imgs = torch.cat([batch["image0"], batch["image1"]], 0)
@@ -334,8 +409,10 @@ class Trainer:
                         meta={"step": self.step, "val": val, "train_config": to_dict(self.conf)})
 
     # ------------------------------------------------------------------ loop
-    def run(self, steps: int | None = None, progress: bool = True) -> Path:
-        """Train until ``steps`` (default ``conf.steps``); returns the path of ``last.pt``."""
+    def run(self, steps: int | None = None, progress: bool = True, max_seconds: float | None = None) -> Path:
+        """Train until ``steps`` (default ``conf.steps``), or until ``max_seconds`` have passed (the step under
+        way is finished, then the state saved: a chunk of a run that another call resumes); returns the path of
+        ``last.pt``."""
         from tqdm import tqdm
 
         conf = self.conf
@@ -343,9 +420,14 @@ class Trainer:
         bar = tqdm(total=end, initial=self.step, desc="train", disable=not progress, dynamic_ncols=True)
         acc: dict[str, list] = {}
         t_data = 0.0
+        t_start = time.perf_counter()
+        source = self.batches(self.step, end)
         while self.step < end:
+            if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
+                logger.info("time budget of %.0f s spent at step %d", max_seconds, self.step)
+                break
             t0 = time.perf_counter()
-            batch = _to(self.batch_at(self.step), self.dev)
+            batch = _to(next(source), self.dev)
             t_data += time.perf_counter() - t0
             logs = self.train_step(batch)
             for k, v in logs.items():
@@ -412,10 +494,18 @@ def plot_metrics(jsonl: Path, png: Path) -> None:
 
 
 def train(conf: TrainConfig | str = "cpu", output_path="outputs/train", overrides: dict | None = None,
-          device: str | None = None, overwrite: bool = False, steps: int | None = None, progress: bool = True) -> Path:
-    """Train (or resume) a run; ``conf`` is a TrainConfig or a preset name (with ``overrides``). Returns last.pt."""
+          device: str | None = None, overwrite: bool = False, steps: int | None = None, progress: bool = True,
+          max_seconds: float | None = None, resume_from=None, save_compact=None) -> Path:
+    """Train (or resume) a run; ``conf`` is a TrainConfig or a preset name (with ``overrides``). Returns last.pt.
+
+    ``max_seconds``: stop after that long (resumable); ``resume_from``: a state to start from where the run
+    folder has no ``last.pt``; ``save_compact``: also write the final state there in compact form."""
     if isinstance(conf, str):
         conf = TRAIN_PRESETS.get_conf(conf, overrides)
     elif overrides:
         conf = from_dict(TrainConfig, {**to_dict(conf), **overrides})
-    return Trainer(conf, output_path, device=device, overwrite=overwrite).run(steps=steps, progress=progress)
+    tr = Trainer(conf, output_path, device=device, overwrite=overwrite, resume_from=resume_from)
+    last = tr.run(steps=steps, progress=progress, max_seconds=max_seconds)
+    if save_compact:
+        tr.save_state(save_compact, compact=True)
+    return last
