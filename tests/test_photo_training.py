@@ -182,9 +182,9 @@ def test_cpu_photo_preset_trains_on_photos_and_rolled_renders(tmp_path):
     assert isinstance(ds, MixedPairs)
     rendered, homo = ds.datasets
     assert isinstance(rendered, RenderedPairs) and isinstance(homo, HomographicPairs)
-    assert rendered.sampler.roll_deg == 180 and rendered.sampler.photo_share > 0
+    assert rendered.sampler.roll_deg == 30 and rendered.sampler.photo_share > 0
     assert rendered.sampler.hfov_ratio == 0.6 and rendered.sampler.near_share == 0.5 and rendered.overlap == (0.15, 0.8)
-    assert homo.max_rotation_deg == 180 and homo.scale_range == (0.5, 2.0) and homo.strong
+    assert homo.max_rotation_deg == 30 and homo.scale_range == (0.5, 2.0) and homo.strong
     for i in range(2):  # one rendered, one homographic item, each with ground truth the loss can use
         gt = supervise(collate([ds[i]]))
         assert len(gt["b_ids"]) > 10

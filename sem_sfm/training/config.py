@@ -91,10 +91,11 @@ _CPU_PRESET = {
 }
 
 # what the matcher learns from real photographs (issue 15): the shipped weights fine-tuned on rendered pairs
-# whose surfaces are partly photographs and whose second view rolls over the full circle, alternating with
-# homographic pairs of the same photographs over the full range users meet (any rotation, 0.5-2x scale,
-# strong perspective, illumination, blur, noise, JPEG). The photos: ``python pipelines/fetch_photos.py``
-# (Debian packages, see sem_sfm/training/photos.py); never ../shared/data.
+# whose surfaces are partly photographs, alternating with homographic pairs of the same photographs (0.5-2x
+# scale, strong perspective, illumination, blur, noise, JPEG), wide baselines and zoom in the renders. The
+# photos: ``python pipelines/fetch_photos.py`` (Debian packages, see sem_sfm/training/photos.py); never
+# ../shared/data. In-plane rotation is limited to +-30 degrees here: the full circle from the start (preset
+# ``cpu-photo-rot``, lr 1e-4) took the upright val pairs' AUC@10 from 39.8 to 0.0 in 300 steps (session 13).
 _PHOTO_PRESET = {
     **_CPU_PRESET,
     "model_preset": "cpu-b",
@@ -102,24 +103,24 @@ _PHOTO_PRESET = {
     "data": "mixed",
     "image_size": [320, 240],
     "homography_path": "outputs/photos",
-    "homography_rotation_deg": 180.0,
+    "homography_rotation_deg": 30.0,
     "homography_scale": [0.5, 2.0],
     "homography_perspective": 0.35,
     "homography_strong_photometric": True,
     "photo_folder": "outputs/photos",
     "photo_share": 0.4,
-    "roll_deg": 180.0,
+    "roll_deg": 30.0,
     "roll_share": 0.5,
     # wide baselines and scale changes, as internet photo collections have them: half of the second views
     # anywhere in the scene, fields of view up to 1.8x apart, overlap down to 0.15
     "zoom_ratio": 0.6,
     "near_share": 0.5,
     "overlap": [0.15, 0.8],
-    "steps": 4000,
-    "lr": 1e-4,
+    "steps": 1500,
+    "lr": 3e-5,
     "warmup_steps": 50,
-    "decay_milestones": [2500, 3300],
-    "val_every": 100,
+    "decay_milestones": [1000, 1300],
+    "val_every": 250,
     "ckpt_every": 50,
     "threads": 2,
 }
@@ -132,6 +133,9 @@ TRAIN_PRESETS = Presets(
         # the network is SEM preset "cpu-b" (the architecture of the shipped weights: 32-d stem, 2 iterations)
         "cpu-disk": {**_CPU_PRESET, "distill_steps": 200, "model_preset": "cpu-b"},
         "cpu-photo": _PHOTO_PRESET,
+        # the full circle: any in-plane rotation, in homographic and rendered pairs (from cpu-photo's weights)
+        "cpu-photo-rot": {**_PHOTO_PRESET, "homography_rotation_deg": 180.0, "roll_deg": 180.0, "lr": 1e-4,
+                          "steps": 4000, "decay_milestones": [2500, 3300], "val_every": 100},
         # the same data on one CUDA GPU (pipelines/train_gpu.sh, in chunks of a few minutes): the shipped
         # architecture at batch 8 and 512x384, mixed precision, pairs rendered by 14 worker processes
         "gpu-photo": {
