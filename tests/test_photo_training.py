@@ -259,7 +259,7 @@ def test_train_gpu_script_runs_chunks_that_resume_on_a_bare_machine(tmp_path):
     photos = _photos(tmp_path)
     sets = []
     for kv in ("data=homographic", f"homography_path={photos}", "image_size=[96,64]", "train_pairs=4",
-               "val_every=0", "steps=3", "ckpt_every=1000", "log_every=1", "threads=1", "init_checkpoint=\"\"",
+               "val_every=0", "steps=3", "ckpt_every=1000", "log_every=10", "threads=1", "init_checkpoint=\"\"",
                "model_preset=\"cpu\""):
         sets += ["--set", kv]
     env = {**os.environ, "DEVICE": "cpu"}
@@ -278,5 +278,25 @@ def test_train_gpu_script_runs_chunks_that_resume_on_a_bare_machine(tmp_path):
                        env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     steps = [json.loads(line)["step"] for line in (out2 / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [1, 2, 3]
+    assert steps == [1, 3]  # log_every 10: the first chunk's line is the budget's flush, the second the end's
     SEM.from_checkpoint(out2 / "last_fp16.pt")
+
+
+def test_mixed_batches_hold_one_source_each(tmp_path):
+    """Batch 4 of mixed data: each batch is all rendered or all homographic (they would not collate), the two
+    take turns, and at batch 1 the order is the plain interleaving of earlier runs."""
+    from sem_sfm.training.trainer import Trainer
+
+    photos = _photos(tmp_path)
+    kw = {"data": "mixed", "overlap": [0.3, 0.8], "image_size": [96, 64], "train_pairs": 8}
+    tr = Trainer(_tiny(photos, batch_size=4, **kw), tmp_path / "a")
+    kinds = []
+    for step in range(4):
+        idx = tr.batch_indices(step)
+        assert len(set(i % 2 for i in idx)) == 1 and len(set(idx)) == 4
+        kinds.append(idx[0] % 2)
+    assert kinds == [0, 1, 0, 1]
+    b = tr.batch_at(1)
+    assert b["H_0to1"].shape == (4, 3, 3) and all(p.startswith("homography:") for p in b["pair_id"])
+    one = Trainer(_tiny(photos, batch_size=1, **kw), tmp_path / "b")
+    assert [one.batch_indices(s) for s in range(5)] == [[0], [1], [2], [3], [4]]

@@ -280,7 +280,15 @@ class Trainer:
 
     # ------------------------------------------------------------------ steps
     def batch_indices(self, step: int) -> list[int]:
+        """Dataset indices of step ``step``'s batch. Mixed data: every batch from one source (a depth and a
+        homographic sample do not collate), the sources taking turns step by step; at batch 1 these are the
+        indices of plain interleaving, ``step`` itself."""
         B, n = self.conf.batch_size, len(self.dataset)
+        if isinstance(self.dataset, MixedPairs):
+            k = len(self.dataset.datasets)
+            per = n // k
+            src, base = step % k, (step // k) * B
+            return [((base + j) % per) * k + src for j in range(B)]
         return [(step * B + k) % n for k in range(B)]
 
     def batch_at(self, step: int) -> dict:
@@ -425,6 +433,11 @@ class Trainer:
         while self.step < end:
             if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
                 logger.info("time budget of %.0f s spent at step %d", max_seconds, self.step)
+                if acc:  # the steps since the last metrics line: logged, so a chunk's log is complete
+                    rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in acc.items()}
+                    rec.update(kind="train", step=self.step, stage=logs["stage"],
+                               t_data=t_data / max(len(acc.get("loss", [1])), 1), time=time.time())
+                    self.log(rec)
                 break
             t0 = time.perf_counter()
             batch = _to(next(source), self.dev)
