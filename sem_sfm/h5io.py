@@ -143,6 +143,14 @@ def _set_file_attrs(f: h5py.File, attrs: Mapping[str, Any] | None) -> None:
                 "delete it (or write to another file) to recompute"
             )
     for k, v in values.items():
+        # written only when new or changed: h5py replaces an attribute by delete + rename, and an interrupt
+        # (Ctrl-C) between the two left a file of finished pairs without its config (seen once in the Ray
+        # Ctrl-C test); rewriting the same value before every pair opened that window every time
+        if k in f.attrs:
+            cur = f.attrs[k]
+            cur = cur.decode() if isinstance(cur, bytes) else cur
+            if isinstance(cur, str) and isinstance(v, str) and cur == v:
+                continue
         f.attrs[k] = v
 
 
