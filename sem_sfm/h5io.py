@@ -143,7 +143,7 @@ def _set_file_attrs(f: h5py.File, attrs: Mapping[str, Any] | None) -> None:
                 "delete it (or write to another file) to recompute"
             )
     for k, v in values.items():
-        # written only when new or changed: h5py replaces an attribute by delete + rename, and an interrupt
+        # written only when new or changed: h5py replaces an attribute by delete + re-create, and an interrupt
         # (Ctrl-C) between the two left a file of finished pairs without its config (seen once in the Ray
         # Ctrl-C test); rewriting the same value before every pair opened that window every time
         if k in f.attrs:
