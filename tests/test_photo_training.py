@@ -142,7 +142,9 @@ def test_fetch_photos_unpacks_resizes_and_records_licences(tmp_path, monkeypatch
     rng = np.random.default_rng(0)
     big = rng.integers(0, 255, (900, 1800, 3), np.uint8)
     deb = _fake_package(tmp_path, "test-wallpapers", "1.0-1", {"usr/share/backgrounds/a.jpg": big,
-                                                               "usr/share/backgrounds/b.png": big[:300, :400]})
+                                                               "usr/share/backgrounds/b.png": big[:300, :400],
+                                                               "usr/share/wallpapers/X/images/a.jpg": big[:200],
+                                                               "usr/share/wallpapers/Y/images/a.jpg": big[:100]})
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     log = tmp_path / "apt.log"
@@ -150,11 +152,15 @@ def test_fetch_photos_unpacks_resizes_and_records_licences(tmp_path, monkeypatch
     (bin_dir / "apt-get").chmod(0o755)
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
     src = (PhotoSource("test-wallpapers", "1.0-1", "CC0-1.0", (("usr/share/backgrounds/a.jpg", "A"),
-                                                                ("usr/share/backgrounds/b.png", "B"))),)
+                                                                ("usr/share/backgrounds/b.png", "B"),
+                                                                ("usr/share/wallpapers/X/images/a.jpg", "X"),
+                                                                ("usr/share/wallpapers/Y/images/a.jpg", "Y"))),)
     out = tmp_path / "photos"
     manifest = fetch_photos(out, max_side=600, sources=src)
     m = json.loads(manifest.read_text())
-    assert [p["source_file"] for p in m["photos"]] == ["usr/share/backgrounds/a.jpg", "usr/share/backgrounds/b.png"]
+    assert [p["source_file"] for p in m["photos"]][:2] == ["usr/share/backgrounds/a.jpg", "usr/share/backgrounds/b.png"]
+    # files of the same name in different folders stay apart: every photo its own file
+    assert len({p["file"] for p in m["photos"]}) == 4 and len(list(out.glob("*.jpg"))) == 4
     assert {p["licence"] for p in m["photos"]} == {"CC0-1.0"} and m["photos"][0]["version"] == "1.0-1"
     import cv2
 

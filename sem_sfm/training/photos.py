@@ -118,7 +118,11 @@ def fetch_photos(output_path: str | Path, max_side: int = 1600, sources=PHOTO_SO
                 s = min(1.0, max_side / max(h, w))
                 if s < 1.0:
                     img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
-                name = f"{src.package}__{Path(rel).parent.parent.name + '_' if 'wallpapers/' in rel else ''}{Path(rel).stem}.jpg"
+                # the path below usr/share/<folder>/, so that a package's files never share a name (plasma's
+                # wallpapers are all called WxH.jpg in their own folders)
+                name = f"{src.package}__{'_'.join(Path(rel).with_suffix('').parts[3:])}.jpg"
+                if any(ph["file"] == name for ph in photos):
+                    raise SemSfmError(f"{src.package}: two photos would be stored as {name}")
                 dst = out / name
                 cv2.imwrite(str(dst), img, [cv2.IMWRITE_JPEG_QUALITY, quality])
                 photos.append({"file": name, "package": src.package, "version": version, "licence": src.licence,
