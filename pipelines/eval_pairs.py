@@ -70,7 +70,10 @@ class SEMMatcher:
         from sem_sfm.model.config import _validate
 
         self.name = name
+        from sem_sfm.match import apply_inference_settings
+
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
+        apply_inference_settings(self.model, match, checkpoint)  # as sem-sfm match runs it (iterations, early exit)
         if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise
             self.model.conf = _validate(replace(self.model.conf, **overrides))
         self.match, self.device, self.torch = match, device, torch

@@ -81,6 +81,19 @@ class MatchConfig:
     # standard deviation, in window units: 1 = 4 SEM-input pixels). A flat heatmap is a point SEM cannot
     # localise (aperture problem on weak texture); 0 = keep every match
     max_fine_std: float = 0.8
+    # end a pair after SEM's initial global matching M_0 when M_0 holds fewer than this many confident pairs (mutual
+    # nearest neighbours above SEM's sigma_h): it keeps no match, and its epipolar iterations and fine stage, most of
+    # a pair's time, are skipped (SEMConfig.exit_confident). Such a pair shares too little to pass verification.
+    # Calibrated on the val split (pipelines/calibrate_early_exit.py: half the smallest M_0 count, 17, of a val pair
+    # that verifies, at least SEMConfig.min_confident): it ends 26 of 32 pairs of two different scenes and no pair
+    # that verifies. 0 = every pair runs to the end
+    exit_confident: int = 16
+    # epipolar iterations SEM runs at inference: the first N of the T its checkpoint was trained with (0 = all T).
+    # For the shipped weights (T = 2) the first iteration alone takes 0.64x the pair step's time on CPUs and scores
+    # within the noise of both on the val split (64 pairs at 640x480, 24 at 320x240; paired-bootstrap 90 % intervals
+    # of the AUC@5/10/20 differences all span 0), but on the temple (a test set) SEM's AUC@5 fell from 80.3 to 20.3:
+    # the second iteration removes the matches of near-symmetric views that verify as wrong pairs. So all by default
+    iterations: int = 0
     # also try image 1 rotated by 90, 180 and 270 degrees and keep, per pair, the rotation whose matches have the
     # largest summed confidence (SEM, like LoFTR, is not rotation-invariant; cameras rolled against each other,
     # e.g. a turntable ring or portrait/landscape shots, need this)
@@ -208,7 +221,22 @@ def load_model(conf: MatchConfig, device: str):
     else:
         logger.info("match: SEM weights %s", ident["checkpoint"])
         model = SEM.from_checkpoint(ident["checkpoint"])
+    apply_inference_settings(model, conf, ident["checkpoint"] or f"preset {conf.preset!r}")
     return model.eval().to(device)
+
+
+def apply_inference_settings(model, conf: MatchConfig, source: str = "the checkpoint") -> None:
+    """Set the network's inference-only fields from the pipeline's ``conf``: ``exit_confident`` and the number of
+    epipolar iterations run (``iterations``; ConfigError when it exceeds what ``source`` was trained with)."""
+    from .config import ConfigError, replace
+    from .model.config import _validate
+
+    trained = model.trained_iterations
+    if conf.iterations < 0 or conf.iterations > trained:
+        raise ConfigError(f"MatchConfig.iterations={conf.iterations}: {source} has {trained} epipolar iteration(s) "
+                          f"(0 = all of them)")
+    model.conf = _validate(replace(model.conf, exit_confident=int(conf.exit_confident),
+                                   num_iterations=int(conf.iterations) or trained))
 
 
 def resolve_device(name: str) -> str:
@@ -1016,7 +1044,7 @@ def add_cli(subparsers) -> None:
 
 #: MatchConfig fields with a command-line flag of their own in `sem-sfm match` and `sem-sfm reconstruct`
 MATCH_FILTER_ARGS = ("upsample", "rotation_search", "rotation_search_size", "auto_rotation", "min_confidence",
-                     "max_fine_std", "highres", "highres_max")
+                     "max_fine_std", "exit_confident", "iterations", "highres", "highres_max")
 
 
 def add_match_filter_args(p) -> None:
@@ -1042,6 +1070,12 @@ def add_match_filter_args(p) -> None:
     p.add_argument("--min_confidence", type=float, help="drop matches below this SEM confidence")
     p.add_argument("--max_fine_std", type=float, help="drop matches whose fine heatmap std exceeds this "
                    "(window units; 0 = off)")
+    p.add_argument("--exit_confident", type=int, help="end a pair after SEM's initial global matching when it holds "
+                   "fewer confident matches than this: no matches for it, and most of its time saved (0 = off; "
+                   "MatchConfig.exit_confident)")
+    p.add_argument("--iterations", type=int, help="epipolar iterations SEM runs: the first N of those its weights "
+                   "were trained with (0 = all, the default; 1 with the shipped weights: 0.64x the time per pair, but wrong "
+                   "pairs between near-symmetric views verify, see MatchConfig.iterations)")
 
 
 #: MatchConfig fields of the executor flags (:func:`add_executor_args`), in `sem-sfm match` and `reconstruct`

@@ -44,7 +44,9 @@ def save_checkpoint(model, path, meta: Mapping[str, Any] | None = None, half: bo
     payload = {
         "format": FORMAT,
         "version": CHECKPOINT_VERSION,
-        "config": to_dict(model.conf),
+        # the architecture the weights belong to (inference settings lowered on a loaded model are not saved)
+        "config": {**to_dict(model.conf), "num_iterations": getattr(model, "trained_iterations", model.conf.num_iterations),
+                   "exit_confident": 0},
         "state_dict": sd,
         "meta": dict(meta or {}),
     }

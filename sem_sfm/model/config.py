@@ -47,6 +47,12 @@ class SEMConfig:
     min_confident: int = 16
     min_inliers: int = 8
     min_inlier_ratio: float = 0.3
+    # inference only (no effect in training or with ground truth): a pair whose M_0 has fewer than this many
+    # confident pairs (mutual NN, conf > sigma_h; ``num_confident`` at t = 0) ends after M_0 with no matches
+    # (no epipolar iteration, no fine stage; counted as ``early_exit`` in the output's ``fallbacks``). Such a pair
+    # shares too little for geometric verification, and its epipolar iterations are most of a pair's time.
+    # 0 = off. The pipeline's value (sem_sfm.match.MatchConfig.exit_confident) is calibrated on the val split.
+    exit_confident: int = 0
     # what a fallback pair's 1/8 cross attention is: "linear" = a LoFTR linear cross layer of its own
     # per iteration (cheap, global); "vanilla" = the epipolar layer with every key in its band (dense
     # softmax attention, O(L*S)); matching always falls back to the dense dual softmax.
@@ -75,6 +81,8 @@ def _validate(conf: SEMConfig) -> SEMConfig:
             raise ConfigError(f"SEMConfig.{name}={d} must be divisible by 4 (sine positional encoding)")
     if conf.num_iterations < 0:
         raise ConfigError("SEMConfig.num_iterations must be >= 0")
+    if conf.exit_confident < 0:
+        raise ConfigError("SEMConfig.exit_confident must be >= 0")
     if conf.fine_window % 2 != 1 or conf.fine_window < 3:
         raise ConfigError("SEMConfig.fine_window must be odd and >= 3")
     if conf.fallback_attention not in ("linear", "vanilla"):

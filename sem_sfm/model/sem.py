@@ -403,6 +403,9 @@ class SEM(nn.Module):
         elif not isinstance(conf, SEMConfig):
             conf = get_config("paper", dict(conf))
         self.conf = conf
+        # the iterations the layers are built for; inference may run fewer (sem_sfm.match.apply_inference_settings
+        # lowers conf.num_iterations), checkpoints always record this many
+        self.trained_iterations = conf.num_iterations
         d_fine, d_model, d_global = conf.block_dims[0], conf.block_dims[2], conf.block_dims[4]
         self.backbone = ResNetFPN_32_8_2(conf.initial_dim, conf.block_dims)
         self.pos8 = PositionEncodingSine(d_model)
@@ -459,7 +462,11 @@ class SEM(nn.Module):
                 the fine heatmap (window units); ``fine_offsets (K, 2)``: fine offset in [-1, 1].
             ``hw0_c``, ``hw1_c``: ``(h, w)`` of the padded 1/8 grids (L = h0*w0, S = h1*w1).
             ``fallbacks``: dict name -> int counts over pairs and iterations, names
-                :data:`FALLBACK_NAMES` ("ok" = the band was used) plus ``"oracle"`` (``data["F"]`` used).
+                :data:`FALLBACK_NAMES` ("ok" = the band was used) plus ``"oracle"`` (``data["F"]`` used) and
+                ``"early_exit"`` (pairs, not iterations, that ended after M_0: ``SEMConfig.exit_confident``).
+            ``early_exit (B,)`` bool: the pair ended after M_0 with no matches (too few confident pairs); when
+                every pair of the batch did, no iteration ran and the (T, B) outputs below are zeros except
+                ``num_confident``, which holds M_0's count in every row.
             ``fallback (T, B)`` bool: pair fell back to global attention/matching at iteration t.
             ``fallback_reason (T, B)`` long: ``fundamental.FallbackReason`` codes (0 = band used).
             ``num_confident (T, B)`` long: confident pairs (mutual NN & conf > sigma_h) of ``M_{t-1}``.
@@ -700,6 +707,17 @@ class SEM(nn.Module):
         counts["oracle"] = 0
         half_width = conf.band_half_width * 8.0  # [R1] s0 cells -> pixels (coordinates are pixels)
 
+        # early exit (inference, SEMConfig.exit_confident): pairs whose M_0 holds too few confident pairs
+        exited = torch.zeros(B, dtype=torch.bool, device=dev)
+        counts["early_exit"] = 0
+        if conf.exit_confident > 0 and gt is None and not want_mats and not self._grad(c0):
+            with torch.no_grad():
+                n0 = self._confident(mres, xy0, xy1, v0, v1)[3].sum(1)  # (B,)
+            exited = n0 < conf.exit_confident
+            counts["early_exit"] = int(exited.sum())
+            if bool(exited.all()):  # nothing left to iterate on (batch 1: the usual case on CPUs)
+                n_conf[:] = n0[None]
+                T = 0
         for t in range(T):
             blk = self._block(t)
             # -- confident pairs of M_{t-1}, anchors, structured features, F (no gradient) --
@@ -781,6 +799,9 @@ class SEM(nn.Module):
         # ---- coarse matches of M_T ----
         with torch.no_grad():
             b_ids, i_ids, j_ids, mconf = self._extract(mres, hw0, hw0_c, hw1, hw1_c)
+            if bool(exited.any()):  # the pairs that exited after M_0 keep no match
+                keep = ~exited[b_ids]
+                b_ids, i_ids, j_ids, mconf = b_ids[keep], i_ids[keep], j_ids[keep], mconf[keep]
             floor = data.get("min_confidence")
             if floor is not None and gt is None and float(floor) > 0:  # the caller drops these anyway: not refined
                 keep = mconf >= float(floor)
@@ -824,6 +845,7 @@ class SEM(nn.Module):
             "num_inliers": n_inl,
             "fundamental": Fs,
             "band_share": band_share,
+            "early_exit": exited,
         }
         if data.get("return_coarse_features"):  # for the fine stage at a higher resolution (refine_points)
             out["coarse_features0"] = c0[b_ids, i_ids]
