@@ -148,8 +148,11 @@ def test_rotation_search_matches_an_upside_down_view(rotated_pair, tmp_path):
     assert info["rotations_chosen_this_run"] == {"180": 1}
     assert len(k0) > 100
     assert np.median(err) < 1.5 and np.mean(err < 3) > 0.8
-    k0n, errn, _ = _match(rotated_pair, tmp_path / "plain.h5")
-    assert np.mean(errn < 3) < 0.2  # without the search SEM mismatches the upside-down view
+    k0n, errn, _ = _match(rotated_pair, tmp_path / "plain.h5", exit_confident=0)
+    assert len(k0n) > 0 and np.mean(errn < 3) < 0.2  # without the search (and the early exit) SEM mismatches it
+    k0e, _, info_e = _match(rotated_pair, tmp_path / "exit.h5")
+    # by default M_0 of the upside-down pair is too weak to go on: the pair ends there, without wrong matches
+    assert len(k0e) == 0 and info_e["fallbacks_this_run"]["early_exit"] == 1
 
 
 @needs_weights
