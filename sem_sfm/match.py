@@ -954,8 +954,9 @@ def run_match(
     }
     atomic_write_text(info_path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
-        "match: %d pairs in %.1fs (%.2f pairs/s, %.0f matches/pair) on %s -> %s",
-        len(todo), elapsed, len(todo) / max(elapsed, 1e-9), n_matches / max(1, len(todo)), device, output_path,
+        "match: %d pairs in %.1fs (%.2f pairs/s, %.0f matches/pair, %d ended after M_0) on %s -> %s",
+        len(todo), elapsed, len(todo) / max(elapsed, 1e-9), n_matches / max(1, len(todo)),
+        fallbacks.get("early_exit", 0), device, output_path,
     )
     return output_path
 

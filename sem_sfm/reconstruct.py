@@ -179,6 +179,13 @@ class _Stages:
         atomic_write_text(self.path, json.dumps(self.data, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def match_summary(r: dict) -> str:
+    """The match stage's line of the stage table, from ``matches_raw.json`` (``run_match``'s summary)."""
+    ended = (r.get("fallbacks_this_run") or {}).get("early_exit", 0)
+    return (f"{r.get('pairs_per_second') or 0:.2f} pairs/s, {r.get('mean_matches_this_run', 0):.0f} matches/pair"
+            + (f", {ended} ended after M_0 (exit_confident)" if ended else "") + " (last run)")
+
+
 def _mtime(p: Path) -> int | None:
     try:
         return p.stat().st_mtime_ns
@@ -367,9 +374,7 @@ def _reconstruct(image_path: Path, output_path: Path, names: list[str], scan: Im
             return json.loads(info_path.read_text()) if info_path.is_file() else {}
 
         match_key = config_hash({"record": stage_record(conf.match), "pairs": pairs_key, **masks_key})
-        st.run("match", match_key, do_match,
-               lambda r: f"{r.get('pairs_per_second') or 0:.2f} pairs/s, "
-                         f"{r.get('mean_matches_this_run', 0):.0f} matches/pair (last run)", watch=(raw_path,))
+        st.run("match", match_key, do_match, match_summary, watch=(raw_path,))
     else:
         from .tracks import _source_signature
         from . import h5io

@@ -152,3 +152,12 @@ def test_calibration_script_prints_and_records_its_threshold(tmp_path, capsys):
     for r in rows:
         assert r["ended"] == (r["m0_confident"] < expected) and r["same_matches"]
     assert f"exit_confident = {expected}" in capsys.readouterr().out
+
+
+def test_the_stage_table_says_how_many_pairs_ended():
+    from sem_sfm.reconstruct import match_summary
+
+    line = match_summary({"pairs_per_second": 1.0, "mean_matches_this_run": 269,
+                          "fallbacks_this_run": {"ok": 200, "early_exit": 3}})
+    assert line == "1.00 pairs/s, 269 matches/pair, 3 ended after M_0 (exit_confident) (last run)"
+    assert "ended" not in match_summary({"pairs_per_second": 1.0, "fallbacks_this_run": {"early_exit": 0}})
