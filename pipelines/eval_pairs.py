@@ -66,12 +66,11 @@ class SEMMatcher:
         import torch
 
         from sem_sfm.config import replace
+        from sem_sfm.match import apply_inference_settings
         from sem_sfm.model import SEM
         from sem_sfm.model.config import _validate
 
         self.name = name
-        from sem_sfm.match import apply_inference_settings
-
         self.model = SEM.from_checkpoint(checkpoint).float().eval().to(device)
         apply_inference_settings(self.model, match, checkpoint)  # as sem-sfm match runs it (iterations, early exit)
         if overrides:  # inference-time fields only (e.g. coarse_threshold); strict: unknown fields raise

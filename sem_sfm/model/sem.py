@@ -710,9 +710,11 @@ class SEM(nn.Module):
         # early exit (inference, SEMConfig.exit_confident): pairs whose M_0 holds too few confident pairs
         exited = torch.zeros(B, dtype=torch.bool, device=dev)
         counts["early_exit"] = 0
+        confident0 = None  # M_0's confident pairs, when the exit needed them (iteration 1 reuses them)
         if conf.exit_confident > 0 and gt is None and not want_mats and not self._grad(c0):
-            with torch.no_grad():
-                n0 = self._confident(mres, xy0, xy1, v0, v1)[3].sum(1)  # (B,)
+            with torch.no_grad(), torch.autocast(dev.type, enabled=False):
+                confident0 = self._confident(mres, xy0, xy1, v0, v1)
+            n0 = confident0[3].sum(1)  # (B,)
             exited = n0 < conf.exit_confident
             counts["early_exit"] = int(exited.sum())
             if bool(exited.all()):  # nothing left to iterate on (batch 1: the usual case on CPUs)
@@ -725,7 +727,10 @@ class SEM(nn.Module):
             prof_geo.__enter__()
             # geometry in fp32 also under autocast (pixel coordinates and lines in fp16 / bf16 would be off by pixels)
             with torch.no_grad(), torch.autocast(dev.type, enabled=False):
-                p0, p1, pc, pv = self._confident(mres, xy0, xy1, v0, v1)
+                if t == 0 and confident0 is not None:
+                    p0, p1, pc, pv = confident0
+                else:
+                    p0, p1, pc, pv = self._confident(mres, xy0, xy1, v0, v1)
                 n_conf[t] = pv.sum(1)
                 a0, a1, av = select_anchors(p0, p1, pc, pv, conf.num_anchors, training=self.training, generator=gen)
                 r0 = structured_features(xy0, a0, av)  # (B, L, 3 NA)

@@ -430,14 +430,19 @@ class Trainer:
         t_data = 0.0
         t_start = time.perf_counter()
         source = self.batches(self.step, end)
+
+        def log_train(stage) -> None:
+            """One metrics line: the means of the steps since the last one."""
+            rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in acc.items()}
+            rec.update(kind="train", step=self.step, stage=stage, t_data=t_data / max(len(acc.get("loss", [1])), 1),
+                       time=time.time())
+            self.log(rec)
+
         while self.step < end:
             if max_seconds is not None and time.perf_counter() - t_start > max_seconds:
                 logger.info("time budget of %.0f s spent at step %d", max_seconds, self.step)
                 if acc:  # the steps since the last metrics line: logged, so a chunk's log is complete
-                    rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in acc.items()}
-                    rec.update(kind="train", step=self.step, stage=logs["stage"],
-                               t_data=t_data / max(len(acc.get("loss", [1])), 1), time=time.time())
-                    self.log(rec)
+                    log_train(logs["stage"])
                 break
             t0 = time.perf_counter()
             batch = _to(next(source), self.dev)
@@ -450,11 +455,9 @@ class Trainer:
             bar.update(1)
             bar.set_postfix(loss=f"{logs['loss']:.3f}", stage=logs["stage"])
             if self.step % conf.log_every == 0 or self.step == end:
-                rec = {k: float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in acc.items()}
-                rec.update(kind="train", step=self.step, stage=logs["stage"], t_data=t_data / max(len(acc.get("loss", [1])), 1),
-                           time=time.time())
-                self.log(rec)
-                acc, t_data = {}, 0.0
+                log_train(logs["stage"])
+                acc.clear()
+                t_data = 0.0
             if self.val_dataset is not None and (self.step % conf.val_every == 0 or self.step == end) \
                     and self.step > conf.distill_steps:
                 val = self.validate()
