@@ -23,6 +23,13 @@ class SEMConfig:
     # block_dims[2] channels (= d_model, coarse tokens), 1/2 map with block_dims[0] (fine).
     block_dims: tuple[int, int, int, int, int] = (128, 196, 256, 256, 256)
     nhead: int = 8  # attention heads of every transformer layer (coarse, global and fine)
+    # "resnet_fpn" (the above, trained with SEM) or a frozen MegaDepth-trained ALIKED encoder with trainable
+    # adapters to block_dims[4] / [2] / [0] channels (sem_sfm/model/aliked.py; "aliked-n16rot" was trained with
+    # in-plane rotation); initial_dim, block_dims[1] and block_dims[3] are then unused
+    backbone: str = "resnet_fpn"
+    # ALIKED backbones: whether training fine-tunes the encoder too (the trainer sets it from
+    # TrainConfig.encoder_lr_scale, so a checkpoint records it); no effect at inference
+    backbone_trainable: bool = False
 
     # ---- multi-level interaction (paper Sec. 3.2, Eq. 1) ----
     # cross-scale fusion f32 += Conv1x1(Down(f8)), f8 += Conv1x1(Up(f32)) also after the attention
@@ -68,6 +75,10 @@ class SEMConfig:
     fine_concat_coarse: bool = True  # merge the projected coarse feature into each window (LoFTR)
 
 
+#: the backbones SEMConfig.backbone may name
+BACKBONES = ("resnet_fpn", "aliked-n16", "aliked-n16rot")
+
+
 def _validate(conf: SEMConfig) -> SEMConfig:
     from ..config import ConfigError
 
@@ -79,6 +90,8 @@ def _validate(conf: SEMConfig) -> SEMConfig:
             raise ConfigError(f"SEMConfig.{name}={d} must be divisible by nhead={conf.nhead}")
         if d % 4:
             raise ConfigError(f"SEMConfig.{name}={d} must be divisible by 4 (sine positional encoding)")
+    if conf.backbone not in BACKBONES:
+        raise ConfigError(f"SEMConfig.backbone must be one of {', '.join(BACKBONES)}, got {conf.backbone!r}")
     if conf.num_iterations < 0:
         raise ConfigError("SEMConfig.num_iterations must be >= 0")
     if conf.exit_confident < 0:
@@ -114,6 +127,9 @@ SEM_PRESETS = Presets(
         # cpu preset as it was before it was made lighter for speed, i.e. a 32-d stem and two epipolar
         # iterations. Kept so that the documented training command rebuilds exactly that network.
         "cpu-b": {**_CPU, "initial_dim": 32, "block_dims": [32, 64, 96, 128, 128], "num_iterations": 2},
+        # issue 15's third track: cpu-b's matching layers on the frozen rotation-trained ALIKED encoder (MegaDepth)
+        "cpu-b-aliked": {**_CPU, "initial_dim": 32, "block_dims": [32, 64, 96, 128, 128], "num_iterations": 2,
+                         "backbone": "aliked-n16rot"},
     },
 )
 

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .aliked import AlikedBackbone
 from .backbone import ResNetFPN_32_8_2
 from .checkpoint import checkpoint_config, load_weights, read_checkpoint
 from .config import SEMConfig, get_config
@@ -407,7 +408,10 @@ class SEM(nn.Module):
         # lowers conf.num_iterations), checkpoints always record this many
         self.trained_iterations = conf.num_iterations
         d_fine, d_model, d_global = conf.block_dims[0], conf.block_dims[2], conf.block_dims[4]
-        self.backbone = ResNetFPN_32_8_2(conf.initial_dim, conf.block_dims)
+        if conf.backbone == "resnet_fpn":
+            self.backbone = ResNetFPN_32_8_2(conf.initial_dim, conf.block_dims)
+        else:  # a frozen ALIKED encoder (random until backbone.load_pretrained(); checkpoints hold it)
+            self.backbone = AlikedBackbone(conf.backbone, d_fine, d_model, d_global, conf.backbone_trainable)
         self.pos8 = PositionEncodingSine(d_model)
         self.pos32 = PositionEncodingSine(d_global)
         self.init_global = SelfCrossBlock(d_global, conf.nhead, attention="full")

@@ -25,6 +25,7 @@ pairs an uninterrupted run would.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -162,6 +163,30 @@ def compact_state(st: dict) -> dict:
     return out
 
 
+def load_matching_weights(model, path) -> int:
+    """Copy every weight of the SEM checkpoint ``path`` outside its backbone into ``model`` (``init_parts="matching"``).
+
+    The checkpoint's non-backbone weights must fit ``model``'s exactly (same keys, same shapes): SemSfmError naming
+    the file otherwise. ``model``'s backbone is left as it is. Returns the number of tensors copied.
+    """
+    from ..model.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    theirs = {k: v for k, v in ckpt["state_dict"].items() if not k.startswith("backbone.")}
+    mine = {k: v for k, v in model.state_dict().items() if not k.startswith("backbone.")}
+    missing, extra = sorted(set(mine) - set(theirs)), sorted(set(theirs) - set(mine))
+    shapes = sorted(k for k in set(mine) & set(theirs) if mine[k].shape != theirs[k].shape)
+    if missing or extra or shapes:
+        raise SemSfmError(
+            f"checkpoint {path} does not fit the matching layers of this network: missing {missing[:5]}, "
+            f"unexpected {extra[:5]}, other shapes {shapes[:5]}"
+        )
+    with torch.no_grad():
+        for k, v in mine.items():
+            v.copy_(theirs[k].to(v.dtype))
+    return len(mine)
+
+
 class Trainer:
     """One training run. ``Trainer(conf, output_path).run()``; resumes from ``output_path/last.pt``, or, where
     that is absent, from ``resume_from`` (a state of this run saved elsewhere, e.g. a compact one carried from
@@ -171,6 +196,8 @@ class Trainer:
                  resume_from=None):
         from ..model import SEM
 
+        if conf.init_parts not in ("all", "matching"):
+            raise ConfigError(f"TrainConfig.init_parts must be all | matching, got {conf.init_parts!r}")
         self.conf = conf
         self.out = Path(output_path)
         self.dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -205,13 +232,31 @@ class Trainer:
             # a resumed run keeps the architecture it started with, even if the named preset has
             # changed since (the resume state records the full SEMConfig)
             self.model = SEM(resume["model_config"])
-        elif conf.init_checkpoint:
+        elif conf.init_checkpoint and conf.init_parts == "all":
             self.model = SEM.from_checkpoint(conf.init_checkpoint).float()
         else:
             self.model = SEM.from_preset(conf.model_preset)
+            if self.model.conf.backbone != "resnet_fpn":
+                path = self.model.backbone.load_pretrained(conf.backbone_weights or None)
+                logger.info("backbone %s: encoder from %s (frozen: %s)", self.model.conf.backbone, path,
+                            not self.model.conf.backbone_trainable)
+            if conf.init_checkpoint:
+                load_matching_weights(self.model, conf.init_checkpoint)
         self.model.to(self.dev)
         self.sup = SupervisionConfig(fine_window=self.model.conf.fine_window)
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+        encoder = []
+        if conf.encoder_lr_scale > 0 and self.model.conf.backbone == "resnet_fpn":
+            raise ConfigError("TrainConfig.encoder_lr_scale needs an ALIKED backbone (SEMConfig.backbone)")
+        if self.model.conf.backbone != "resnet_fpn":  # frozen or fine-tuned, as this run says; recorded in the config
+            self.model.backbone.set_trainable(conf.encoder_lr_scale > 0)
+            self.model.conf = dataclasses.replace(self.model.conf, backbone_trainable=conf.encoder_lr_scale > 0)
+            if conf.encoder_lr_scale > 0:
+                encoder = list(self.model.backbone.encoder.parameters())
+        enc_ids = {id(p) for p in encoder}
+        groups = [{"params": [p for p in self.model.parameters() if p.requires_grad and id(p) not in enc_ids]}]
+        if encoder:  # "lr_scale": the share of the scheduled learning rate this group gets
+            groups.append({"params": encoder, "lr_scale": conf.encoder_lr_scale})
+        self.opt = torch.optim.AdamW(groups, lr=conf.lr, weight_decay=conf.weight_decay)
         self.distiller = None
         self.teacher = None
         self.dopt = None
@@ -340,7 +385,7 @@ class Trainer:
         mstep = self.step - conf.distill_steps
         f = lr_factor(conf, mstep)
         for g in self.opt.param_groups:
-            g["lr"] = conf.lr * f
+            g["lr"] = conf.lr * f * g.get("lr_scale", 1.0)
         gt = supervise(batch, conf=self.sup)
         self.opt.zero_grad(set_to_none=True)
         with torch.autocast(self.dev.type, dtype=self.amp_dtype, enabled=self.use_amp):
