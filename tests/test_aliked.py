@@ -201,3 +201,30 @@ def test_encoder_fine_tuned_at_its_own_rate_keeps_alikeds_batchnorm_statistics(t
         Trainer(TRAIN_PRESETS.get_conf("cpu", {**{k: conf.__dict__[k] for k in ("data", "homography_path",
                 "image_size", "train_pairs", "val_every", "cache_dir", "steps")}, "encoder_lr_scale": 0.1}),
                 tmp_path / "run2")
+
+
+def test_probe_features_counts_nearest_neighbours_against_ground_truth():
+    import importlib
+
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
+    probe = importlib.import_module("probe_features")
+    torch.manual_seed(0)
+    f = torch.randn(1, 16, 6, 8)
+    ids = torch.arange(48)
+    assert probe.nn_hits(f, f, ids, ids) == (1.0, 1.0)
+    # image 1 is image 0 moved one cell right: ground truth j = i + 1 finds every one exactly; j = i only within a cell
+    f1 = torch.roll(f, 1, dims=-1)
+    inner = torch.tensor([v * 8 + u for v in range(6) for u in range(7)])
+    assert probe.nn_hits(f, f1, inner, inner + 1) == (1.0, 1.0)
+    exact, near = probe.nn_hits(f, f1, inner, inner)
+    assert exact == 0.0 and near == 1.0
+    if HAVE_WEIGHTS:
+        enc = AlikedEncoder("aliked-n16rot").eval()
+        path = enc.load_pretrained()
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.no_grad():
+            maps = probe.aliked_maps(enc, {k: sd[f"conv{k}.weight"] for k in (1, 2, 3, 4)}, torch.rand(1, 1, 64, 96))
+        assert {k: tuple(v.shape) for k, v in maps.items()} == {
+            "aliked_x3": (1, 64, 8, 12), "aliked_x3+x4": (1, 192, 8, 12), "aliked_desc": (1, 128, 8, 12)}
