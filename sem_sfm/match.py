@@ -157,6 +157,16 @@ def find_default_checkpoint() -> Path | None:
     return (preferred or cands)[0]
 
 
+def checkpoint_path(value: str) -> str:
+    """A ``--checkpoint`` value as a path: the name of weights shipped in ``sem_sfm/weights/`` (``default``,
+    ``aliked``: ``NAME.pt`` there) or a path, returned unchanged (a missing file is reported where it is read)."""
+    if value and not Path(value).exists() and "/" not in value and "\\" not in value and not value.endswith(".pt"):
+        shipped = WEIGHTS_DIR / f"{value}.pt"
+        if shipped.is_file():
+            return str(shipped)
+    return value
+
+
 def _file_sha1(path: Path) -> str:
     h = hashlib.sha1()
     with open(path, "rb") as f:
@@ -168,9 +178,10 @@ def _file_sha1(path: Path) -> str:
 def model_identity(conf: MatchConfig) -> dict:
     """What identifies the weights: checkpoint path and SHA-1, or the random preset."""
     if conf.checkpoint:
-        p = Path(conf.checkpoint)
+        p = Path(checkpoint_path(conf.checkpoint))
         if not p.is_file():
-            raise SemSfmError(f"match: checkpoint {p} does not exist")
+            names = ", ".join(sorted(q.stem for q in WEIGHTS_DIR.glob("*.pt"))) if WEIGHTS_DIR.is_dir() else ""
+            raise SemSfmError(f"match: checkpoint {p} does not exist (shipped weights by name: {names or 'none'})")
         return {"weights": "checkpoint", "checkpoint": str(p), "sha1": _file_sha1(p)}
     p = find_default_checkpoint()
     if p is not None:
@@ -904,7 +915,7 @@ def run_match(
             # the workers' working folder is not this one: absolute paths (visible on every node, see --help)
             from dataclasses import replace
 
-            wconf = replace(conf, checkpoint=str(Path(conf.checkpoint).resolve())) if conf.checkpoint else conf
+            wconf = replace(conf, checkpoint=str(Path(checkpoint_path(conf.checkpoint)).resolve())) if conf.checkpoint else conf
             if masks_arg is not None:
                 masks_arg = MaskSet(Path(masks.path).resolve(), image_path.resolve(), scan)
             device, stats = run_on_ray(PairMatcher, (image_path.resolve(), wconf, masks_arg), pair_orders(todo), write,
@@ -1028,7 +1039,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="base configuration")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--resize_max", type=int, help="longest image side fed to SEM (0 = original)")
-    p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
+    p.add_argument("--checkpoint", type=checkpoint_path,
+                   help="SEM checkpoint: a path, or shipped weights by name (default, aliked); default: default")
     p.add_argument("--batch_size", type=int, help="pairs per forward pass")
     p.add_argument("--max_matches", type=int, help="keep at most N matches per pair (0 = all)")
     p.add_argument("--num_threads", type=int, help="CPU threads for torch (0 = torch's default)")

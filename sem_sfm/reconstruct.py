@@ -43,7 +43,7 @@ from .errors import NothingReconstructed, SemSfmError
 from .hybrid import FEATURE_MODES, HybridConfig
 from .images import ImageScan
 from .mapping import MAPPER_CHOICES, MapConfig, VerifyConfig
-from .match import MatchConfig
+from .match import MatchConfig, checkpoint_path
 from .sift import SiftConfig
 from .refine import RefineConfig
 from .safety import release_memory
@@ -793,7 +793,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--pairs_path", help="pairs mode 'file': the pairs file")
     p.add_argument("--device", help="SEM device: auto | cpu | cuda")
     p.add_argument("--resize_max", type=int, help="longest side of the images fed to SEM")
-    p.add_argument("--checkpoint", help="SEM checkpoint (default: the shipped weights)")
+    p.add_argument("--checkpoint", type=checkpoint_path,
+                   help="SEM checkpoint: a path, or shipped weights by name (default, aliked); default: default")
     p.add_argument("--batch_size", type=int, help="pairs per SEM forward pass")
     p.add_argument("--num_threads", type=int, help="CPU threads for SEM (0 = torch's default)")
     from .match import add_executor_args

@@ -344,3 +344,18 @@ def test_match_drops_matches_on_constant_background(tmp_path):
         if std > 0:  # every kept point has signal around it: none deep inside the black half
             assert (k0[:, 0] >= W // 2 - 8).all() and (k1[:, 0] >= W // 2 - 8).all()
     assert counts[0.5] <= counts[0.0]
+
+
+def test_shipped_weights_by_name(tmp_path, monkeypatch):
+    from sem_sfm import match as m
+
+    shipped = m.WEIGHTS_DIR / "default.pt"
+    assert m.checkpoint_path("default") == str(shipped)
+    assert m.model_identity(m.MatchConfig(checkpoint="default"))["checkpoint"] == str(shipped)
+    # a path is a path: a file of that name in the working directory wins over the shipped one
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "default").write_bytes(b"x")
+    assert m.checkpoint_path("default") == "default"
+    assert m.checkpoint_path("sub/default") == "sub/default"
+    with pytest.raises(SemSfmError, match=r"nosuch does not exist \(shipped weights by name: .*default"):
+        m.model_identity(m.MatchConfig(checkpoint="nosuch"))
