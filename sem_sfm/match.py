@@ -915,7 +915,9 @@ def run_match(
             # the workers' working folder is not this one: absolute paths (visible on every node, see --help)
             from dataclasses import replace
 
-            wconf = replace(conf, checkpoint=str(Path(checkpoint_path(conf.checkpoint)).resolve())) if conf.checkpoint else conf
+            wconf = conf
+            if conf.checkpoint:
+                wconf = replace(conf, checkpoint=str(Path(checkpoint_path(conf.checkpoint)).resolve()))
             if masks_arg is not None:
                 masks_arg = MaskSet(Path(masks.path).resolve(), image_path.resolve(), scan)
             device, stats = run_on_ray(PairMatcher, (image_path.resolve(), wconf, masks_arg), pair_orders(todo), write,
