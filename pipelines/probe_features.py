@@ -38,11 +38,7 @@ def aliked_maps(enc, conv_weights: dict, x: torch.Tensor) -> dict:
     """ALIKED's maps of ``x (1, 1, H, W)`` (H, W multiples of 32) on SEM's 1/8 grid (module docstring)."""
     from sem_sfm.model.aliked import shift_to_grid
 
-    rgb = x.expand(-1, 3, -1, -1)
-    x1 = enc.block1(rgb)
-    x2 = enc.block2(F.avg_pool2d(x1, 2))
-    x3 = enc.block3(F.avg_pool2d(x2, 4))
-    x4 = enc.block4(F.avg_pool2d(x3, 4))
+    x1, x2, x3, x4 = enc.blocks(x.expand(-1, 3, -1, -1))
 
     def up(t, f):
         return F.interpolate(t, scale_factor=float(f), mode="bilinear", align_corners=True)
