@@ -17,6 +17,7 @@ from sem_sfm.config import ConfigError
 from sem_sfm.errors import SemSfmError
 from sem_sfm.model import SEM, get_config
 from sem_sfm.model.checkpoint import save_checkpoint
+from sem_sfm.model.epipolar import NEG
 from sem_sfm.model.sem import load_checkpoint
 from sem_sfm.model.fine import spatial_expectation, unfold_windows
 from sem_sfm.model.position import sine_encoding
@@ -357,6 +358,43 @@ def test_fast_band_match_lazy_band_equals_dense_mask(workers):
         assert torch.allclose(getattr(got, name), getattr(lean, name), atol=1e-3, rtol=1e-5), name
     assert torch.equal(got.row_argmax, ref.row_argmax) and torch.equal(got.row_argmax, lean.row_argmax)
     assert torch.equal(stats["band_keys"], (dense & qv[:, :, None]).sum((1, 2)).float())
+
+
+
+@pytest.mark.parametrize("kind", ["dense", "bool", "band", "band_large"])
+def test_fast_band_match_kept_similarities_equal_recomputed(kind, monkeypatch):
+    """Pass 2 on pass 1's kept similarities gives what recomputing them gives (to GEMM rounding): every field, also
+    for columns outside every band, a fallback pair, empty rows, and features large enough that the
+    matcher falls back to recomputing (``band_large``)."""
+    import sem_sfm.model.sem as sem_mod
+    from sem_sfm.model.epipolar import EpipolarBand
+
+    torch.manual_seed(2)
+    xy0 = sem_mod._grid(6, 8, 8, "cpu")[None].repeat(3, 1, 1)
+    xy1 = sem_mod._grid(5, 9, 8, "cpu")[None].repeat(3, 1, 1)
+    f0, f1 = torch.randn(3, 48, 16) * 2, torch.randn(3, 45, 16) * 2
+    if kind == "band_large":
+        f0 *= 60.0
+    F = torch.randn(3, 3, 3)
+    F[2] = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 100.0]])  # rows with empty bands
+    kv = torch.ones(3, 45, dtype=torch.bool)
+    kv[:, 40:] = False
+    mask = None
+    if kind == "bool":
+        mask = torch.rand(3, 48, 45) < 0.3
+        mask[1, 3] = False
+        mask[:, :, 7] = False  # a key inside no row's mask
+    elif kind.startswith("band"):
+        mask = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, torch.tensor([True, False, True]), key_valid=kv)
+    gt = (torch.tensor([0, 1, 2]), torch.tensor([3, 5, 7]), torch.tensor([4, 40, 2]))
+    got = sem_mod.fast_band_match(f0, f1, mask, 0.1, gt=gt, block_entries=90, workers=2)
+    monkeypatch.setattr(sem_mod, "SIMILARITY_STORE_MAX_ENTRIES", 0)
+    ref = sem_mod.fast_band_match(f0, f1, mask, 0.1, gt=gt, block_entries=90, workers=2)
+    assert torch.equal(got.row_argmax, ref.row_argmax)
+    for name in ("row_max", "col_max", "lse_row", "lse_col", "gt_log_m"):  # GEMM rounding may differ by buffer
+        assert torch.allclose(getattr(got, name), getattr(ref, name), atol=1e-5, rtol=1e-6), name
+    if mask is not None:
+        assert bool((ref.col_max == NEG).any())  # the case of a column outside every band is exercised
 
 
 def test_gather_windows_equals_unfold():

@@ -30,6 +30,7 @@ and cells of the padding never match.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from typing import Any, Mapping
 
@@ -225,6 +226,22 @@ def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tens
     return keep
 
 
+_STORE = threading.local()
+SIMILARITY_STORE_MAX_ENTRIES = 1 << 25  # 128 MiB of fp32 per matching thread
+
+
+def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
+    """A reused (n,) buffer of this thread for :func:`fast_band_match`'s similarities (None above
+    :data:`SIMILARITY_STORE_MAX_ENTRIES` or off the CPU): fresh large buffers cost page faults, a kept one not."""
+    if n > SIMILARITY_STORE_MAX_ENTRIES or dev.type != "cpu" or dt != torch.float32:
+        return None
+    buf = getattr(_STORE, "buf", None)
+    if buf is None or buf.numel() < n:
+        with torch.inference_mode(False):  # a normal tensor: writable in and outside inference mode
+            buf = _STORE.buf = torch.empty(n, dtype=dt)
+    return buf[:n]
+
+
 @torch.no_grad()
 def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float, gt=None,
                     block_entries: int = 1 << 18, stats: dict | None = None,
@@ -238,14 +255,17 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
 
     Speed on CPUs (where this is the costliest part of SEM): blocks of ``block_entries`` similarities
     (rows of one pair), each computed by one GEMM into a reused buffer and finished while it is in
-    the L2 cache; nothing of size L x S is ever allocated (fresh large buffers cost page faults).
-    Pass 1 exponentiates each entry once, against its row maximum ``m_i`` (exact row log-sum-exps);
+    the L2 cache. Pass 1 exponentiates each entry once, against its row maximum ``m_i`` (exact row log-sum-exps);
     the same exponentials, weighted by ``exp(m_i - G)`` (``G`` the running maximum), give the
     column sums by one mat-vec per block. Exponents are clamped at -80 (no slow denormals; relative
     error <= n e^-80). Columns whose log-sum falls below ``G - 60`` (float32 may have lost their
-    entries) are recomputed exactly. Pass 2 recomputes each block's GEMM (cheaper than storing
-    L x S) and forms ``log M`` with one rank-2 update for the row/column maxima. Masks are applied
-    with float arithmetic (``s * keep + NEG * (1 - keep)``, exact). Blocks are spread over
+    entries) are recomputed exactly. Pass 2 forms ``log M`` with one rank-2 update for the row/column
+    maxima. Up to :data:`SIMILARITY_STORE_MAX_ENTRIES` entries per pair (640x480: 4800 x 4800), pass 1
+    writes its masked similarities into one L x S buffer kept by the calling thread across calls (a
+    fresh buffer of that size would cost page faults), and pass 2 and the exact pass read them
+    instead of computing each block's GEMM and mask again (0.87x the pair time on the demo, the same
+    matches); above it, and off the CPU, they are recomputed. Masks are applied with float
+    arithmetic (``s * keep + NEG * (1 - keep)``, exact). Blocks are spread over
     ``workers`` single-threaded Python threads (default: ``torch.get_num_threads()`` on CPU, see
     :func:`~sem_sfm.model.epipolar.for_blocks`; 1 on other devices).
 
@@ -283,10 +303,20 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
     # for pass 2 and the exact column pass, instead of being recomputed from the lines in each pass
     band_bytes: list = [None]
 
+    # the similarities of pass 1 (masked), kept for pass 2 and the exact pass when they fit (no second GEMM)
+    kept = _similarity_store(L * S, dev, dt)
+    xs = None if kept is None else kept.view(L, S)
+    computed = [False]
+
     def block(st: dict, b: int, a: int, e: int):
         """(scaled similarity, keep, NEG-or-0) of rows a:e of pair b; keep/neg None when unmasked."""
         n = e - a
-        x = torch.mm(f0[b, a:e], f1[b].t(), out=st["x"][:n]).mul_(scale)
+        if xs is not None and computed[0]:  # pass 2 / exact pass: pass 1's similarities, masked already
+            return xs[a:e], None, None
+        if xs is not None:
+            x = torch.mm(f0[b, a:e], f1[b].t(), out=xs[a:e]).mul_(scale)
+        else:
+            x = torch.mm(f0[b, a:e], f1[b].t(), out=st["x"][:n]).mul_(scale)
         kb = band_bytes[0]
         if kb is not None and kb[1]:  # rows already expanded (pass 2, exact pass)
             keep = st["k"][:n].copy_(kb[0][a:e])
@@ -299,7 +329,9 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
 
     for b in range(B):
         banded = isinstance(mask, EpipolarBand) and not (mask.dense_pairs is not None and bool(mask.dense_pairs[b]))
-        band_bytes[0] = [torch.empty(L, S, device=dev, dtype=torch.uint8), False] if banded else None
+        # (with the similarities kept, pass 2 needs no band: masked entries hold NEG, see col_max below)
+        band_bytes[0] = [torch.empty(L, S, device=dev, dtype=torch.uint8), False] if banded and xs is None else None
+        computed[0] = False
         # ---- pass 1: row log-sum-exps, column sums against the running maximum G ----
         def pass1_state() -> dict:
             return {**buffers(), "col_sum": torch.zeros(S, device=dev, dtype=dt), "G": -float("inf"),
@@ -322,7 +354,8 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
                 st["G"] = gm
             st["col_sum"].addmv_(ex.t(), (m[:, 0] - st["G"]).clamp_min_(-80.0).exp_())
 
-        states = for_blocks(starts, pass1_state, pass1, workers)
+        states1 = states = for_blocks(starts, pass1_state, pass1, workers)
+        computed[0] = True
         if band_bytes[0] is not None:
             band_bytes[0][1] = True  # every row of the band now expanded
         G = max(st["G"] for st in states)
@@ -349,6 +382,13 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
             exact = torch.stack([st["sum"] for st in sums]).sum(0).log_().add_(cmax)
             lc = torch.where(bad, exact, lc)
         lse_col[b] = lc
+        if xs is not None and mask is not None:
+            # kept (masked) similarities need no second mask while the log-sum-exps are far from NEG (always, for
+            # SEM's features); otherwise pass 2 recomputes and masks its blocks as without the store
+            inside = lc > NEG / 2
+            reach = max(float(lse_row[b].abs().max()), float(lc[inside].abs().max()) if bool(inside.any()) else 0.0)
+            if reach >= -NEG / 8:
+                computed[0] = False
 
         # ---- pass 2: log M = 2 s - [lse_row, 1] @ [1; lse_col] (one rank-2 update), maxima ----
         left = torch.stack([lse_row[b], torch.ones_like(lse_row[b])], 1)  # (L, 2)
@@ -368,6 +408,11 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
 
         states = for_blocks(starts, pass2_state, pass2, workers)
         col_max[b] = torch.stack([st["cm"] for st in states]).amax(0)
+        if xs is not None and mask is not None and computed[0]:
+            # kept similarities are not masked again: a masked entry is 2 NEG - lse_row - lse_col there, far below
+            # every entry inside its row's band and its column's (so maxima and arg-maxima are the same); a column
+            # with no entry inside any row's band (its masked maximum is NEG) gets NEG, as masking gives it
+            col_max[b].masked_fill_(torch.stack([st["cmax"] for st in states1]).amax(0) <= NEG, NEG)
         band_bytes[0] = None
     col_arg = torch.full((B, S), -1, device=dev, dtype=torch.long)
     if stats is not None:
