@@ -328,9 +328,11 @@ def test_fast_band_match_equals_band_match(masked, block, workers):
 
 
 @pytest.mark.parametrize("workers", [1, 2])
-def test_fast_band_match_lazy_band_equals_dense_mask(workers):
-    """An EpipolarBand (expanded block by block inside the matcher, float masks) gives what its
-    dense boolean mask gives: padding keys, a fallback pair, empty rows; and counts the band."""
+@pytest.mark.parametrize("block_size", [256, 8, 0])
+def test_fast_band_match_lazy_band_equals_dense_mask(workers, block_size):
+    """An EpipolarBand gives what its dense boolean mask gives: padding keys, a fallback pair, empty rows;
+    and counts the band. Along its block-sparse plan (``block_size`` 256: one block; 8: six blocks of
+    similar queries, each over its keys' union) and without one (0: dense blocks, float masks)."""
     from sem_sfm.model.epipolar import EpipolarBand, band_match
     from sem_sfm.model.sem import _grid, fast_band_match
 
@@ -346,8 +348,11 @@ def test_fast_band_match_lazy_band_equals_dense_mask(workers):
     qv[:, 44:] = False
     f0, f1 = torch.randn(3, 48, 16) * 2, torch.randn(3, 45, 16) * 2
     band = EpipolarBand.from_fundamental(F, xy0, xy1, 9.0, ok, key_valid=kv)
+    band.block_size = block_size
     dense = band.dense()
     assert not bool(dense[2].all()) and bool(dense[2, :, :40].all())  # empty rows: every valid key
+    if block_size == 8:  # the plan computes less than every (query, key) pair
+        assert len(band.blocks()[0][1]) == 6 and band.computed_share() < 0.8
     gt = (torch.tensor([0, 1, 2, 0]), torch.tensor([3, 5, 7, 40]), torch.tensor([4, 44, 2, 30]))
     stats = {"query_valid": qv}
     got = fast_band_match(f0, f1, band, 0.1, gt=gt, block_entries=90, stats=stats, workers=workers)

@@ -228,6 +228,7 @@ def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tens
 
 _STORE = threading.local()
 SIMILARITY_STORE_MAX_ENTRIES = 1 << 25  # 128 MiB of fp32 per matching thread
+PLAN_MATCH = True  # banded passes along the EpipolarBand's block-sparse plan (False: dense blocks, masked)
 
 
 def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
@@ -240,6 +241,114 @@ def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
         with torch.inference_mode(False):  # a normal tensor: writable in and outside inference mode
             buf = _STORE.buf = torch.empty(n, dtype=dt)
     return buf[:n]
+
+
+def _plan_band_pair(f0b: torch.Tensor, f1b: torch.Tensor, plan, scale: float, workers: int, qv_b,
+                    lse_row: torch.Tensor, lse_col: torch.Tensor, row_max: torch.Tensor, row_arg: torch.Tensor,
+                    col_max: torch.Tensor) -> torch.Tensor:
+    """:func:`fast_band_match` for one pair along its band's block-sparse plan (:meth:`EpipolarBand.blocks`,
+    the plan the epipolar attention used): each block of similar queries computes only its keys' union.
+
+    f0b (L, C), f1b (S, C) fp32; ``plan`` = ``(order, entries)`` of the pair; ``qv_b`` (L,) float 1/0 or None.
+    Writes the pair's rows of the five outputs (each (L,) or (S,)); returns the band's entry count over
+    the valid queries (a 0-d tensor). The results are those of the dense blocks to float rounding: an
+    entry outside a block's union is one the band masks, whose e^-80 share of a sum the dense path
+    adds and this one does not; a key outside every row's band gets what masking gives it (log-sum
+    ``NEG + log L``, column maximum ``NEG``), and so does a padded key.
+    """
+    order, entries = plan
+    L, S = f0b.shape[0], f1b.shape[0]
+    dev, dt = f0b.device, f0b.dtype
+    sizes = [(e - s) * len(ki) for s, e, ki, _ in entries]
+    offsets = [0]
+    for n in sizes:
+        offsets.append(offsets[-1] + n)
+    kept = _similarity_store(offsets[-1], dev, dt)  # the blocks' masked similarities, for pass 2
+
+    def sims(i: int, into=None):
+        """(masked scaled similarities (Q, K), keep (Q, K) float or None) of block i."""
+        s, e, ki, m = entries[i]
+        out = into if kept is None else kept[offsets[i]: offsets[i + 1]].view(e - s, len(ki))
+        x = torch.mm(f0b[order[s:e]], f1b[ki].t(), out=out).mul_(scale)
+        keep = None
+        if m is not None:
+            keep = m.to(dt)
+            x.mul_(keep).add_(keep.mul(-NEG).add_(NEG))
+        return x, keep
+
+    def pass1_state() -> dict:
+        return {"col_sum": torch.zeros(S, device=dev, dtype=dt), "G": -float("inf"),
+                "keys": torch.zeros((), device=dev, dtype=dt), "cmax": torch.full((S,), -float("inf"), device=dev, dtype=dt)}
+
+    def pass1(st: dict, i: int):
+        s, e, ki, m = entries[i]
+        qi = order[s:e]
+        x, keep = sims(i)
+        n_in = keep.sum(1) if keep is not None else torch.full((e - s,), float(len(ki)), device=dev, dtype=dt)
+        st["keys"] += n_in.sum() if qv_b is None else qv_b[qi] @ n_in
+        mr = x.amax(dim=1, keepdim=True)
+        st["cmax"][ki] = torch.maximum(st["cmax"][ki], x.amax(0))
+        ex = (x - mr).clamp_min_(-80.0).exp_()
+        lse_row[qi] = ex.sum(1).log_().add_(mr[:, 0])
+        gm = float(mr.max())
+        if gm > st["G"]:
+            st["col_sum"].mul_(math.exp(max(st["G"] - gm, -80.0)))
+            st["G"] = gm
+        st["col_sum"].index_add_(0, ki, ex.t() @ (mr[:, 0] - st["G"]).clamp_min_(-80.0).exp_())
+
+    states = for_blocks(list(range(len(entries))), pass1_state, pass1, workers)
+    G = max(st["G"] for st in states)
+    col_sum = torch.zeros(S, device=dev, dtype=dt)
+    keys = torch.zeros((), device=dev, dtype=dt)
+    for st in states:
+        col_sum.add_(st["col_sum"], alpha=math.exp(max(st["G"] - G, -80.0)) if st["G"] > -math.inf else 0.0)
+        keys += st["keys"]
+    cmax = torch.stack([st["cmax"] for st in states]).amax(0)  # -inf: a key no block holds
+    lc = col_sum.log_().add_(G)
+    bad = (lc <= G - 60.0) & (cmax > NEG)
+    if bool(bad.any()):  # exact log-sum-exps against the column maxima where float32 may have lost the entries
+        def exact_state() -> dict:
+            return {"sum": torch.zeros(S, device=dev, dtype=dt)}
+
+        def exact(st: dict, i: int):
+            s, e, ki, _ = entries[i]
+            x = sims(i, torch.empty(e - s, len(ki), device=dev, dtype=dt))[0] if kept is None else \
+                kept[offsets[i]: offsets[i + 1]].view(e - s, len(ki))
+            st["sum"].index_add_(0, ki, (x - cmax[ki][None]).clamp_min_(-80.0).exp_().sum(0))
+
+        sums = for_blocks(list(range(len(entries))), exact_state, exact, workers)
+        lc = torch.where(bad, torch.stack([st["sum"] for st in sums]).sum(0).log_().add_(cmax), lc)
+    outside = cmax <= NEG  # keys inside no row's band (padding too): what masking every entry gives
+    lc = torch.where(outside, torch.full_like(lc, NEG + math.log(L)), lc)
+    lse_col.copy_(lc)
+    # kept similarities need no second mask while the log-sum-exps are far from NEG (see fast_band_match)
+    reach = max(float(lse_row.abs().max()), float(lc[~outside].abs().max()) if bool((~outside).any()) else 0.0)
+    remask = kept is None or reach >= -NEG / 8
+    left = torch.stack([lse_row, torch.ones_like(lse_row)], 1)  # (L, 2)
+    right = torch.stack([torch.ones_like(lc), lc], 0)  # (2, S)
+
+    def pass2_state() -> dict:
+        return {"cm": torch.full((S,), -float("inf"), device=dev, dtype=dt)}
+
+    def pass2(st: dict, i: int):
+        s, e, ki, _ = entries[i]
+        qi = order[s:e]
+        if remask:
+            x, keep = sims(i, torch.empty(e - s, len(ki), device=dev, dtype=dt))
+        else:
+            x, keep = kept[offsets[i]: offsets[i + 1]].view(e - s, len(ki)), None
+        lg = torch.addmm(x, left[qi], right[:, ki], beta=2.0, alpha=-1.0)
+        if keep is not None:
+            lg.mul_(keep).add_(keep.mul(-NEG).add_(NEG))
+        v, j = lg.max(1)
+        row_max[qi] = v
+        row_arg[qi] = ki[j]
+        st["cm"][ki] = torch.maximum(st["cm"][ki], lg.amax(0))
+
+    states = for_blocks(list(range(len(entries))), pass2_state, pass2, workers)
+    cm = torch.stack([st["cm"] for st in states]).amax(0)
+    col_max.copy_(torch.where(outside, torch.full_like(cm, NEG), cm))
+    return keys
 
 
 @torch.no_grad()
@@ -327,8 +436,13 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
         neg = None if keep is None else torch.mul(keep, -NEG, out=st["n"][:n]).add_(NEG)
         return x, keep, neg
 
+    plans = mask.blocks() if isinstance(mask, EpipolarBand) and mask.block_size and PLAN_MATCH else None
     for b in range(B):
         banded = isinstance(mask, EpipolarBand) and not (mask.dense_pairs is not None and bool(mask.dense_pairs[b]))
+        if banded and plans is not None:  # along the attention's block-sparse plan: only the key unions
+            band_keys[b] = _plan_band_pair(f0[b], f1[b], plans[b], scale, workers, None if qv is None else qv[b],
+                                           lse_row[b], lse_col[b], row_max[b], row_arg[b], col_max[b])
+            continue
         # (with the similarities kept, pass 2 needs no band: masked entries hold NEG, see col_max below)
         band_bytes[0] = [torch.empty(L, S, device=dev, dtype=torch.uint8), False] if banded and xs is None else None
         computed[0] = False
