@@ -228,7 +228,7 @@ def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tens
 
 _STORE = threading.local()
 SIMILARITY_STORE_MAX_ENTRIES = 1 << 25  # 128 MiB of fp32 per matching thread
-PLAN_MATCH = True  # banded passes along the EpipolarBand's block-sparse plan (False: dense blocks, masked)
+PLAN_MATCH = True  # CPU: banded passes along the EpipolarBand's block-sparse plan (False: dense blocks, masked)
 
 
 def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
@@ -374,7 +374,10 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
     fresh buffer of that size would cost page faults), and pass 2 and the exact pass read them
     instead of computing each block's GEMM and mask again (0.87x the pair time on the demo, the same
     matches); above it, and off the CPU, they are recomputed. Masks are applied with float
-    arithmetic (``s * keep + NEG * (1 - keep)``, exact). Blocks are spread over
+    arithmetic (``s * keep + NEG * (1 - keep)``, exact). On CPUs an :class:`EpipolarBand` with a
+    block-sparse plan (the one its attention used) is matched along it (:func:`_plan_band_pair`):
+    each block of queries with similar epipolar lines computes only the union of their bands' keys
+    (0.36 of the entries on the demo; 0.84x the pair time, matches equal to float rounding). Blocks are spread over
     ``workers`` single-threaded Python threads (default: ``torch.get_num_threads()`` on CPU, see
     :func:`~sem_sfm.model.epipolar.for_blocks`; 1 on other devices).
 
@@ -436,7 +439,9 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
         neg = None if keep is None else torch.mul(keep, -NEG, out=st["n"][:n]).add_(NEG)
         return x, keep, neg
 
-    plans = mask.blocks() if isinstance(mask, EpipolarBand) and mask.block_size and PLAN_MATCH else None
+    # on CPUs (GPUs keep the dense blocks: many small kernels there)
+    plans = mask.blocks() if (isinstance(mask, EpipolarBand) and mask.block_size and PLAN_MATCH
+                              and dev.type == "cpu") else None
     for b in range(B):
         banded = isinstance(mask, EpipolarBand) and not (mask.dense_pairs is not None and bool(mask.dense_pairs[b]))
         if banded and plans is not None:  # along the attention's block-sparse plan: only the key unions
