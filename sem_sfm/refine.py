@@ -152,6 +152,9 @@ class RefineConfig:
     # torch CPU threads during the search (0 = torch's default). The search is many small tensor
     # operations: on the shared 2-core machine 1 thread took 1.2 s for 16k searches, 2 threads 6.6 s
     num_threads: int = 1
+    # chunks of `chunk` searches run side by side on this many threads, one torch thread each (0 = torch's thread
+    # count, all cores by default); the results do not depend on it
+    search_workers: int = 0
     # after mapping (refine_model): bundle adjustment after re-triangulation
     ba_refine_focal: bool = True
     ba_refine_extra: bool = True
@@ -209,6 +212,8 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: complete_max_track_length must be >= 0 (0 = no bound)")
     if conf.chunk < 1 or conf.max_group_tracks < 1:
         raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
+    if conf.search_workers < 0 or conf.num_threads < 0:
+        raise ConfigError("refine: search_workers and num_threads must be >= 0 (0 = torch's thread count)")
     if conf.model_rounds < 1:
         raise ConfigError(f"refine: model_rounds must be >= 1 (got {conf.model_rounds})")
     if conf.match_resize_max < 0 or conf.coarse_min_step < 1.0 or conf.coarse_blur < 0:
@@ -219,7 +224,7 @@ def _check(conf: RefineConfig) -> None:
 def algorithm_dict(conf: RefineConfig) -> dict:
     """The settings that change what the refinement computes (its cache key)."""
     d = to_dict(conf)
-    for k in ("enabled", "after_mapping", "chunk", "num_threads"):
+    for k in ("enabled", "after_mapping", "chunk", "num_threads", "search_workers"):
         d.pop(k)
     return d
 
@@ -480,15 +485,16 @@ def search(fmaps: Mapping[int, DenseMap], ref_img: np.ndarray, ref_xy: np.ndarra
     import torch
 
     threads = torch.get_num_threads()
+    workers = conf.search_workers or threads
     if conf.num_threads:
         torch.set_num_threads(conf.num_threads)
     try:
-        return _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine)
+        return _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine, workers)
     finally:
         torch.set_num_threads(threads)
 
 
-def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
+def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None, workers: int = 1):
     # jobs sorted by (observation image, reference image) before they are cut into chunks: the work of a chunk
     # is one vectorised pass per image it touches, so a chunk that touches few images does the same arithmetic
     # in far fewer, larger passes (in job order a chunk touches every image of a large scene, and the passes'
@@ -499,15 +505,17 @@ def _search(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
     if len(order) and np.any(order != np.arange(len(order))):
         new, ok, ncc = _search_sorted(fmaps, ref_img[order], np.asarray(ref_xy)[order], obs_img[order],
                                       np.asarray(obs_xy)[order], conf,
-                                      None if affine is None else np.asarray(affine)[order])
+                                      None if affine is None else np.asarray(affine)[order], workers)
         inv = np.empty_like(order)
         inv[order] = np.arange(len(order))
         return new[inv], ok[inv], ncc[inv]
-    return _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine)
+    return _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine, workers)
 
 
-def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
+def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None, workers: int = 1):
     import torch
+
+    from .model.epipolar import for_blocks
 
     J = len(obs_img)
     sizes = np.zeros((max(fmaps) + 1 if len(fmaps) else 1, 2))
@@ -520,7 +528,7 @@ def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
     steps_of = {i: tuple(coarse_steps(matcher_factor(fm.size, conf), conf)) for i, fm in fmaps.items()}
     scales = search_scales(fmaps, conf)
     move_scale = np.ones(len(sizes)) if scales is None else scales
-    for a in range(0, J, conf.chunk):
+    def one_chunk(_, a: int):
         b = min(J, a + conf.chunk)
         ri, rxy, oi, oxy = ref_img[a:b], ref_xy[a:b], obs_img[a:b], obs_xy[a:b]
         max_move = conf.max_move * move_scale[oi]
@@ -546,6 +554,10 @@ def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None):
         new[a:b][keep] = cand[keep]
         ok[a:b] = keep
         ncc[a:b] = peak
+
+    # chunks side by side on `workers` single-threaded threads (each writes its own rows; the chunks are those of
+    # one thread, so the results are too)
+    for_blocks(list(range(0, J, conf.chunk)), lambda: None, one_chunk, workers)
     return new, ok, ncc
 
 

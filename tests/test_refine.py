@@ -458,7 +458,7 @@ def test_model_round_keeps_the_distortion_fixed_when_the_mapper_did(tmp_path):
 
 def test_search_results_do_not_depend_on_job_order_or_chunks():
     """search() sorts the jobs by image before chunking them (fewer, larger passes in large scenes): every job's
-    result is the one it gets alone in its chunk, in any order."""
+    result is the one it gets alone in its chunk, in any order, with the chunks on one thread or side by side."""
     import torch
 
     from sem_sfm.config import replace
@@ -477,8 +477,9 @@ def test_search_results_do_not_depend_on_job_order_or_chunks():
     ref = (obs + rng.integers(1, 6, J)) % 6
     xy = rng.uniform(15, 80, (J, 2))
     oxy = xy + rng.normal(0, 0.5, (J, 2))
-    got = search(fm, ref, xy, obs, oxy, replace(RefineConfig(), chunk=7))
     want = _search_sorted(fm, ref, xy, obs, oxy, replace(RefineConfig(), chunk=J))
-    for a, b in zip(got, want):
-        np.testing.assert_array_equal(a, b)
+    for workers in (1, 3):
+        got = search(fm, ref, xy, obs, oxy, replace(RefineConfig(), chunk=7, search_workers=workers))
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
     assert got[1].mean() > 0.5 and np.median(np.linalg.norm(got[0][got[1]] - xy[got[1]], axis=1)) < 0.3
