@@ -294,7 +294,9 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     # where the time went: the dense features once, then each round's parts, within the stage's own time
     parts = [r["seconds"] for r in rounds]
     assert all(set(p) == {"search", "adjust", "complete"} and min(p.values()) >= 0 for p in parts)
-    assert 0 < stats["features_seconds"] + sum(sum(p.values()) for p in parts) <= stats["seconds"]
+    # (each figure is rounded to the millisecond: allow that much per figure)
+    rounding = 0.0005 * (2 + 3 * len(parts))
+    assert 0 < stats["features_seconds"] + sum(sum(p.values()) for p in parts) <= stats["seconds"] + rounding
     # cached
     stamp = (out / "config.json").stat().st_mtime_ns
     refine_model(model, images, tmp_path / "refined")
