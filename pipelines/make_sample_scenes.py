@@ -3,6 +3,11 @@
     python pipelines/make_sample_scenes.py --overwrite           # all scenes into sample_scenes/
     python pipelines/make_sample_scenes.py --scenes demo --output_path /tmp/scenes
     python pipelines/make_sample_scenes.py --check               # regenerate into a temp dir and compare
+    python pipelines/make_sample_scenes.py --scenes demo --output_path /tmp/pp --size 1920x1440 --pp_offset 0.01 -0.008
+
+The last makes a variant for measurement (not a sample scene): larger, and with the principal point off the
+image centre by those fractions of the width and height, as real cameras have it (sem-sfm and COLMAP keep it
+at the centre; the fountain's is 0.5 / 0.8 % off). Variants need an ``--output_path`` of their own.
 
 Each scene folder gets ``images/``, ``gt/colmap_text/``, ``gt/depth/`` and ``gt/scene.json``; the
 hand-written ``README.md`` beside them is left alone; an existing scene is replaced only with
@@ -32,8 +37,9 @@ def generated_files(root: Path) -> list[str]:
     return sorted(p.relative_to(root).as_posix() for sub in GENERATED for p in (root / sub).rglob("*") if p.is_file())
 
 
-def regenerate(name: str, target: Path, n_views: int | None = None) -> Path:
-    """Write scene ``name`` into ``target`` (its generated parts replaced, README kept)."""
+def regenerate(name: str, target: Path, n_views: int | None = None, **variant) -> Path:
+    """Write scene ``name`` into ``target`` (its generated parts replaced, README kept); ``variant``: ``size``,
+    ``pp_offset`` of :func:`write_scene`."""
     import shutil
 
     target.mkdir(parents=True, exist_ok=True)
@@ -41,7 +47,7 @@ def regenerate(name: str, target: Path, n_views: int | None = None) -> Path:
         if (target / sub).exists():
             shutil.rmtree(target / sub)
     kwargs = {} if n_views is None else {"n_views": n_views}
-    return write_scene(name, target, overwrite=True, **kwargs)
+    return write_scene(name, target, overwrite=True, **kwargs, **variant)
 
 
 def main(argv=None) -> int:
@@ -50,8 +56,22 @@ def main(argv=None) -> int:
     ap.add_argument("--output_path", default=str(REPO / "sample_scenes"), help="folder holding one folder per scene")
     ap.add_argument("--check", action="store_true", help="regenerate into a temporary folder and compare with output_path")
     ap.add_argument("--overwrite", action="store_true", help="replace scenes that already exist in output_path")
+    ap.add_argument("--size", help="a variant: WIDTHxHEIGHT instead of 640x480")
+    ap.add_argument("--pp_offset", type=float, nargs=2, metavar=("X", "Y"),
+                    help="a variant: the principal point off the centre by these fractions of the width and height")
     args = ap.parse_args(argv)
     out = Path(args.output_path)
+    variant = {}
+    if args.size:
+        try:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            ap.error(f"--size must be WIDTHxHEIGHT, got {args.size!r}")
+        variant["size"] = (w, h)
+    if args.pp_offset:
+        variant["pp_offset"] = tuple(args.pp_offset)
+    if variant and (args.check or out.resolve() == (REPO / "sample_scenes").resolve()):
+        ap.error("--size / --pp_offset make a variant for measurement: give it an --output_path of its own (no --check)")
     if not args.check:
         existing = [n for n in args.scenes if any((out / n / sub).exists() for sub in GENERATED)]
         if existing and not args.overwrite:
@@ -59,7 +79,7 @@ def main(argv=None) -> int:
                   "to replace it", file=sys.stderr)
             return 2
         for name in args.scenes:
-            path = regenerate(name, out / name)
+            path = regenerate(name, out / name, **variant)
             size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
             print(f"{name}: {path} ({size / 1e6:.2f} MB)")
         return 0

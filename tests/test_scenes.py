@@ -303,6 +303,36 @@ def test_shipped_scene_regenerates(tmp_path):
         assert scene_file_difference(out / rel, root / rel) is None, (rel, scene_file_difference(out / rel, root / rel))
 
 
+
+def test_principal_point_variant(tmp_path):
+    """A variant with the principal point off the centre: the model's K says so, the scene records it, the same
+    view's depth is that of the centred render shifted by the offset (same poses), and the sample scenes'
+    own command refuses to write variants over them."""
+    import importlib.util
+    import json
+
+    from sem_sfm.scenes.gt import read_scene_gt
+    from sem_sfm.scenes.library import write_scene
+
+    spec = importlib.util.spec_from_file_location("make_sample_scenes", REPO / "pipelines" / "make_sample_scenes.py")
+    make_sample_scenes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_sample_scenes)
+
+    size = (96, 72)
+    off = write_scene("hard", tmp_path / "off", size=size, only=[0], pp_offset=(0.0625, -0.125))
+    ctr = write_scene("hard", tmp_path / "ctr", size=size, only=[0])
+    g_off, g_ctr = (read_scene_gt(root, load_depth=False)["view_000.png"] for root in (off, ctr))
+    assert g_off["K"][0, 2] == pytest.approx((96 - 1) / 2 + 6.0) and g_off["K"][1, 2] == pytest.approx((72 - 1) / 2 - 9.0)
+    np.testing.assert_allclose(g_off["cam_from_world"], g_ctr["cam_from_world"])
+    assert json.loads((off / "gt" / "scene.json").read_text())["pp_offset"] == [0.0625, -0.125]
+    assert "pp_offset" not in json.loads((ctr / "gt" / "scene.json").read_text())
+    # the centred view's depth at (u, v) is the variant's at (u + 6, v - 9): the image moved with the point
+    d_off, d_ctr = (read_depth_png(root / "gt" / "depth" / "view_000.png") for root in (off, ctr))
+    np.testing.assert_allclose(d_off[2:60, 16:80], d_ctr[11:69, 10:74], atol=1e-3)
+    with pytest.raises(SystemExit):
+        make_sample_scenes.main(["--scenes", "hard", "--pp_offset", "0.01", "0.01"])
+
+
 def test_pixel_comparison_catches_another_render(tmp_path):
     """The tolerant comparison is not blind: view 1 of the scene is not 'the same' as view 0, one
     changed depth value is caught, and a geometry file's text and numbers are compared."""

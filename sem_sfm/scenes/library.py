@@ -99,14 +99,14 @@ def hard_scene(rng: np.random.Generator) -> Scene:
     return sc
 
 
-def _orbit_views(rng, n=16, size=(640, 480), hfov=65.0, radius=4.2, height=1.6):
-    K = intrinsics(size, hfov)
+def _orbit_views(rng, n=16, size=(640, 480), hfov=65.0, radius=4.2, height=1.6, pp_offset=(0.0, 0.0)):
+    K = intrinsics(size, hfov, (pp_offset[0] * size[0], pp_offset[1] * size[1]))
     poses = orbit((0, 0, 0), radius, height, n, target=(0.0, 0.0, 0.6), rng=rng, jitter=0.08, height_wave=0.3)
     return [(f"view_{i:03d}.png", K, T) for i, T in enumerate(poses)]
 
 
 def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height=(1.2, 2.2),
-                target_spread=(0.7, 0.7, 0.4), roll_deg=6.0):
+                target_spread=(0.7, 0.7, 0.4), roll_deg=6.0, pp_offset=(0.0, 0.0)):
     """The demo's camera path: once around the object cluster, like an orbit, but with the distance
     to the centre, the height and the look-at point varying from view to view.
 
@@ -121,8 +121,10 @@ def _demo_views(rng, n=16, size=(640, 480), hfov=65.0, radius=(3.0, 4.4), height
     with axes that do not meet. The height changes slowly: with two periods over 0.9-2.4 m the
     neighbours' changes of height and tilt cost SEM (shipped weights) a quarter of its correct
     matches (median per neighbour pair 581 instead of 783 within 3 px of the truth).
+
+    ``pp_offset``: the principal point's offset from the image centre, as fractions of the width and height.
     """
-    K = intrinsics(size, hfov)
+    K = intrinsics(size, hfov, (pp_offset[0] * size[0], pp_offset[1] * size[1]))
     u = np.arange(n) / n  # position along the path, one turn
     a = 2 * np.pi * (u + rng.uniform(-0.15, 0.15, n) / n)  # azimuth, jittered by +-15% of a step
 
@@ -150,8 +152,11 @@ SCENES = {
 
 def write_scene(name: str, output_path: str | Path, seed: int | None = None, size: tuple[int, int] = (640, 480),
                 n_views: int = 16, overwrite: bool = False, effects: EffectsConfig = SHIPPED_EFFECTS,
-                only: list[int] | None = None) -> Path:
+                only: list[int] | None = None, pp_offset: tuple[float, float] = (0.0, 0.0)) -> Path:
     """Render the named scene into ``output_path`` (see module docstring); returns ``output_path``.
+
+    ``pp_offset``: the principal point off the image centre by these fractions of the width and height (real
+    cameras' are; sem-sfm and COLMAP keep it at the centre). The default (0, 0) renders the scenes as shipped.
 
     ``only``: render just these view indexes (the model and scene.json still list every view, and
     the rendered files are byte-identical to a full run): for quick regeneration checks.
@@ -167,7 +172,7 @@ def write_scene(name: str, output_path: str | Path, seed: int | None = None, siz
     seed = spec["seed"] if seed is None else int(seed)
     rng = np.random.default_rng(seed)
     scene = spec["build"](rng)
-    views = spec["views"](rng, n=n_views, size=size)
+    views = spec["views"](rng, n=n_views, size=size, pp_offset=tuple(float(v) for v in pp_offset))
     bank = TextureBank(size=1024, cache=64)
     conf = RenderConfig()
     records = []
@@ -191,5 +196,7 @@ def write_scene(name: str, output_path: str | Path, seed: int | None = None, siz
                             "sem_sfm.scenes.read_scene_gt returns K with the pixel-centre origin",
         "texture_size": 1024,
     }
+    if any(pp_offset):
+        meta["pp_offset"] = [float(v) for v in pp_offset]
     (out / "gt" / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     return out
