@@ -158,6 +158,17 @@ class RefineConfig:
     # after mapping (refine_model): bundle adjustment after re-triangulation
     ba_refine_focal: bool = True
     ba_refine_extra: bool = True
+    # after mapping: the model round's bundle adjustments also refine the principal point, which COLMAP's mapper
+    # keeps at the image centre: on | off | auto (on where every camera of the model is shared by at least
+    # principal_point_min_images registered images; a camera per image cannot constrain it). A point that moves more
+    # than principal_point_max_offset x the longer side from the centre is taken as diverged, and the round runs
+    # again with it fixed. Chosen on the demo scene rendered at 1920x1440 (make_sample_scenes --size 1920x1440
+    # [--pp_offset 0.01 -0.008]), AUC@1 / @5 after the model round: principal point 1 % / 0.8 % off the centre,
+    # 4.7 / 71.3 fixed, 99.3 / 99.9 refined (found 19.22 / -11.56 px off, truly 19.2 / -11.52; SIFT 10.7 / 77.1);
+    # exactly centred, 99.1 / 99.8 fixed, 98.6 / 99.7 refined (SIFT 99.1 / 99.8)
+    ba_refine_principal_point: str = "auto"
+    principal_point_min_images: int = 8
+    principal_point_max_offset: float = 0.05
     # after mapping: observations farther than max(model_max_error px, model_error_factor x the median) from
     # their point after the adjustment are dropped and the model adjusted again, up to model_filter_rounds
     # times. On the demo (both rounds), AUC@1 90.4 with COLMAP's 4 px only, 94.4 with 0.7 px, 95.0 with
@@ -214,6 +225,10 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: chunk and max_group_tracks must be >= 1")
     if conf.search_workers < 0 or conf.num_threads < 0:
         raise ConfigError("refine: search_workers and num_threads must be >= 0 (0 = torch's thread count)")
+    if conf.ba_refine_principal_point not in ("on", "off", "auto"):
+        raise ConfigError(f"refine: ba_refine_principal_point must be on, off or auto (got {conf.ba_refine_principal_point!r})")
+    if conf.principal_point_min_images < 1 or not 0 < conf.principal_point_max_offset <= 0.5:
+        raise ConfigError("refine: principal_point_min_images must be >= 1 and principal_point_max_offset in (0, 0.5]")
     if conf.model_rounds < 1:
         raise ConfigError(f"refine: model_rounds must be >= 1 (got {conf.model_rounds})")
     if conf.match_resize_max < 0 or conf.coarse_min_step < 1.0 or conf.coarse_blur < 0:
@@ -1241,6 +1256,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     COLMAP's mapper does. Writes ``output_path/sparse/0`` (binary and text) and
     ``output_path/config.json`` (settings, statistics, time; the cache record). Returns ``output_path``.
     """
+    import copy
     import shutil
 
     import pycolmap
@@ -1277,7 +1293,9 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
-    opts.refine_principal_point = False
+    refine_pp, pp_reason = _principal_point_choice(rec, conf)
+    opts.refine_principal_point = refine_pp
+    original = copy.deepcopy(rec) if refine_pp else None
 
     def adjust() -> int:
         pycolmap.bundle_adjustment(rec, opts)
@@ -1332,17 +1350,35 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     # model, whose better poses and points choose better reference observations and completions. A later round is
     # kept only when it lowers the model's mean reprojection error (what bundle adjustment minimises); otherwise
     # the previous round's model stays and the rounds end
-    import copy
+    def all_rounds() -> list:
+        nonlocal rec
+        rounds = [one_round()]
+        while len(rounds) < conf.model_rounds:
+            previous = copy.deepcopy(rec)
+            r = one_round()
+            r["kept"] = r["mean_reprojection_error"] < rounds[-1]["mean_reprojection_error"]
+            rounds.append(r)
+            if not r["kept"]:
+                rec = previous
+                break
+        return rounds
 
-    rounds = [one_round()]
-    while len(rounds) < conf.model_rounds:
-        previous = copy.deepcopy(rec)
-        r = one_round()
-        r["kept"] = r["mean_reprojection_error"] < rounds[-1]["mean_reprojection_error"]
-        rounds.append(r)
-        if not r["kept"]:
-            rec = previous
-            break
+    rounds = all_rounds()
+    principal_point = {"refined": refine_pp, "why": pp_reason}
+    if refine_pp:
+        offsets = _principal_point_offsets(rec)
+        principal_point["offsets"] = {str(c): [round(v, 3) for v in o] for c, o in offsets.items()}
+        far = {c: o for c, o in offsets.items() if max(abs(o[0]), abs(o[1])) > conf.principal_point_max_offset
+               * max(rec.camera(c).width, rec.camera(c).height)}
+        if far:  # diverged: the round again from the mapped model, with the principal point fixed
+            logger.warning("refine: the principal point of camera(s) %s moved %s px from the image centre, more than "
+                           "%.0f %% of the image: diverged; the model round runs again with it fixed",
+                           ", ".join(map(str, far)), ", ".join(f"{o[0]:.0f}/{o[1]:.0f}" for o in far.values()),
+                           100 * conf.principal_point_max_offset)
+            rec = original
+            opts.refine_principal_point = False
+            rounds = all_rounds()
+            principal_point.update(refined=False, why="diverged: " + pp_reason)
     tmp = output_path / ".sparse.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -1363,6 +1399,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         "observations_filtered": sum(r["observations_filtered"] for r in rounds), "seconds": round(elapsed, 3),
         "features_seconds": round(features_seconds, 3),  # reading the model and every image's dense features, once
         "rounds": rounds,
+        "principal_point": principal_point,
     }
     num_images = None
     for cand in (model_dir.parent.parent / "config.json",):
@@ -1378,6 +1415,29 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
                 before["mean_reprojection_error"], stats["after"]["mean_reprojection_error"],
                 stats["observations_filtered"], describe_rounds(stats), elapsed)
     return output_path
+
+
+def _principal_point_choice(rec, conf: RefineConfig) -> tuple[bool, str]:
+    """Whether the model round refines the principal point (``conf.ba_refine_principal_point``), and why."""
+    if conf.ba_refine_principal_point != "auto":
+        return conf.ba_refine_principal_point == "on", conf.ba_refine_principal_point
+    per_camera: dict[int, int] = {}
+    for i in rec.reg_image_ids():
+        c = rec.image(i).camera_id
+        per_camera[c] = per_camera.get(c, 0) + 1
+    fewest = min(per_camera.values()) if per_camera else 0
+    ok = fewest >= conf.principal_point_min_images
+    return ok, (f"auto: every camera has at least {conf.principal_point_min_images} images" if ok else
+                f"auto: a camera with {fewest} image(s), fewer than {conf.principal_point_min_images}")
+
+
+def _principal_point_offsets(rec) -> dict[int, tuple[float, float]]:
+    """Per camera of the model, its principal point minus the image centre (pixels, x and y)."""
+    out = {}
+    for c, cam in rec.cameras.items():
+        # (COLMAP's pixel-corner origin: the centre is (W / 2, H / 2))
+        out[int(c)] = (float(cam.principal_point_x) - cam.width / 2.0, float(cam.principal_point_y) - cam.height / 2.0)
+    return out
 
 
 def describe_rounds(stats: dict) -> str:

@@ -303,6 +303,39 @@ def test_model_round_refines_observations_and_bundle_adjusts(scene, tmp_path):
     assert (out / "config.json").stat().st_mtime_ns == stamp
 
 
+
+def test_model_round_principal_point_auto_and_divergence(scene, tmp_path):
+    """The model round refines the principal point where every camera has enough images (auto), records what it
+    found, and where the point runs off (beyond principal_point_max_offset) runs again with it fixed."""
+    import pycolmap
+
+    from sem_sfm.config import ConfigError, from_dict
+    from sem_sfm.refine import RefineConfig, refine_model
+
+    images, gt = scene
+    views, truth = _truth(gt, step=20)
+    rng = np.random.default_rng(2)
+    noisy = {v: truth[v] + (0 if i == 0 else rng.normal(0, NOISE, truth[v].shape)) for i, v in enumerate(views)}
+    model, _, _ = _gt_model(tmp_path, gt, views, truth, noisy, views)
+
+    def run(name, **over):
+        out = refine_model(model, images, tmp_path / name, from_dict(RefineConfig, {"model_rounds": 1, **over}))
+        stats = json.loads((out / "config.json").read_text())["stats"]
+        cam = next(iter(pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras.values()))
+        return stats["principal_point"], (cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2)
+
+    pp, off = run("default")  # 4 views of one camera: too few for auto
+    assert pp == {"refined": False, "why": "auto: a camera with 4 image(s), fewer than 8"} and off == (0.0, 0.0)
+    pp, off = run("auto4", principal_point_min_images=4)
+    assert pp["refined"] and pp["why"].startswith("auto: every camera")
+    assert pp["offsets"]["1"] == pytest.approx(list(off), abs=1e-3) and off != (0.0, 0.0)
+    pp, off = run("diverged", ba_refine_principal_point="on", principal_point_max_offset=1e-9)
+    assert pp["refined"] is False and pp["why"] == "diverged: on" and off == (0.0, 0.0)
+    for bad in ({"ba_refine_principal_point": "yes"}, {"principal_point_max_offset": 0.0}):
+        with pytest.raises(ConfigError):
+            refine_model(model, images, tmp_path / "bad", from_dict(RefineConfig, bad))
+
+
 def test_reconstruct_refine_stages_run_and_cache(scene, tmp_path):
     """`reconstruct` with the refinement on (both rounds) after SEM-like dense matches (view 0 of each pair
     on an 8-px grid, view 1 at the true correspondence + 0.7 px noise): the refine and refine_model stages
