@@ -399,9 +399,6 @@ def _parabola(sm, s0, sp):
     return off.clamp(-0.5, 0.5)
 
 
-CONV_SEARCH = True  # the window correlation as grouped convolutions (False: the sum over patch offsets)
-
-
 def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, radius: int, conf: RefineConfig,
                  affine=None, patch_step: float | None = None, second: bool = False):
     """One window search for jobs (reference -> observation): offsets ``k * offsets_px`` for
@@ -455,25 +452,14 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
             s2 = (s * s).sum(1)  # (n_i, wd, wd)
             s1 = s.sum(1)
             k = 2 * r + 1
-            if CONV_SEARCH:
-                # the same sums as convolutions: each observation's window with its own reference patch (groups),
-                # and the window's sums and sums of squares under the patch (one box kernel)
-                ni = len(sel)
-                corr = torch.nn.functional.conv2d(s.reshape(1, ni * C, wd, wd), rd.reshape(ni, C, k, k),
-                                                  dilation=dil, groups=ni)[0]
-                box = torch.ones(1, 1, k, k)
-                t12 = torch.nn.functional.conv2d(torch.stack([s1, s2], 1).reshape(2 * ni, 1, wd, wd), box,
-                                                 dilation=dil).reshape(ni, 2, w, w)
-                t1, t2 = t12[:, 0], t12[:, 1]
-            else:
-                corr = torch.zeros(len(sel), w, w)
-                t1 = torch.zeros(len(sel), w, w)
-                t2 = torch.zeros(len(sel), w, w)
-                for q in range(P):
-                    ya, xa = (q // k) * dil, (q % k) * dil
-                    corr += (rd[:, :, q, None, None] * s[:, :, ya:ya + w, xa:xa + w]).sum(1)
-                    t1 += s1[:, ya:ya + w, xa:xa + w]
-                    t2 += s2[:, ya:ya + w, xa:xa + w]
+            # the correlation of each observation's window with its own reference patch (a grouped convolution),
+            # and the window's sums and sums of squares under the patch (one box kernel), at the patch's dilation
+            ni = len(sel)
+            corr = torch.nn.functional.conv2d(s.reshape(1, ni * C, wd, wd), rd.reshape(ni, C, k, k),
+                                              dilation=dil, groups=ni)[0]
+            t12 = torch.nn.functional.conv2d(torch.stack([s1, s2], 1).reshape(2 * ni, 1, wd, wd),
+                                             torch.ones(1, 1, k, k), dilation=dil).reshape(ni, 2, w, w)
+            t1, t2 = t12[:, 0], t12[:, 1]
             var = (t2 - t1 * t1 / (C * P)).clamp_min(1e-12)
             score[sel] = (corr / var.sqrt()).reshape(len(sel), D)
         else:

@@ -228,7 +228,6 @@ def _keep_block(mask, b: int, a: int, e: int, out: torch.Tensor, kvf: torch.Tens
 
 _STORE = threading.local()
 SIMILARITY_STORE_MAX_ENTRIES = 1 << 25  # 128 MiB of fp32 per matching thread
-PLAN_MATCH = True  # CPU: banded passes along the EpipolarBand's block-sparse plan (False: dense blocks, masked)
 
 
 def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
@@ -241,6 +240,15 @@ def _similarity_store(n: int, dev, dt) -> torch.Tensor | None:
         with torch.inference_mode(False):  # a normal tensor: writable in and outside inference mode
             buf = _STORE.buf = torch.empty(n, dtype=dt)
     return buf[:n]
+
+
+def _kept_need_no_mask(lse_row: torch.Tensor, lse_col: torch.Tensor) -> bool:
+    """Whether kept (masked) similarities can skip pass 2's second mask: while every log-sum-exp (of the keys
+    inside some band) is far from NEG, a masked entry's ``2 NEG - lse_row - lse_col`` stays far below every
+    entry inside its row's and its column's band (always, for SEM's features)."""
+    inside = lse_col > NEG / 2
+    reach = max(float(lse_row.abs().max()), float(lse_col[inside].abs().max()) if bool(inside.any()) else 0.0)
+    return reach < -NEG / 8
 
 
 def _plan_band_pair(f0b: torch.Tensor, f1b: torch.Tensor, plan, scale: float, workers: int, qv_b,
@@ -321,9 +329,7 @@ def _plan_band_pair(f0b: torch.Tensor, f1b: torch.Tensor, plan, scale: float, wo
     outside = cmax <= NEG  # keys inside no row's band (padding too): what masking every entry gives
     lc = torch.where(outside, torch.full_like(lc, NEG + math.log(L)), lc)
     lse_col.copy_(lc)
-    # kept similarities need no second mask while the log-sum-exps are far from NEG (see fast_band_match)
-    reach = max(float(lse_row.abs().max()), float(lc[~outside].abs().max()) if bool((~outside).any()) else 0.0)
-    remask = kept is None or reach >= -NEG / 8
+    remask = kept is None or not _kept_need_no_mask(lse_row, lc)
     left = torch.stack([lse_row, torch.ones_like(lse_row)], 1)  # (L, 2)
     right = torch.stack([torch.ones_like(lc), lc], 0)  # (2, S)
 
@@ -440,8 +446,7 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
         return x, keep, neg
 
     # on CPUs (GPUs keep the dense blocks: many small kernels there)
-    plans = mask.blocks() if (isinstance(mask, EpipolarBand) and mask.block_size and PLAN_MATCH
-                              and dev.type == "cpu") else None
+    plans = mask.blocks() if isinstance(mask, EpipolarBand) and mask.block_size and dev.type == "cpu" else None
     for b in range(B):
         banded = isinstance(mask, EpipolarBand) and not (mask.dense_pairs is not None and bool(mask.dense_pairs[b]))
         if banded and plans is not None:  # along the attention's block-sparse plan: only the key unions
@@ -502,11 +507,8 @@ def fast_band_match(f0: torch.Tensor, f1: torch.Tensor, mask, temperature: float
             lc = torch.where(bad, exact, lc)
         lse_col[b] = lc
         if xs is not None and mask is not None:
-            # kept (masked) similarities need no second mask while the log-sum-exps are far from NEG (always, for
-            # SEM's features); otherwise pass 2 recomputes and masks its blocks as without the store
-            inside = lc > NEG / 2
-            reach = max(float(lse_row[b].abs().max()), float(lc[inside].abs().max()) if bool(inside.any()) else 0.0)
-            if reach >= -NEG / 8:
+            # otherwise pass 2 recomputes and masks its blocks as without the store
+            if not _kept_need_no_mask(lse_row[b], lc):
                 computed[0] = False
 
         # ---- pass 2: log M = 2 s - [lse_row, 1] @ [1; lse_col] (one rank-2 update), maxima ----
