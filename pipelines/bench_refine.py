@@ -20,6 +20,12 @@ With ``--scene`` (a rendered scene folder, :mod:`sem_sfm.scenes.gt` layout: dept
 refined tracks are also compared with the true correspondences: per match ``(a, b)`` of ``tracks/`` and of
 ``refined/``, the distance from the true position of ``a``'s keypoint in ``b`` to ``b``'s keypoint (median,
 share within 1 px), with the share of the refinement's searches refused.
+
+COLMAP's mapper is not deterministic on several threads: on the same matches one run's model differs from the
+next, and on a scene whose models are wrong (``sample_scenes/hard``: AUC 0 for every matcher) the mean
+reprojection error of one variant spread over 0.64-1.00 px in 5 runs. ``--repeats N`` maps every variant N times
+(``VARIANT``, ``VARIANT_2``, ... folders, the SIFT baseline once) and prints, after the runs, each variant's mean
+and range over them.
 """
 
 from __future__ import annotations
@@ -49,6 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="off,tracks,all", help="comma list of " + ", ".join(VARIANTS))
     ap.add_argument("--refine", default="{}", help="JSON overrides of RefineConfig for the 'on' variants")
     ap.add_argument("--no_sift", action="store_true", help="skip the SIFT baseline")
+    ap.add_argument("--repeats", type=int, default=1, help="map every variant this many times (the mapper's "
+                    "run-to-run spread): mean and range per variant after the runs")
     ap.add_argument("--scene", type=Path, help="rendered scene folder (gt/ depth and poses): errors of the tracks "
                     "before and after the refinement against the true correspondences")
     args = ap.parse_args(argv)
@@ -66,31 +74,36 @@ def main(argv=None) -> int:
         raw = args.output / "matches_raw.h5"
         if not raw.is_file():
             shutil.copy2(src_raw, raw)
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
     over = json.loads(args.refine)
     rows = {}
-    for name in args.variants.split(","):
-        out = args.output / name
-        if name == "off" and args.source is not None and (args.source / "sift").is_dir() and not out.exists():
+    runs = [(name, rep) for rep in range(args.repeats) for name in args.variants.split(",")]
+    for name, rep in runs:
+        label = name if rep == 0 else f"{name}_{rep + 1}"
+        out = args.output / label
+        if name == "off" and rep == 0 and args.source is not None and (args.source / "sift").is_dir() \
+                and not out.exists():
             out.mkdir(parents=True)  # the SIFT baseline's own cache (it recomputes if its settings changed)
             shutil.copytree(args.source / "sift", out / "sift")
             (out / "reconstruct.json").write_text(json.dumps({"stages": {}}) + "\n")
         conf = from_dict(ReconstructConfig, {"refine": {**(over if VARIANTS[name]["enabled"] else {}), **VARIANTS[name]}})
         t0 = time.perf_counter()
         info = reconstruct(args.image_path, out, conf, args.reference_model,
-                           with_sift=(name == "off" and not args.no_sift), raw_matches_path=raw)
+                           with_sift=(name == "off" and rep == 0 and not args.no_sift), raw_matches_path=raw)
         if raw is None:  # the first variant matched: the others reuse its matches
             raw = out / "matches_raw.h5"
         stages = info["stages"]
         refine_s = sum(stages[k]["compute_seconds"] for k in ("refine", "refine_model") if k in stages
                        and VARIANTS[name]["enabled"])
-        rows[name] = {"metrics": info["metrics"]["SEM"], "refine_seconds": refine_s,
+        rows[label] = {"metrics": info["metrics"]["SEM"], "refine_seconds": refine_s,
                       "seconds": time.perf_counter() - t0, "stage_table": info["stage_table"]}
-        if args.scene is not None and VARIANTS[name]["enabled"]:
-            rows[name]["truth"] = {"tracks": truth_errors(args.scene, out / "tracks"),
+        if args.scene is not None and VARIANTS[name]["enabled"] and rep == 0:
+            rows[label]["truth"] = {"tracks": truth_errors(args.scene, out / "tracks"),
                                    "refined": truth_errors(args.scene, out / "refined")}
             st = json.loads((out / "refined" / "refine.json").read_text())["stats"]
-            rows[name]["truth"]["refused"] = round(st["refused"] / max(st["searches"], 1), 4)
-            print(f"  truth: {rows[name]['truth']}", flush=True)
+            rows[label]["truth"]["refused"] = round(st["refused"] / max(st["searches"], 1), 4)
+            print(f"  truth: {rows[label]['truth']}", flush=True)
         if "SIFT" in info["metrics"]:
             rows["SIFT"] = {"metrics": info["metrics"]["SIFT"], "refine_seconds": None}
         print("\n".join(f"  {n:<14} {s:8.2f}s  {d}" for n, s, d in info["stage_table"]), flush=True)
@@ -108,6 +121,19 @@ def main(argv=None) -> int:
               f"{auc.get('3', float('nan')):6.1f} {auc.get('5', float('nan')):6.1f} "
               f"{m['mean_reprojection_error'] or float('nan'):7.3f} {m['mean_track_length']:6.2f} "
               f"{m['num_points3D']:>7} {rs:>8}")
+    if args.repeats > 1:
+        import numpy as np
+
+        print(f"\nover {args.repeats} mapper runs per variant: mean (min-max)")
+        for name in args.variants.split(","):
+            ms = [rows[name if k == 0 else f"{name}_{k + 1}"]["metrics"] for k in range(args.repeats)]
+            reg = [m["num_registered"] for m in ms]
+            err = [m["mean_reprojection_error"] or float("nan") for m in ms]
+            aucs = {t: [(m.get("auc") or {}).get(t, float("nan")) for m in ms] for t in ("1", "5")}
+            print(f"{name:<8} registered {min(reg)}-{max(reg)}/{ms[0]['num_images']}, "
+                  f"AUC@1 {np.mean(aucs['1']):.1f} ({min(aucs['1']):.1f}-{max(aucs['1']):.1f}), "
+                  f"AUC@5 {np.mean(aucs['5']):.1f} ({min(aucs['5']):.1f}-{max(aucs['5']):.1f}), "
+                  f"reproj. {np.mean(err):.3f} ({min(err):.3f}-{max(err):.3f}) px")
     return 0
 
 

@@ -27,8 +27,10 @@ Detector-Free SfM, here without a forked COLMAP):
    offset within ``search_radius`` pixels, then by quarter-pixel offsets around the best one, each
    followed by a parabola fit of the peak. A
    move is kept only when the peak correlation is at least ``min_ncc``, the peak is not on the
-   border of the window (the optimum may lie outside it) and the move is at most ``max_move``
-   pixels; otherwise the observation stays where it was. Everything is vectorised over
+   border of the window (the optimum may lie outside it), the move is at most ``max_move``
+   pixels and, before mapping, the 1-px peak is curved in both directions (``min_isotropy``: on an
+   edge or a stripe the correlation is a ridge, and a position along it a guess); otherwise the
+   observation stays where it was. Everything is vectorised over
    observations (one ``grid_sample`` per image and chunk): time is proportional to the number of
    observations.
 
@@ -80,7 +82,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .config import Presets, atomic_write_text, config_hash, to_dict
+from .config import Presets, atomic_write_text, config_hash, replace, to_dict
 from .errors import SemSfmError
 
 logger = logging.getLogger(__name__)
@@ -135,6 +137,22 @@ class RefineConfig:
     # 83.2 / 83.0 / 82.5 / 81.4 % of the matches within 1 px; view-0 grid with 0.3 px of noise: 3.5 / 2.3 / 2.0 /
     # 1.9 % ending over 3 px off (1.9 % without the coarse levels)
     coarse_margin: float = 0.02
+    # a move of the 1-px search is taken only where the correlation's peak is curved in both directions: the ratio
+    # of its weaker to its stronger principal curvature (second differences at the peak) at least this (0 = off).
+    # Along an edge or a stripe the correlation is a ridge, fixed across it and a guess along it. Only where the
+    # 1-px level is the search's first (images of at most match_resize_max pixels; in larger ones the coarse levels
+    # test their own peaks, coarse_margin, and at 1 px a smooth upscaled texture curves little in any direction), and
+    # only before mapping (refine_tracks): after mapping, bundle adjustment and the error filter check every move,
+    # and the ridge moves it would refuse there are mostly right (on the fountain's 3072x2048 photos it refused 45 %
+    # of the model round's searches: AUC@1 93.6 -> 92.7, track length 6.65 -> 5.42 with it in both rounds and at
+    # every size; measurement, not choice). Chosen on the rendered scenes' true correspondences (SEM's tracks, `refine`
+    # alone; share of matches within 1 / 0.5 px of the truth, pipelines/bench_refine.py --scene):
+    # sample_scenes/hard 23.0 / 12.2 % before, 18.9 / 12.3 % after the refinement without it, 20.9 / 13.9 with
+    # 0.05, 22.1 / 14.5 with 0.15, 22.4 / 14.5 with 0.3; the demo 72.1 / 41.2 before, 77.9 / 67.6 without it,
+    # 78.2 / 67.5 / 78.1 / 67.0 / 77.4 / 64.1 with 0.05 / 0.15 / 0.3. A margin of the peak over every offset 2 px
+    # away instead (coarse_margin's test at 1 px) did as well there but cost the temple's --refine all AUC@5
+    # 92.9 -> 69.9 and 49.6 (two runs): it also refuses the broad, isotropic peaks of smooth shading, which are right
+    min_isotropy: float = 0.15
     # joins (join_radius) in an image f > 1 times larger than SEM's: the radius times f. There mean track length
     # 2.43 -> 2.53 instead of 2.43, but --refine all AUC@1 97.2 instead of 99.0: off
     scale_joins: bool = False
@@ -231,6 +249,8 @@ def _check(conf: RefineConfig) -> None:
         raise ConfigError("refine: principal_point_min_images must be >= 1 and principal_point_max_offset in (0, 0.5]")
     if conf.model_rounds < 1:
         raise ConfigError(f"refine: model_rounds must be >= 1 (got {conf.model_rounds})")
+    if conf.coarse_margin < 0 or not 0 <= conf.min_isotropy <= 1:
+        raise ConfigError("refine: coarse_margin must be >= 0 and min_isotropy in [0, 1] (0 = off)")
     if conf.match_resize_max < 0 or conf.coarse_min_step < 1.0 or conf.coarse_blur < 0:
         raise ConfigError("refine: match_resize_max must be >= 0 (0 = SEM saw the original size), coarse_min_step "
                           ">= 1 and coarse_blur >= 0")
@@ -317,7 +337,7 @@ def coarse_steps(factor: float, conf: RefineConfig) -> list[float]:
 
 
 def image_features(path: Path, conf: RefineConfig) -> DenseMap:
-    """The gray image at its original size, blurred by ``blur_sigma``, zero mean and unit variance."""
+    """The gray image (0..1) at its original size, blurred by ``blur_sigma`` (patches are compared by NCC)."""
     import cv2
     import torch
 
@@ -405,7 +425,7 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
     ``k`` in ``[-radius, radius]^2``, patch samples ``patch_step`` (default ``conf.patch_step``) pixels
     apart; returns best offset (sub-sample, pixels), its correlation, and whether the peak lies
     inside the window (not on its border); with ``second`` also the best correlation at least two
-    offsets from the peak."""
+    offsets from the peak, with ``second="isotropy"`` instead the peak's weaker / stronger curvature (0..1)."""
     import torch
 
     n = len(ref_img)
@@ -479,6 +499,20 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
     oy = torch.where(inside, oy, torch.zeros_like(oy))
     move = torch.stack([(bx - radius).float() + ox, (by - radius).float() + oy], -1) * offsets_px
     out = move.numpy().astype(np.float64), peak.numpy().astype(np.float64), inside.numpy()
+    if second == "isotropy":
+        # the correlation's curvature at the peak (second differences, a 2x2 Hessian): the ratio of its weaker to its
+        # stronger principal curvature, ~0 on a ridge (an edge: the peak is fixed across it, not along it)
+        c = sgrid[ar, byc, bxc]
+        dxx = sgrid[ar, byc, bxc - 1] + sgrid[ar, byc, bxc + 1] - 2 * c
+        dyy = sgrid[ar, byc - 1, bxc] + sgrid[ar, byc + 1, bxc] - 2 * c
+        dxy = 0.25 * (sgrid[ar, byc + 1, bxc + 1] + sgrid[ar, byc - 1, bxc - 1] - sgrid[ar, byc + 1, bxc - 1]
+                      - sgrid[ar, byc - 1, bxc + 1])
+        tr, det = dxx + dyy, dxx * dyy - dxy * dxy
+        disc = (0.25 * tr * tr - det).clamp_min(0).sqrt()
+        l1, l2 = (0.5 * tr - disc).abs(), (0.5 * tr + disc).abs()  # curvatures (negative at a maximum)
+        ratio = torch.where(det > 0, torch.minimum(l1, l2) / torch.maximum(l1, l2).clamp_min(1e-12),
+                            torch.zeros_like(det))
+        return (*out, ratio.numpy().astype(np.float64))
     if not second:
         return out
     # the best correlation at least two offsets away from the peak (a ridge or a repeated pattern: ambiguous)
@@ -552,7 +586,13 @@ def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None, w
             mc = _coarse_moves(fmaps, ri, rxy, oi, oxy, conf, af, steps_of)
             if mc is not None:
                 oxy = oxy + mc
-            m1, s1, in1 = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af)
+            first = np.array([not steps_of.get(i) for i in oi.tolist()], bool)  # the 1-px level is the first
+            if conf.min_isotropy > 0 and first.any():
+                m1, s1, in1, iso = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af,
+                                                second="isotropy")
+                in1 = in1 & (~first | (iso >= conf.min_isotropy))
+            else:
+                m1, s1, in1 = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af)
             move, peak, good = m1, s1, in1
             if conf.subpixel:
                 m2, s2, in2 = _search_once(fmaps, ri, rxy, oi, oxy + m1, 0.25, 2, conf, af)
@@ -1218,9 +1258,8 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
             r, k = divmod(kk, n_img)
             both = projections[r][1] & projections[k][1]
             affine[sel] = local_affines(projections[r][0][both], projections[k][0][both], xy[jobs_ref[sel]])
-    from .config import replace
-
-    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01), coarse_to_fine=False)
+    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01), coarse_to_fine=False,
+                    min_isotropy=0.0)  # (before mapping only: see RefineConfig.min_isotropy)
     new_xy, ok, ncc = search(fmaps, obs_dense[jobs_ref], xy[jobs_ref], ci, cxy, small, affine)
     ok &= (ncc >= conf.complete_min_ncc) & (np.linalg.norm(new_xy - cxy, axis=1) <= conf.complete_max_distance)
     inv = {k: int(i) for i, k in dense_index.items()}
@@ -1256,7 +1295,8 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     sparse = output_path / "sparse" / "0"
     record = output_path / "config.json"
     src = {n: (model_dir / n).stat().st_size for n in sorted(p.name for p in model_dir.iterdir() if p.is_file())}
-    key = config_hash({"refine": algorithm_dict(conf), "model": src, "max_reproj_error": max_reproj_error,
+    key = config_hash({"refine": algorithm_dict(replace(conf, min_isotropy=0.0)), "model": src,
+                       "max_reproj_error": max_reproj_error,
                        "min_tri_angle": min_tri_angle})
     if not overwrite and record.is_file() and sparse.is_dir():
         try:
@@ -1276,6 +1316,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     extract = feature_extractor(conf)
     fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
     features_seconds = time.perf_counter() - t0
+    model_conf = replace(conf, min_isotropy=0.0)  # before mapping only (RefineConfig.min_isotropy)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
@@ -1309,8 +1350,8 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         jobs = np.flatnonzero(ref_obs != np.arange(len(obs_img)))
         affine = job_affines(obs_img, xy, track, ref_obs[jobs], jobs, dist_scale=search_scales(fmaps, conf)) \
             if conf.warp else None
-        new_xy, ok, _ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs], conf,
-                                  affine)
+        new_xy, ok, _ncc = search(fmaps, obs_img[ref_obs[jobs]], xy[ref_obs[jobs]], obs_img[jobs], xy[jobs],
+                                  model_conf, affine)
         moved = np.linalg.norm(new_xy - xy[jobs], axis=1)
         for j in np.flatnonzero(ok).tolist():  # write the moves back into the model
             o = jobs[j]

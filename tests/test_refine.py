@@ -133,7 +133,8 @@ def test_split_tracks_are_joined_and_incompatible_ones_are_not(scene):
     lab = st["labels"]
     a_track = lab[v0][res.new_index[v0][ar]]
     joined = a_track == lab[v3][res.new_index[v3][ar]]
-    assert joined.mean() >= 0.6, joined.mean()  # most split points are one track again
+    # most split points are one track again (not those on an edge: RefineConfig.min_isotropy refuses their moves)
+    assert joined.mean() >= 0.55, joined.mean()
     # a join merges A's and B's v1 keypoints into one, within half a pixel of the truth for most
     same = res.new_index[v1][ar] == res.new_index[v1][n + ar]
     assert np.array_equal(same, joined)
@@ -518,3 +519,35 @@ def test_search_results_do_not_depend_on_job_order_or_chunks():
         for a, b in zip(got, want):
             np.testing.assert_array_equal(a, b)
     assert got[1].mean() > 0.5 and np.median(np.linalg.norm(got[0][got[1]] - xy[got[1]], axis=1)) < 0.3
+
+
+def test_min_isotropy_refuses_moves_along_a_ridge():
+    """Along a 1-D texture (stripes: the image varies along x only) a patch's correlation is a ridge in y whose
+    argmax is a guess: without the isotropy test, moves are taken that land pixels off in y; with it they are
+    refused, while on a texture that fixes both directions the moves are still taken and land on the truth."""
+    import cv2
+    import torch
+
+    from sem_sfm.config import replace
+    from sem_sfm.refine import DenseMap, RefineConfig, search
+
+    rng = np.random.default_rng(1)
+    blob = cv2.GaussianBlur(rng.random((96, 128), dtype=np.float32), (0, 0), 1.5)
+    stripes = np.repeat(cv2.GaussianBlur(rng.random((1, 128), dtype=np.float32), (0, 0), 1.5), 96, 0)
+    J = 400
+    xy = rng.uniform(20, 76, (J, 2))
+    oxy = xy + rng.normal(0, 0.7, (J, 2))
+    assert RefineConfig().min_isotropy > 0
+    for name, tex in (("blob", blob), ("stripes", stripes)):
+        tex = (tex - tex.mean()) / tex.std()
+        fm = {i: DenseMap(torch.from_numpy(tex + 0.05 * rng.standard_normal(tex.shape, dtype=np.float32))[None],
+                          1.0, 0.0, 1.0, 0.0, (128, 96)) for i in range(2)}
+        got = {m: search(fm, np.zeros(J, np.int64), xy, np.ones(J, np.int64), oxy,
+                         replace(RefineConfig(), min_isotropy=m, subpixel=False)) for m in (0.0, 0.15)}
+        err = {m: np.abs(g[0] - xy)[g[1]] for m, g in got.items()}
+        if name == "blob":  # both directions fixed: the test changes (almost) nothing
+            assert got[0.15][1].mean() > 0.9 and np.median(err[0.15].max(1)) < 0.3
+        else:
+            assert got[0.0][1].sum() > 100 and np.mean(err[0.0][:, 1] > 1.0) > 0.3  # guesses along the ridge
+            assert got[0.15][1].mean() < 0.05  # refused
+            assert np.median(err[0.0][:, 0]) < 0.3  # across the ridge the position was right
