@@ -420,12 +420,12 @@ def _parabola(sm, s0, sp):
 
 
 def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, radius: int, conf: RefineConfig,
-                 affine=None, patch_step: float | None = None, second: bool = False):
+                 affine=None, patch_step: float | None = None, second: bool = False, isotropy: bool = False):
     """One window search for jobs (reference -> observation): offsets ``k * offsets_px`` for
     ``k`` in ``[-radius, radius]^2``, patch samples ``patch_step`` (default ``conf.patch_step``) pixels
     apart; returns best offset (sub-sample, pixels), its correlation, and whether the peak lies
     inside the window (not on its border); with ``second`` also the best correlation at least two
-    offsets from the peak, with ``second="isotropy"`` instead the peak's weaker / stronger curvature (0..1)."""
+    offsets from the peak; with ``isotropy`` also the peak's weaker / stronger curvature (0..1)."""
     import torch
 
     n = len(ref_img)
@@ -499,7 +499,7 @@ def _search_once(fmaps, ref_img, ref_xy, obs_img, obs_xy, offsets_px: float, rad
     oy = torch.where(inside, oy, torch.zeros_like(oy))
     move = torch.stack([(bx - radius).float() + ox, (by - radius).float() + oy], -1) * offsets_px
     out = move.numpy().astype(np.float64), peak.numpy().astype(np.float64), inside.numpy()
-    if second == "isotropy":
+    if isotropy:
         # the correlation's curvature at the peak (second differences, a 2x2 Hessian): the ratio of its weaker to its
         # stronger principal curvature, ~0 on a ridge (an edge: the peak is fixed across it, not along it)
         c = sgrid[ar, byc, bxc]
@@ -577,6 +577,8 @@ def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None, w
     steps_of = {i: tuple(coarse_steps(matcher_factor(fm.size, conf), conf)) for i, fm in fmaps.items()}
     scales = search_scales(fmaps, conf)
     move_scale = np.ones(len(sizes)) if scales is None else scales
+    first_level = np.array([not steps_of.get(i) for i in range(len(sizes))], bool)  # the 1-px level is the first
+
     def one_chunk(_, a: int):
         b = min(J, a + conf.chunk)
         ri, rxy, oi, oxy = ref_img[a:b], ref_xy[a:b], obs_img[a:b], obs_xy[a:b]
@@ -586,10 +588,10 @@ def _search_sorted(fmaps, ref_img, ref_xy, obs_img, obs_xy, conf, affine=None, w
             mc = _coarse_moves(fmaps, ri, rxy, oi, oxy, conf, af, steps_of)
             if mc is not None:
                 oxy = oxy + mc
-            first = np.array([not steps_of.get(i) for i in oi.tolist()], bool)  # the 1-px level is the first
+            first = first_level[oi]
             if conf.min_isotropy > 0 and first.any():
                 m1, s1, in1, iso = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af,
-                                                second="isotropy")
+                                                isotropy=True)
                 in1 = in1 & (~first | (iso >= conf.min_isotropy))
             else:
                 m1, s1, in1 = _search_once(fmaps, ri, rxy, oi, oxy, 1.0, conf.search_radius, conf, af)
@@ -1258,8 +1260,7 @@ def _complete_tracks(rec, fmaps: Mapping[int, DenseMap], dense_index: Mapping[in
             r, k = divmod(kk, n_img)
             both = projections[r][1] & projections[k][1]
             affine[sel] = local_affines(projections[r][0][both], projections[k][0][both], xy[jobs_ref[sel]])
-    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01), coarse_to_fine=False,
-                    min_isotropy=0.0)  # (before mapping only: see RefineConfig.min_isotropy)
+    small = replace(conf, search_radius=2, max_move=max(conf.complete_max_distance, 0.01), coarse_to_fine=False)
     new_xy, ok, ncc = search(fmaps, obs_dense[jobs_ref], xy[jobs_ref], ci, cxy, small, affine)
     ok &= (ncc >= conf.complete_min_ncc) & (np.linalg.norm(new_xy - cxy, axis=1) <= conf.complete_max_distance)
     inv = {k: int(i) for i, k in dense_index.items()}
@@ -1295,8 +1296,8 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     sparse = output_path / "sparse" / "0"
     record = output_path / "config.json"
     src = {n: (model_dir / n).stat().st_size for n in sorted(p.name for p in model_dir.iterdir() if p.is_file())}
-    key = config_hash({"refine": algorithm_dict(replace(conf, min_isotropy=0.0)), "model": src,
-                       "max_reproj_error": max_reproj_error,
+    model_conf = replace(conf, min_isotropy=0.0)  # the ridge test: before mapping only (RefineConfig.min_isotropy)
+    key = config_hash({"refine": algorithm_dict(model_conf), "model": src, "max_reproj_error": max_reproj_error,
                        "min_tri_angle": min_tri_angle})
     if not overwrite and record.is_file() and sparse.is_dir():
         try:
@@ -1316,7 +1317,6 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
     extract = feature_extractor(conf)
     fmaps = {k: extract(image_path / rec.image(int(i)).name) for k, i in enumerate(uimg.tolist())}
     features_seconds = time.perf_counter() - t0
-    model_conf = replace(conf, min_isotropy=0.0)  # before mapping only (RefineConfig.min_isotropy)
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = conf.ba_refine_focal
     opts.refine_extra_params = conf.ba_refine_extra
@@ -1361,7 +1361,7 @@ def refine_model(model_path: str | Path, image_path: str | Path, output_path: st
         t_adjust = time.perf_counter()
         added = 0
         if conf.complete:
-            added = _complete_tracks(rec, fmaps, dense_index, conf)
+            added = _complete_tracks(rec, fmaps, dense_index, model_conf)
             if added:
                 filtered += adjust()
         # wall seconds of its parts: the search, the first adjustment (with its filter rounds), the completion
