@@ -19,6 +19,13 @@ distributions, the chosen threshold, the share of each kind of pair it ends afte
 per pair (the network's forward, both images encoded) without and with the exit, from the same run; pairs that go
 on must keep exactly their matches (checked). Images are rendered at
 320x240 and enlarged to ``--size`` (as ``calibrate_verification.py``), never from ``../shared/data``.
+
+It also answers whether a stricter exit could pay (session 18): per pair it records the inliers of the fundamental
+matrix that iteration 1 fits to M_0's confident pairs (``num_inliers`` at t = 0, available at the same point of the
+forward pass) and how many of the final matches lie within 4 px (symmetric epipolar distance) of the ground-truth
+geometry. A *sound* pair passes verification with at least ``--min_num_inliers`` matches that are right by the ground
+truth. The table's last columns give the smallest M_0 count and F-inlier count of a sound pair: an exit above those
+ends pairs that would have given right geometry.
 """
 
 from __future__ import annotations
@@ -33,6 +40,35 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def scale_intrinsics(K: np.ndarray, s: float) -> np.ndarray:
+    """``K`` of an image enlarged ``s`` times (pixel-centre origin: x' = (x + 0.5) s - 0.5)."""
+    K = np.asarray(K, np.float64).copy()
+    K[:2, :2] *= s
+    K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5
+    return K
+
+
+def fundamental_of(K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
+    """The fundamental matrix ``x1^T F x0 = 0`` (pixels) of cameras ``K0``, ``K1`` and the pose ``T_0to1`` (4x4)."""
+    R, t = T_0to1[:3, :3], T_0to1[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
+
+
+def epipolar_distance(F: np.ndarray, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:
+    """Symmetric epipolar distance (pixels, the larger of the two point-line distances) of matches (N, 2)."""
+    x0 = np.c_[kp0, np.ones(len(kp0))]
+    x1 = np.c_[kp1, np.ones(len(kp1))]
+    l1, l0 = x0 @ F.T, x1 @ F  # lines in image 1 and image 0
+    e = np.abs((x1 * l1).sum(1))
+    return np.maximum(e / np.hypot(l1[:, 0], l1[:, 1]), e / np.hypot(l0[:, 0], l0[:, 1]))
+
+
+def is_sound(row: dict, min_num_inliers: int) -> bool:
+    """Passes verification, and with enough matches that are right by the ground truth."""
+    return row["inliers"] >= min_num_inliers and row["correct"] >= min_num_inliers
 
 
 def main(argv=None) -> int:
@@ -69,20 +105,23 @@ def main(argv=None) -> int:
         for k in range(n):
             s = ds[k]
             ims = [(s[f"image{i}"][0].numpy() * 255).round().astype(np.uint8) for i in (0, 1)]
-            out.append((s["pair_id"], *[resize_gray(_grey(im), size) for im in ims]))
+            F = fundamental_of(*(scale_intrinsics(s[f"K{i}"].numpy(), size[0] / 320.0) for i in (0, 1)),
+                               s["T_0to1"].numpy())
+            out.append((s["pair_id"], *[resize_gray(_grey(im), size) for im in ims], F))
         return out
 
     true = views((0.3, 0.8), args.true_pairs, 0)
     weak = views((0.05, 0.3), args.weak_pairs, 200)
-    jobs = [("true", pid, a, b) for pid, a, b in true] + [("weak", pid, a, b) for pid, a, b in weak]
+    jobs = [("true", pid, a, b, F) for pid, a, b, F in true] + [("weak", pid, a, b, F) for pid, a, b, F in weak]
     n = len(true)
     for k in range(args.unrelated_pairs):
         i, off = k % n, 1 + k // n
-        jobs.append(("unrelated", f"{true[i][0]}/0-{true[(i + off) % n][0]}/1", true[i][1], true[(i + off) % n][2]))
+        jobs.append(("unrelated", f"{true[i][0]}/0-{true[(i + off) % n][0]}/1", true[i][1], true[(i + off) % n][2],
+                     None))
 
     rows = []
     tensors, kept = [], []  # inputs, and the raw matches without the exit
-    for kind, pid, a, b in tqdm(jobs, desc="pairs, exit off"):
+    for kind, pid, a, b, F in tqdm(jobs, desc="pairs, exit off"):
         t0, t1 = (torch.from_numpy(x.astype(np.float32) / 255.0)[None, None] for x in (a, b))
         tensors.append((t0, t1))
         start = time.perf_counter()
@@ -92,9 +131,10 @@ def main(argv=None) -> int:
         k0, k1 = out["keypoints0"].numpy(), out["keypoints1"].numpy()
         keep = filter_matches(a, b, k0, k1, out["confidence"].numpy(), out["fine_std"].numpy(), conf)
         kp0, kp1 = k0[keep].astype(np.float64), k1[keep].astype(np.float64)  # the images are the originals
+        correct = 0 if F is None or not len(kp0) else int((epipolar_distance(F, kp0, kp1) < 4.0).sum())
         rows.append({"kind": kind, "pair": pid, "m0_confident": int(out["num_confident"][0, 0]),
-                     "matches": int(keep.sum()), "inliers": verified_inliers(kp0, kp1, size),
-                     "seconds_exit_off": seconds})
+                     "m0_inliers": int(out["num_inliers"][0, 0]), "matches": int(keep.sum()),
+                     "inliers": verified_inliers(kp0, kp1, size), "correct": correct, "seconds_exit_off": seconds})
         kept.append((k0, k1))
 
     verified = [r for r in rows if r["inliers"] >= args.min_num_inliers]
@@ -127,7 +167,8 @@ def main(argv=None) -> int:
     print(f"M_0 confident pairs (capped at max_fundamental_points = {model.conf.max_fundamental_points}) and "
           f"verification (>= {args.min_num_inliers} inliers), {args.checkpoint}:")
     print(f"{'kind':10s} {'pairs':>5s} {'verified':>8s} {'M_0 min':>7s} {'median':>6s} {'M_0 min of verified':>19s} "
-          f"{'ended at threshold':>18s} {'ended & verified':>16s} {'s/pair exit off':>15s} {'on':>6s}")
+          f"{'ended at threshold':>18s} {'ended & verified':>16s} {'s/pair exit off':>15s} {'on':>6s} "
+          f"{'sound':>5s} {'M_0 min of sound':>16s} {'F-inliers min of sound':>22s}")
     table = {}
     for kind in ("true", "weak", "unrelated"):
         rs = [r for r in rows if r["kind"] == kind]
@@ -136,16 +177,29 @@ def main(argv=None) -> int:
         c = np.array([r["m0_confident"] for r in rs])
         ver = np.array([r["inliers"] >= args.min_num_inliers for r in rs])
         ended = np.array([r["ended"] for r in rs])
+        sound = np.array([is_sound(r, args.min_num_inliers) for r in rs])
+        inl = np.array([r["m0_inliers"] for r in rs])
         table[kind] = {"pairs": len(rs), "verified": int(ver.sum()), "m0_min": int(c.min()),
                        "m0_median": float(np.median(c)),
                        "m0_min_verified": int(c[ver].min()) if ver.any() else None,
                        "ended": int(ended.sum()), "ended_and_verified": int((ended & ver).sum()),
                        "seconds_per_pair_exit_off": float(np.mean([r["seconds_exit_off"] for r in rs])),
-                       "seconds_per_pair_exit_on": float(np.mean([r["seconds_exit_on"] for r in rs]))}
+                       "seconds_per_pair_exit_on": float(np.mean([r["seconds_exit_on"] for r in rs])),
+                       "sound": int(sound.sum()),
+                       "m0_min_sound": int(c[sound].min()) if sound.any() else None,
+                       "m0_inliers_min_sound": int(inl[sound].min()) if sound.any() else None}
         tv = table[kind]
         print(f"{kind:10s} {tv['pairs']:5d} {tv['verified']:8d} {tv['m0_min']:7d} {tv['m0_median']:6.0f} "
               f"{str(tv['m0_min_verified']):>19s} {tv['ended']:18d} {tv['ended_and_verified']:16d} "
-              f"{tv['seconds_per_pair_exit_off']:15.2f} {tv['seconds_per_pair_exit_on']:6.2f}")
+              f"{tv['seconds_per_pair_exit_off']:15.2f} {tv['seconds_per_pair_exit_on']:6.2f} {tv['sound']:5d} "
+              f"{str(tv['m0_min_sound']):>16s} {str(tv['m0_inliers_min_sound']):>22s}")
+    sound = [r for r in rows if is_sound(r, args.min_num_inliers)]
+    if sound:
+        worst = min(sound, key=lambda r: r["m0_inliers"])
+        print(f"sound pairs (verified with >= {args.min_num_inliers} matches right by the ground truth): {len(sound)}; "
+              f"the smallest F-inlier count of M_0 among them is {worst['m0_inliers']} ({worst['pair']}: "
+              f"{worst['m0_confident']} confident, {worst['correct']} right matches): an exit on F-inliers above "
+              f"{worst['m0_inliers']} would end a pair that gives right geometry")
     changed = [r["pair"] for r in rows if not r["same_matches"]]
     print(f"pairs that went on with other matches than without the exit: {len(changed)} {changed[:4]}")
     print(f"smallest M_0 count of a verified pair: {smallest}; threshold (half of it, at least min_confident "

@@ -151,7 +151,49 @@ def test_calibration_script_prints_and_records_its_threshold(tmp_path, capsys):
     assert res["threshold"] == expected
     for r in rows:
         assert r["ended"] == (r["m0_confident"] < expected) and r["same_matches"]
-    assert f"exit_confident = {expected}" in capsys.readouterr().out
+        assert 0 <= r["m0_inliers"] <= r["m0_confident"]
+    # the ground-truth check: most of a verified true pair's matches are right; an unrelated pair has none
+    for r in rows:
+        if r["kind"] == "true" and r["inliers"] >= 50:
+            assert r["correct"] >= 0.5 * r["matches"], r
+        if r["kind"] == "unrelated":
+            assert r["correct"] == 0
+    out = capsys.readouterr().out
+    assert f"exit_confident = {expected}" in out
+    assert res["table"]["true"]["sound"] == sum(1 for r in rows if r["kind"] == "true" and r["inliers"] >= 50
+                                                and r["correct"] >= 50)
+
+
+def test_calibration_ground_truth_geometry_of_an_enlarged_render():
+    """The calibration's ground-truth epipolar distance: points projected by two cameras (intrinsics of a 320x240
+    render enlarged to 640x480, pixel-centre origin) lie on their epipolar lines; a point moved by 3 px off the
+    line is 3 px away."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
+    from calibrate_early_exit import epipolar_distance, fundamental_of, scale_intrinsics
+
+    rng = np.random.default_rng(0)
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    K2 = scale_intrinsics(K, 2.0)
+    assert np.allclose(K2, [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]])
+    a = np.deg2rad(12.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [-0.8, 0.1, 0.2]
+    X = np.c_[rng.uniform(-2, 2, (50, 2)), rng.uniform(4, 8, 50)]
+    x0 = X @ K2.T
+    x0 = x0[:, :2] / x0[:, 2:]
+    Y = X @ R.T + T[:3, 3]
+    x1 = Y @ K2.T
+    x1 = x1[:, :2] / x1[:, 2:]
+    F = fundamental_of(K2, K2, T)
+    assert epipolar_distance(F, x0, x1).max() < 1e-6
+    # move image 1's points 3 px along the normal of their epipolar line
+    l1 = np.c_[x0, np.ones(50)] @ F.T
+    n = l1[:, :2] / np.hypot(l1[:, 0], l1[:, 1])[:, None]
+    d = epipolar_distance(F, x0, x1 + 3.0 * n)
+    assert d.min() >= 3.0 - 1e-6 and np.median(d) < 6.0
 
 
 def test_the_stage_table_says_how_many_pairs_ended():
