@@ -22,8 +22,8 @@ on must keep exactly their matches (checked). Images are rendered at
 
 It also answers whether a stricter exit could pay (session 18): per pair it records the inliers of the fundamental
 matrix that iteration 1 fits to M_0's confident pairs (``num_inliers`` at t = 0, available at the same point of the
-forward pass) and how many of the final matches lie within 4 px (symmetric epipolar distance) of the ground-truth
-geometry. A *sound* pair passes verification with at least ``--min_num_inliers`` matches that are right by the ground
+forward pass) and how many of the final matches lie within 4 px of the ground-truth geometry (symmetric epipolar
+distance, ``sem_sfm.geometry.epipolar_distances``, as the mapper's re-check of verified pairs measures it). A *sound* pair passes verification with at least ``--min_num_inliers`` matches that are right by the ground
 truth. The table's last columns give the smallest M_0 count and F-inlier count of a sound pair: an exit above those
 ends pairs that would have given right geometry.
 """
@@ -52,18 +52,10 @@ def scale_intrinsics(K: np.ndarray, s: float) -> np.ndarray:
 
 def fundamental_of(K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
     """The fundamental matrix ``x1^T F x0 = 0`` (pixels) of cameras ``K0``, ``K1`` and the pose ``T_0to1`` (4x4)."""
-    R, t = T_0to1[:3, :3], T_0to1[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    return np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
+    from sem_sfm.geometry import skew
 
-
-def epipolar_distance(F: np.ndarray, kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray:
-    """Symmetric epipolar distance (pixels, the larger of the two point-line distances) of matches (N, 2)."""
-    x0 = np.c_[kp0, np.ones(len(kp0))]
-    x1 = np.c_[kp1, np.ones(len(kp1))]
-    l1, l0 = x0 @ F.T, x1 @ F  # lines in image 1 and image 0
-    e = np.abs((x1 * l1).sum(1))
-    return np.maximum(e / np.hypot(l1[:, 0], l1[:, 1]), e / np.hypot(l0[:, 0], l0[:, 1]))
+    E = skew(T_0to1[:3, 3]) @ T_0to1[:3, :3]
+    return np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
 
 
 def is_sound(row: dict, min_num_inliers: int) -> bool:
@@ -90,6 +82,7 @@ def main(argv=None) -> int:
     from calibrate_verification import verified_inliers
     from eval_pairs import _grey
     from sem_sfm.config import replace
+    from sem_sfm.geometry import epipolar_distances
     from sem_sfm.images import resize_gray
     from sem_sfm.match import MatchConfig, filter_matches, load_model
     from sem_sfm.training.datasets import RenderedPairs
@@ -131,7 +124,7 @@ def main(argv=None) -> int:
         k0, k1 = out["keypoints0"].numpy(), out["keypoints1"].numpy()
         keep = filter_matches(a, b, k0, k1, out["confidence"].numpy(), out["fine_std"].numpy(), conf)
         kp0, kp1 = k0[keep].astype(np.float64), k1[keep].astype(np.float64)  # the images are the originals
-        correct = 0 if F is None or not len(kp0) else int((epipolar_distance(F, kp0, kp1) < 4.0).sum())
+        correct = 0 if F is None or not len(kp0) else int((epipolar_distances(F, kp0, kp1) < 4.0).sum())
         rows.append({"kind": kind, "pair": pid, "m0_confident": int(out["num_confident"][0, 0]),
                      "m0_inliers": int(out["num_inliers"][0, 0]), "matches": int(keep.sum()),
                      "inliers": verified_inliers(kp0, kp1, size), "correct": correct, "seconds_exit_off": seconds})

@@ -165,13 +165,15 @@ def test_calibration_script_prints_and_records_its_threshold(tmp_path, capsys):
 
 
 def test_calibration_ground_truth_geometry_of_an_enlarged_render():
-    """The calibration's ground-truth epipolar distance: points projected by two cameras (intrinsics of a 320x240
-    render enlarged to 640x480, pixel-centre origin) lie on their epipolar lines; a point moved by 3 px off the
-    line is 3 px away."""
+    """The calibration's ground-truth geometry: points projected by two cameras (intrinsics of a 320x240 render
+    enlarged to 640x480, pixel-centre origin) lie on the epipolar lines of its F; points moved 3 px off them do
+    not."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-    from calibrate_early_exit import epipolar_distance, fundamental_of, scale_intrinsics
+    from calibrate_early_exit import fundamental_of, scale_intrinsics
+
+    from sem_sfm.geometry import epipolar_distances
 
     rng = np.random.default_rng(0)
     K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
@@ -188,12 +190,13 @@ def test_calibration_ground_truth_geometry_of_an_enlarged_render():
     x1 = Y @ K2.T
     x1 = x1[:, :2] / x1[:, 2:]
     F = fundamental_of(K2, K2, T)
-    assert epipolar_distance(F, x0, x1).max() < 1e-6
+    assert epipolar_distances(F, x0, x1).max() < 1e-6
     # move image 1's points 3 px along the normal of their epipolar line
     l1 = np.c_[x0, np.ones(50)] @ F.T
     n = l1[:, :2] / np.hypot(l1[:, 0], l1[:, 1])[:, None]
-    d = epipolar_distance(F, x0, x1 + 3.0 * n)
-    assert d.min() >= 3.0 - 1e-6 and np.median(d) < 6.0
+    d = epipolar_distances(F, x0, x1 + 3.0 * n)
+    assert d.min() > 2.0 and np.median(d) < 4.0
+    assert np.median(epipolar_distances(fundamental_of(K, K, T), x0, x1)) > 5.0  # the intrinsics not enlarged: off
 
 
 def test_the_stage_table_says_how_many_pairs_ended():
