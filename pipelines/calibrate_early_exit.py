@@ -23,9 +23,10 @@ on must keep exactly their matches (checked). Images are rendered at
 It also answers whether a stricter exit could pay (session 18): per pair it records the inliers of the fundamental
 matrix that iteration 1 fits to M_0's confident pairs (``num_inliers`` at t = 0, available at the same point of the
 forward pass) and how many of the final matches lie within 4 px of the ground-truth geometry (symmetric epipolar
-distance, ``sem_sfm.geometry.epipolar_distances``, as the mapper's re-check of verified pairs measures it). A *sound* pair passes verification with at least ``--min_num_inliers`` matches that are right by the ground
-truth. The table's last columns give the smallest M_0 count and F-inlier count of a sound pair: an exit above those
-ends pairs that would have given right geometry.
+distance, ``sem_sfm.geometry.epipolar_distances``, as the mapper's re-check of verified pairs measures it). A *sound*
+pair passes verification with at least ``--min_num_inliers`` matches that are right by the ground truth. The table's
+last columns give the smallest M_0 count and F-inlier count of a sound pair: an exit above those ends pairs that
+would have given right geometry.
 """
 
 from __future__ import annotations
