@@ -43,11 +43,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def scale_intrinsics(K: np.ndarray, s: float) -> np.ndarray:
-    """``K`` of an image enlarged ``s`` times (pixel-centre origin: x' = (x + 0.5) s - 0.5)."""
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """``K`` of an image resized ``sx`` times in x and ``sy`` in y (pixel-centre origin: x' = (x + 0.5) sx - 0.5)."""
     K = np.asarray(K, np.float64).copy()
-    K[:2, :2] *= s
-    K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5
+    s = np.array([sx, sy])
+    K[:2, :3] *= s[:, None]
+    K[:2, 2] += 0.5 * s - 0.5
     return K
 
 
@@ -99,8 +100,9 @@ def main(argv=None) -> int:
         for k in range(n):
             s = ds[k]
             ims = [(s[f"image{i}"][0].numpy() * 255).round().astype(np.uint8) for i in (0, 1)]
-            F = fundamental_of(*(scale_intrinsics(s[f"K{i}"].numpy(), size[0] / 320.0) for i in (0, 1)),
-                               s["T_0to1"].numpy())
+            # (the renders are resized to `size` as they are, so each axis has its own factor)
+            Ks = [scale_intrinsics(s[f"K{i}"].numpy(), size[0] / 320.0, size[1] / 240.0) for i in (0, 1)]
+            F = fundamental_of(*Ks, s["T_0to1"].numpy())
             out.append((s["pair_id"], *[resize_gray(_grey(im), size) for im in ims], F))
         return out
 

@@ -177,8 +177,10 @@ def test_calibration_ground_truth_geometry_of_an_enlarged_render():
 
     rng = np.random.default_rng(0)
     K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
-    K2 = scale_intrinsics(K, 2.0)
+    K2 = scale_intrinsics(K, 2.0, 2.0)
     assert np.allclose(K2, [[500, 0, 319.5], [0, 500, 239.5], [0, 0, 1]])
+    # 320x240 -> 640x400: each axis its own factor (a skew term would scale with x)
+    assert np.allclose(scale_intrinsics(K, 2.0, 400 / 240), [[500, 0, 319.5], [0, 250 * 400 / 240, 199.5], [0, 0, 1]])
     a = np.deg2rad(12.0)
     R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     T = np.eye(4)
